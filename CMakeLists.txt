@@ -1,0 +1,50 @@
+cmake_minimum_required(VERSION 3.25)
+project(selftune VERSION 0.1.0 LANGUAGES CXX)
+
+set(CMAKE_CXX_STANDARD 20)
+set(CMAKE_CXX_STANDARD_REQUIRED ON)
+set(CMAKE_CXX_EXTENSIONS OFF)
+set(CMAKE_EXPORT_COMPILE_COMMANDS ON)
+if(NOT CMAKE_BUILD_TYPE)
+  set(CMAKE_BUILD_TYPE Release)
+endif()
+
+option(SELFTUNE_WERROR "Treat compiler warnings as errors" OFF)
+option(SELFTUNE_BUILD_TESTS "Build the tests" ON)
+option(SELFTUNE_BUILD_BENCH "Build the benchmarks" ON)
+
+find_package(Eigen3 3.4 REQUIRED NO_MODULE)
+find_package(nlohmann_json 3.10 REQUIRED)
+find_package(CLI11 2.1 REQUIRED)
+
+add_library(selftune_warnings INTERFACE)
+target_compile_options(selftune_warnings INTERFACE -Wall -Wextra -Wpedantic -Wshadow -Wconversion
+                       -Wno-sign-conversion $<$<BOOL:${SELFTUNE_WERROR}>:-Werror>)
+
+# core: the algorithms, Eigen and the standard library only.
+add_library(selftune_core STATIC core/motor.cpp core/prbs.cpp core/settings.cpp)
+target_include_directories(selftune_core PUBLIC ${PROJECT_SOURCE_DIR})
+target_link_libraries(selftune_core PUBLIC Eigen3::Eigen PRIVATE selftune_warnings)
+# Eigen's own asserts stay on in Debug; the loop never relies on them.
+target_compile_definitions(selftune_core PUBLIC $<$<NOT:$<CONFIG:Debug>>:EIGEN_NO_DEBUG>)
+
+add_library(selftune_sim STATIC drivers/sim/sim_motor.cpp)
+target_link_libraries(selftune_sim PUBLIC selftune_core PRIVATE selftune_warnings)
+
+# The application layer: JSON settings and experiments, the headless runner, the CLI.
+add_library(selftune_app STATIC server/json_settings.cpp server/experiment.cpp server/runner.cpp
+                                server/csv_log.cpp server/cli.cpp)
+target_link_libraries(selftune_app PUBLIC selftune_core selftune_sim nlohmann_json::nlohmann_json CLI11::CLI11
+                      PRIVATE selftune_warnings)
+target_compile_definitions(selftune_app PUBLIC SELFTUNE_VERSION="${PROJECT_VERSION}")
+
+add_executable(selftune server/main.cpp)
+target_link_libraries(selftune PRIVATE selftune_app selftune_warnings)
+
+if(SELFTUNE_BUILD_TESTS)
+  enable_testing()
+  add_subdirectory(tests)
+endif()
+if(SELFTUNE_BUILD_BENCH)
+  add_subdirectory(bench)
+endif()

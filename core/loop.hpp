@@ -1,0 +1,300 @@
+#pragma once
+// SelfTuningLoop: one sample of the whole algorithm (ALGORITHMS.md section 2): ERLS update,
+// supervisor, PD or pole-placement control law, PRBS, saturation with anti-windup.
+
+#include <Eigen/Core>
+
+#include <algorithm>
+#include <array>
+#include <cmath>
+#include <cstdint>
+#include <variant>
+
+#include "core/erls.hpp"
+#include "core/pd.hpp"
+#include "core/pole_placement.hpp"
+#include "core/prbs.hpp"
+#include "core/sample.hpp"
+#include "core/settings.hpp"
+
+namespace selftune {
+
+/// The ARX regressor of eq 4 for order N: phi(n) = [-y(n-1) .. -y(n-N), u(n-1) .. u(n-N)],
+/// theta = [a1 .. aN, b1 .. bN]. `y_past[k]` and `u_past[k]` hold y(n-1-k) and u(n-1-k).
+template <int N>
+Eigen::Matrix<double, 2 * N, 1> arx_regressor(const std::array<double, N>& y_past, const std::array<double, N>& u_past) {
+  Eigen::Matrix<double, 2 * N, 1> phi;
+  for (int k = 0; k < N; ++k) {
+    phi(k) = -y_past[k];
+    phi(N + k) = u_past[k];
+  }
+  return phi;
+}
+
+/// The self-tuning position controller for an ARX model of order N (2 or 3).
+/// Construct with validated settings; step() is real-time safe: no allocation, no I/O.
+template <int N>
+class SelfTuningLoop {
+ public:
+  static constexpr int kOrder = N;
+  static constexpr int kParams = 2 * N;
+  using Vector = Eigen::Matrix<double, kParams, 1>;
+
+  /// `settings` must have passed validate() and have estimator.order == N.
+  explicit SelfTuningLoop(const LoopSettings& settings) : settings_(settings) {
+    erls_.configure(settings.estimator.erls, theta0());
+    prbs_.configure(settings.prbs.config);
+    pd_.set_config(settings.pd);
+  }
+
+  /// Applies a validated command between samples: all of it or, if it tries to change the
+  /// order or the sample time, none (returns false). Real-time safe.
+  bool apply(const LoopCommand& command) {
+    const LoopSettings& next = command.settings;
+    if (next.estimator.order != N || next.sample_time != settings_.sample_time) return false;
+    const LoopSettings previous = settings_;
+    settings_ = next;
+
+    const PrbsConfig& p0 = previous.prbs.config;
+    const PrbsConfig& p1 = next.prbs.config;
+    if (p0.bits != p1.bits || p0.seed != p1.seed || p0.divider != p1.divider) {
+      prbs_.configure(p1);
+    } else if (p0.amplitude != p1.amplitude) {
+      prbs_.set_amplitude(p1.amplitude);  // keeps the sequence going
+    }
+    // Each identification run starts the sequence from its seed, so runs are reproducible.
+    if (next.prbs.enabled && !previous.prbs.enabled) prbs_.restart();
+
+    erls_.retune(next.estimator.erls, theta0());
+    pd_.set_config(next.pd);
+    if (next.identification && !previous.identification) low_excitation_count_ = 0;
+    if (command.reset_estimator) reset_estimator();
+    return true;
+  }
+
+  /// One sample: takes the measured angle y(n) (rad), returns the record whose `u` is the
+  /// voltage to hold until the next sample. Real-time safe.
+  Sample step(double y) {
+    Sample s;
+    s.n = n_;
+    s.t = static_cast<double>(n_) * settings_.sample_time;
+    s.r = settings_.setpoint;
+    s.y = y;
+    s.mode = settings_.mode;
+    s.order = N;
+    const bool y_ok = std::isfinite(y);
+
+    // Identification with phi(n) built from the past applied inputs (section 2).
+    const double du = u_past_[0] - u_past_[1];
+    excitation_ms_ += (du * du - excitation_ms_) / settings_.estimator.excitation_window;
+    s.excitation = std::sqrt(excitation_ms_);
+    if (settings_.identification && y_ok) {
+      const bool low = s.excitation < settings_.estimator.excitation_threshold;
+      low_excitation_count_ = low ? low_excitation_count_ + 1 : 0;
+      const Vector phi = arx_regressor<N>(y_past_, u_past_);
+      if (settings_.estimator.freeze_on_low_excitation && low_excitation_count_ >= settings_.estimator.freeze_after) {
+        s.ident = IdentState::frozen;
+        s.e = y - erls_.theta().dot(phi);
+      } else {
+        const ErlsResult result = erls_.update(phi, y);
+        s.ident = result == ErlsResult::updated ? IdentState::updating : IdentState::rejected;
+        s.e = erls_.prediction_error();
+        if (result == ErlsResult::updated) track_convergence();
+      }
+    }
+
+    // Redesign from the current estimate every sample; keep the last good controller.
+    std::array<double, N> a, b;
+    for (int k = 0; k < N; ++k) {
+      a[k] = erls_.theta()(k);
+      b[k] = erls_.theta()(N + k);
+    }
+    const auto d = desired_polynomial(settings_.pole_placement.zeta, settings_.pole_placement.wn,
+                                      settings_.sample_time);
+    const DesignResult<N> design = design_pole_placement<N>(a, b, d, settings_.pole_placement.min_rcond);
+    double gain = 0.0;
+    for (double bk : b) gain += bk;
+    const bool gain_ok = gain * settings_.supervisor.gain_sign > 0.0;
+    s.estimate_valid = design.ok && gain_ok && erls_.theta().allFinite();
+    s.rcond = design.rcond;
+    if (s.estimate_valid) {
+      controller_ = design.controller;
+      have_controller_ = true;
+    } else {
+      converged_ = false;
+    }
+    s.converged = converged_;
+
+    // Supervisor.
+    ActiveController active = ActiveController::pd;
+    switch (settings_.mode) {
+      case Mode::off: active = ActiveController::off; break;
+      case Mode::pd: active = ActiveController::pd; break;
+      case Mode::adaptive: active = have_controller_ ? ActiveController::adaptive : ActiveController::pd; break;
+      case Mode::automatic:
+        active = (converged_ && s.estimate_valid) ? ActiveController::adaptive : ActiveController::pd;
+        break;
+    }
+    if (active == ActiveController::pd && active_ == ActiveController::adaptive) {
+      pd_.track(u_c_past_[0], err_past_[0]);  // bumpless back to PD
+    } else if (active == ActiveController::pd && active_ == ActiveController::off) {
+      pd_.track(0.0, err_past_[0]);
+    }
+    active_ = active;
+    s.active = active;
+
+    // Control law on the error (eq 14 or eq 15) or in the two-degree-of-freedom form.
+    const double err = y_ok ? s.r - y : 0.0;
+    double u_c = 0.0;
+    if (y_ok && active == ActiveController::pd) {
+      u_c = pd_.step(err, err_past_[0]);
+    } else if (y_ok && active == ActiveController::adaptive) {
+      u_c = pole_placement_law(err, y);
+    }
+    const double limit = settings_.voltage_limit;
+    const double prbs = (settings_.prbs.enabled && active != ActiveController::off) ? prbs_.next() : 0.0;
+    double u = u_c + prbs;
+    if (!std::isfinite(u)) u = 0.0;  // never let a NaN reach the motor
+    s.saturated = std::abs(u) > limit;
+    u = std::clamp(u, -limit, limit);
+    // Anti-windup: the controller's recursion continues from what it could actually apply.
+    const double u_c_held = std::isfinite(u_c) ? std::clamp(u_c, -limit, limit) : 0.0;
+    s.u_c = u_c;
+    s.u = u;
+    s.prbs = prbs;
+
+    shift(y_past_, y_ok ? y : y_past_[0]);
+    shift(u_past_, u);
+    shift(u_c_past_, u_c_held);
+    shift(err_past_, err);
+
+    for (int k = 0; k < kParams; ++k) s.theta[k] = erls_.theta()(k);
+    for (int k = 0; k <= N; ++k) s.beta[k] = controller_.beta[k];
+    for (int k = 0; k < N - 1; ++k) s.alpha[k] = controller_.alpha[k];
+    s.T = controller_.T;
+    s.p_trace = erls_.covariance_trace();
+    ++n_;
+    return s;
+  }
+
+  /// Back to theta0 and P(0); identification has to converge again.
+  void reset_estimator() {
+    erls_.reset();
+    converged_ = false;
+    converge_count_ = 0;
+    converge_good_windows_ = 0;
+    snapshot_ = erls_.theta();
+  }
+
+  [[nodiscard]] const LoopSettings& settings() const { return settings_; }
+  [[nodiscard]] const Erls<kParams>& estimator() const { return erls_; }
+  [[nodiscard]] const ControllerCoefficients<N>& controller() const { return controller_; }
+  [[nodiscard]] bool has_controller() const { return have_controller_; }
+  [[nodiscard]] bool converged() const { return converged_; }
+  [[nodiscard]] std::int64_t sample_index() const { return n_; }
+
+ private:
+  Vector theta0() const {
+    Vector v;
+    for (int k = 0; k < kParams; ++k) v(k) = settings_.estimator.theta0[k];
+    return v;
+  }
+
+  template <std::size_t M>
+  static void shift(std::array<double, M>& past, double newest) {
+    for (std::size_t k = M - 1; k > 0; --k) past[k] = past[k - 1];
+    past[0] = newest;
+  }
+
+  /// u(n) = -s1 u(n-1) - .. - sN u(n-N) + G e (paper) or T r - G y (2dof), where
+  /// (1 - z^-1) F = 1 + s1 z^-1 + .. + sN z^-N. For N = 2:
+  /// u(n) = (1 - alpha) u(n-1) + alpha u(n-2) + beta0 e(n) + beta1 e(n-1) + beta2 e(n-2).
+  double pole_placement_law(double err, double y) const {
+    const auto& c = controller_;
+    double u = 0.0;
+    for (int k = 1; k <= N; ++k) {
+      const double fk = k <= N - 1 ? c.alpha[k - 1] : 0.0;
+      const double fkm1 = k == 1 ? 1.0 : c.alpha[k - 2];
+      const double sk = fk - fkm1;
+      u -= sk * u_c_past_[k - 1];
+    }
+    if (settings_.pole_placement.form == ControllerForm::paper) {
+      u += c.beta[0] * err;
+      for (int k = 1; k <= N; ++k) u += c.beta[k] * err_past_[k - 1];
+    } else {
+      u += c.T * settings_.setpoint - c.beta[0] * y;
+      for (int k = 1; k <= N; ++k) u -= c.beta[k] * y_past_[k - 1];
+    }
+    return u;
+  }
+
+  /// Converged when two consecutive windows each moved the a- and the b-part of the estimate
+  /// by less than the tolerance, relative to the part's largest magnitude.
+  void track_convergence() {
+    const int window = settings_.supervisor.converge_window > 0
+                           ? settings_.supervisor.converge_window
+                           : static_cast<int>(prbs_.period_bits()) * settings_.prbs.config.divider;
+    if (++converge_count_ < window) return;
+    converge_count_ = 0;
+    const Vector& theta = erls_.theta();
+    const Vector change = theta - snapshot_;
+    const double a_scale = theta.template head<N>().cwiseAbs().maxCoeff();
+    const double b_scale = theta.template tail<N>().cwiseAbs().maxCoeff();
+    const double a_change = change.template head<N>().cwiseAbs().maxCoeff();
+    const double b_change = change.template tail<N>().cwiseAbs().maxCoeff();
+    const double tol = settings_.supervisor.converge_tolerance;
+    const bool steady = a_change < tol * a_scale && b_change < tol * b_scale;
+    converge_good_windows_ = steady ? converge_good_windows_ + 1 : 0;
+    if (converge_good_windows_ >= 2) converged_ = true;
+    snapshot_ = theta;
+  }
+
+  LoopSettings settings_;
+  Erls<kParams> erls_;
+  Prbs prbs_;
+  DigitalPd pd_;
+  ControllerCoefficients<N> controller_{};
+  bool have_controller_ = false;
+  ActiveController active_ = ActiveController::off;
+
+  std::int64_t n_ = 0;
+  std::array<double, N> y_past_{};    ///< y(n-1) ..
+  std::array<double, N> u_past_{};    ///< applied u(n-1) .. (the regressor's input)
+  std::array<double, N> u_c_past_{};  ///< controller output, saturated, (n-1) ..
+  std::array<double, N> err_past_{};  ///< r - y at (n-1) ..
+
+  double excitation_ms_ = 0.0;
+  int low_excitation_count_ = 0;
+
+  bool converged_ = false;
+  int converge_count_ = 0;
+  int converge_good_windows_ = 0;
+  Vector snapshot_ = Vector::Zero();
+};
+
+/// A loop whose order is chosen at run time (from estimator.order).
+class AnyLoop {
+ public:
+  explicit AnyLoop(const LoopSettings& settings)
+      : loop_(settings.estimator.order == 3 ? Variant(std::in_place_type<SelfTuningLoop<3>>, settings)
+                                            : Variant(std::in_place_type<SelfTuningLoop<2>>, settings)) {}
+
+  /// Real-time safe.
+  Sample step(double y) {
+    return std::visit([y](auto& loop) { return loop.step(y); }, loop_);
+  }
+  /// Real-time safe.
+  bool apply(const LoopCommand& command) {
+    return std::visit([&](auto& loop) { return loop.apply(command); }, loop_);
+  }
+  [[nodiscard]] const LoopSettings& settings() const {
+    return std::visit([](const auto& loop) -> const LoopSettings& { return loop.settings(); }, loop_);
+  }
+  [[nodiscard]] int order() const { return settings().estimator.order; }
+
+ private:
+  using Variant = std::variant<SelfTuningLoop<2>, SelfTuningLoop<3>>;
+  Variant loop_;
+};
+
+}  // namespace selftune

@@ -1,0 +1,148 @@
+#pragma once
+// Pole-placement PID, paper eq 15-22 as corrected in ALGORITHMS.md section 6, generalized to
+// an ARX model of order N by the Sylvester (Diophantine) solve.
+
+#include <Eigen/Core>
+#include <Eigen/LU>
+
+#include <array>
+#include <cmath>
+#include <complex>
+#include <optional>
+#include <string>
+
+#include "core/validation.hpp"
+
+namespace selftune {
+
+/// Where the reference enters the controller.
+enum class ControllerForm {
+  /// As in the paper: the whole controller acts on the error e = r - y.
+  paper,
+  /// Two degrees of freedom: the same S and G, the reference through T = D(1)/B(1), so the
+  /// controller zeros act only on y and a step gives the designed response with no kick.
+  two_dof,
+};
+
+struct PolePlacementConfig {
+  double zeta = 1.0;  ///< damping of the desired closed-loop pair, (0, 10]
+  double wn = 2.0;    ///< natural frequency, rad/s, > 0 and below the Nyquist rate
+  ControllerForm form = ControllerForm::paper;
+  /// Reciprocal condition number (1-norm) of the Sylvester matrix below which a design is
+  /// refused and the last good controller kept: it vanishes on a pole-zero cancellation.
+  double min_rcond = 1e-9;
+
+  [[nodiscard]] std::optional<ValidationError> validate(double Ts, const std::string& prefix = "pole_placement.") const {
+    if (auto e = detail::check_range(prefix + "zeta", zeta, 0.0, 10.0, false, true)) return e;
+    if (auto e = detail::check_range(prefix + "wn", wn, 0.0, M_PI / Ts, false, false)) {
+      e->message += " (the Nyquist rate pi/Ts)";
+      return e;
+    }
+    if (auto e = detail::check_range(prefix + "min_rcond", min_rcond, 0.0, 1e-2, true, true)) return e;
+    return std::nullopt;
+  }
+};
+
+/// Desired closed-loop polynomial D(z^-1) = 1 + d1 z^-1 + d2 z^-2, eq 20, with the
+/// overdamped case (zeta > 1) through cosh. The z-plane image of s^2 + 2 zeta wn s + wn^2.
+inline std::array<double, 2> desired_polynomial(double zeta, double wn, double Ts) {
+  const double decay = std::exp(-zeta * wn * Ts);
+  double c;
+  if (zeta < 1.0) {
+    c = std::cos(wn * Ts * std::sqrt(1.0 - zeta * zeta));
+  } else {
+    c = std::cosh(wn * Ts * std::sqrt(zeta * zeta - 1.0));
+  }
+  return {-2.0 * decay * c, decay * decay};
+}
+
+/// Controller of eq 15 for order N: G(z^-1) / ((1 - z^-1) F(z^-1)) with
+/// G = beta0 + ... + betaN z^-N and F = 1 + alpha1 z^-1 + ... + alpha(N-1) z^-(N-1).
+/// For N = 2 these are the paper's beta0, beta1, beta2 and alpha.
+template <int N>
+struct ControllerCoefficients {
+  std::array<double, N + 1> beta{};
+  std::array<double, N - 1> alpha{};
+  double T = 0.0;  ///< reference gain of the two-degree-of-freedom form, D(1)/B(1)
+};
+
+template <int N>
+struct DesignResult {
+  ControllerCoefficients<N> controller;
+  double rcond = 0.0;  ///< reciprocal 1-norm condition number of the Sylvester matrix
+  bool ok = false;     ///< finite and rcond >= min_rcond
+};
+
+/// Solves A(z^-1)(1 - z^-1)F(z^-1) + B(z^-1)G(z^-1) = D(z^-1) for F and G, where
+/// A = 1 + a1 z^-1 + ... + aN z^-N, B = b1 z^-1 + ... + bN z^-N and D = 1 + d1 z^-1 + d2 z^-2
+/// (the remaining closed-loop poles at the origin). For N = 2 this is the corrected eq 21.
+/// Real-time safe: fixed-size matrices, explicit inverse (cofactors for N = 2).
+template <int N>
+DesignResult<N> design_pole_placement(const std::array<double, N>& a, const std::array<double, N>& b,
+                                      const std::array<double, 2>& d, double min_rcond) {
+  constexpr int M = 2 * N;
+  // A'(z^-1) = A (1 - z^-1): a'_0 = 1, a'_k = a_k - a_(k-1), a'_(N+1) = -a_N.
+  std::array<double, N + 2> ap{};
+  ap[0] = 1.0;
+  for (int k = 1; k <= N + 1; ++k) {
+    const double ak = k <= N ? a[k - 1] : 0.0;
+    const double akm1 = k == 1 ? 1.0 : a[k - 2];
+    ap[k] = ak - akm1;
+  }
+  // Unknowns x = [g0 .. gN, f1 .. f(N-1)]; row k-1 is the z^-k coefficient, k = 1..2N.
+  Eigen::Matrix<double, M, M> S = Eigen::Matrix<double, M, M>::Zero();
+  Eigen::Matrix<double, M, 1> rhs;
+  for (int k = 1; k <= M; ++k) {
+    for (int i = 0; i <= N; ++i) {
+      const int j = k - i;  // B's coefficient index
+      if (j >= 1 && j <= N) S(k - 1, i) = b[j - 1];
+    }
+    for (int f = 1; f <= N - 1; ++f) {
+      const int j = k - f;  // A' coefficient index
+      if (j >= 0 && j <= N + 1) S(k - 1, N + f) = ap[j];
+    }
+    const double dk = k <= 2 ? d[k - 1] : 0.0;
+    const double apk = k <= N + 1 ? ap[k] : 0.0;
+    rhs(k - 1) = dk - apk;
+  }
+
+  DesignResult<N> result;
+  Eigen::Matrix<double, M, M> inverse;
+  if constexpr (M <= 4) {
+    bool invertible = false;
+    double determinant = 0.0;
+    S.computeInverseAndDetWithCheck(inverse, determinant, invertible, 0.0);
+    if (!invertible) return result;
+  } else {
+    const Eigen::PartialPivLU<Eigen::Matrix<double, M, M>> lu(S);
+    inverse = lu.inverse();
+  }
+  const double norm = S.cwiseAbs().colwise().sum().maxCoeff();
+  const double inverse_norm = inverse.cwiseAbs().colwise().sum().maxCoeff();
+  result.rcond = 1.0 / (norm * inverse_norm);
+  if (!std::isfinite(result.rcond)) result.rcond = 0.0;
+  const Eigen::Matrix<double, M, 1> x = inverse * rhs;
+
+  double b_sum = 0.0;
+  for (double bi : b) b_sum += bi;
+  for (int i = 0; i <= N; ++i) result.controller.beta[i] = x(i);
+  for (int f = 1; f <= N - 1; ++f) result.controller.alpha[f - 1] = x(N + f);
+  result.controller.T = (1.0 + d[0] + d[1]) / b_sum;
+  result.ok = x.allFinite() && std::isfinite(result.controller.T) && result.rcond >= min_rcond;
+  return result;
+}
+
+/// Closed-form eq 22 for N = 2 with the sign of r corrected; an independent check of the
+/// matrix solve. Returns {beta0, beta1, beta2, alpha}.
+inline std::array<double, 4> design_pole_placement_closed_form(double a1, double a2, double b1, double b2,
+                                                               double d1, double d2) {
+  const double s = a2 * ((b1 + b2) * (a1 * b2 - a2 * b1) + b2 * (b1 * d2 - b2 * d1 - b2));
+  const double r = (b1 + b2) * (a2 * b1 * b1 - a1 * b1 * b2 + b2 * b2);
+  const double beta2 = -s / r;
+  const double alpha = beta2 * b2 / a2;
+  const double beta0 = (d1 + 1.0 - a1 - alpha) / b1;
+  const double beta1 = a2 / b2 - beta2 * (b1 / b2 - a1 / a2 + 1.0);
+  return {beta0, beta1, beta2, alpha};
+}
+
+}  // namespace selftune

@@ -1,0 +1,47 @@
+#pragma once
+// What one sample of the loop produces: the record the stream, the log and the state show.
+
+#include <array>
+#include <cstdint>
+
+#include "core/settings.hpp"
+
+namespace selftune {
+
+/// Identification state of a sample.
+enum class IdentState : std::uint8_t {
+  off = 0,       ///< updates disabled
+  updating = 1,  ///< an update was committed at this sample
+  frozen = 2,    ///< enabled, but held: excitation lost
+  rejected = 3,  ///< enabled, but the update was not finite and was dropped
+};
+
+const char* to_string(IdentState state);
+
+/// One sample. Plain data (trivially copyable) so it can cross threads through a ring.
+struct Sample {
+  std::int64_t n = 0;  ///< sample index
+  double t = 0.0;      ///< n Ts, s
+  double r = 0.0;      ///< setpoint, rad
+  double y = 0.0;      ///< measured angle, rad
+  double u = 0.0;      ///< applied voltage (controller + PRBS, saturated), V
+  double u_c = 0.0;    ///< controller output before PRBS and saturation, V
+  double prbs = 0.0;   ///< PRBS part of u, V (0 when off)
+  double e = 0.0;      ///< a-priori ERLS prediction error, rad (0 when identification is off)
+  int order = 2;
+  std::array<double, kMaxParams> theta{};  ///< [a1 .. aN, b1 .. bN]
+  std::array<double, kMaxOrder + 1> beta{};
+  std::array<double, kMaxOrder - 1> alpha{};
+  double T = 0.0;  ///< reference gain of the 2dof form
+  Mode mode = Mode::pd;
+  ActiveController active = ActiveController::pd;
+  IdentState ident = IdentState::off;
+  bool converged = false;      ///< identification converged (supervisor criterion)
+  bool estimate_valid = false; ///< finite, right gain sign, well-conditioned design
+  bool saturated = false;      ///< the output hit the voltage limit
+  double p_trace = 0.0;        ///< trace of the ERLS covariance
+  double excitation = 0.0;     ///< RMS of the regressor's input increment, V
+  double rcond = 0.0;          ///< conditioning of the latest design
+};
+
+}  // namespace selftune

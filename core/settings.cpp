@@ -1,0 +1,110 @@
+#include "core/settings.hpp"
+
+#include "core/sample.hpp"
+
+namespace selftune {
+
+const char* to_string(Mode mode) {
+  switch (mode) {
+    case Mode::off: return "off";
+    case Mode::pd: return "pd";
+    case Mode::adaptive: return "adaptive";
+    case Mode::automatic: return "auto";
+  }
+  return "?";
+}
+
+const char* to_string(ActiveController active) {
+  switch (active) {
+    case ActiveController::off: return "off";
+    case ActiveController::pd: return "pd";
+    case ActiveController::adaptive: return "adaptive";
+  }
+  return "?";
+}
+
+const char* to_string(ControllerForm form) {
+  return form == ControllerForm::paper ? "paper" : "2dof";
+}
+
+const char* to_string(Forgetting forgetting) {
+  return forgetting == Forgetting::exponential ? "exponential" : "directional";
+}
+
+const char* to_string(IdentState state) {
+  switch (state) {
+    case IdentState::off: return "off";
+    case IdentState::updating: return "updating";
+    case IdentState::frozen: return "frozen";
+    case IdentState::rejected: return "rejected";
+  }
+  return "?";
+}
+
+std::optional<Mode> mode_from_string(const std::string& text) {
+  for (Mode m : {Mode::off, Mode::pd, Mode::adaptive, Mode::automatic}) {
+    if (text == to_string(m)) return m;
+  }
+  return std::nullopt;
+}
+
+std::optional<ControllerForm> form_from_string(const std::string& text) {
+  if (text == "paper") return ControllerForm::paper;
+  if (text == "2dof") return ControllerForm::two_dof;
+  return std::nullopt;
+}
+
+std::optional<Forgetting> forgetting_from_string(const std::string& text) {
+  if (text == "exponential") return Forgetting::exponential;
+  if (text == "directional") return Forgetting::directional;
+  return std::nullopt;
+}
+
+namespace {
+
+std::optional<ValidationError> check_int(const std::string& field, int v, int lo, int hi) {
+  if (v >= lo && v <= hi) return std::nullopt;
+  return ValidationError{field, field + " " + std::to_string(v) + " must be in [" + std::to_string(lo) + ", " +
+                                    std::to_string(hi) + "]"};
+}
+
+}  // namespace
+
+std::optional<ValidationError> LoopSettings::validate() const {
+  using detail::check_range;
+  if (auto e = check_range("sample_time", sample_time, 1e-4, 10.0, true, true)) return e;
+  if (auto e = check_range("setpoint", setpoint, -1e4, 1e4, true, true)) return e;
+  if (auto e = check_range("voltage_limit", voltage_limit, 0.0, 1e3, false, true)) return e;
+
+  if (estimator.order != 2 && estimator.order != 3) {
+    return ValidationError{"estimator.order", "estimator.order " + std::to_string(estimator.order) + " must be 2 or 3"};
+  }
+  if (auto e = estimator.erls.validate("estimator.")) return e;
+  for (int i = 0; i < kMaxParams; ++i) {
+    if (auto e = detail::check_range("estimator.theta0[" + std::to_string(i) + "]", estimator.theta0[i], -1e6, 1e6,
+                                     true, true)) {
+      return e;
+    }
+  }
+  if (auto e = check_range("estimator.excitation_threshold", estimator.excitation_threshold, 0.0, 1e3, true, true)) {
+    return e;
+  }
+  if (auto e = check_int("estimator.excitation_window", estimator.excitation_window, 1, 100000)) return e;
+  if (auto e = check_int("estimator.freeze_after", estimator.freeze_after, 1, 1000000)) return e;
+
+  if (auto e = prbs.config.validate("prbs.")) return e;
+  if (auto e = pd.validate("pd.")) return e;
+  if (auto e = pole_placement.validate(sample_time, "pole_placement.")) return e;
+
+  if (supervisor.gain_sign != 1 && supervisor.gain_sign != -1) {
+    return ValidationError{"supervisor.gain_sign",
+                           "supervisor.gain_sign " + std::to_string(supervisor.gain_sign) + " must be 1 or -1"};
+  }
+  if (auto e = check_int("supervisor.converge_window", supervisor.converge_window, 0, 1000000)) return e;
+  if (auto e = check_range("supervisor.converge_tolerance", supervisor.converge_tolerance, 0.0, 1.0, false, true)) {
+    return e;
+  }
+  return std::nullopt;
+}
+
+}  // namespace selftune

@@ -1,0 +1,94 @@
+#pragma once
+// Everything a user can set on the loop, validated once at the boundary. A command is these
+// settings with some fields changed plus one-shot actions; the loop applies them between samples.
+
+#include <array>
+#include <optional>
+#include <string>
+
+#include "core/erls.hpp"
+#include "core/pd.hpp"
+#include "core/pole_placement.hpp"
+#include "core/prbs.hpp"
+#include "core/validation.hpp"
+
+namespace selftune {
+
+inline constexpr int kMaxOrder = 3;
+inline constexpr int kMaxParams = 2 * kMaxOrder;
+
+/// Requested operating mode.
+enum class Mode {
+  off,       ///< 0 V, no PRBS
+  pd,        ///< the fixed PD of eq 14
+  adaptive,  ///< pole placement from the current estimates (PD until a design exists)
+  automatic, ///< PD until identification has converged, then adaptive; PD again if the estimate turns invalid
+};
+
+/// The controller that produced the output of a sample.
+enum class ActiveController { off, pd, adaptive };
+
+const char* to_string(Mode mode);
+const char* to_string(ActiveController active);
+const char* to_string(ControllerForm form);
+const char* to_string(Forgetting forgetting);
+std::optional<Mode> mode_from_string(const std::string& text);
+std::optional<ControllerForm> form_from_string(const std::string& text);
+std::optional<Forgetting> forgetting_from_string(const std::string& text);
+
+struct EstimatorSettings {
+  int order = 2;  ///< ARX order: 2 (eq 13) or 3 (eq 12); fixed once the loop runs
+  ErlsConfig erls;
+  /// theta(0) = [a1 .. aN, b1 .. bN]; only the first 2N entries are used.
+  std::array<double, kMaxParams> theta0{};
+  /// Freeze the update when the input stops exciting the loop (ALGORITHMS.md section 3).
+  bool freeze_on_low_excitation = true;
+  /// RMS of the regressor's input increment u(n-1) - u(n-2) below which excitation counts as
+  /// lost, V. The paper's PRBS of 0.3 V gives about 0.4 V.
+  double excitation_threshold = 0.02;
+  /// Time constant of the excitation measure, samples.
+  int excitation_window = 20;
+  /// Updates are frozen after this many consecutive samples of low excitation, so a run that
+  /// starts from rest (the excitation still zero) is not frozen before the PRBS reaches phi.
+  int freeze_after = 20;
+};
+
+struct PrbsSettings {
+  bool enabled = false;
+  PrbsConfig config;
+};
+
+/// When identification counts as converged (for mode auto and the status).
+struct SupervisorConfig {
+  /// Expected sign of the plant's DC gain B(1): +1 or -1. An estimate of the other sign is invalid.
+  int gain_sign = 1;
+  /// Window over which the estimate's change is measured, samples; 0 means one PRBS period.
+  int converge_window = 0;
+  /// Converged when, over two consecutive windows, the a- and b-parts of the estimate each
+  /// changed by less than this fraction of their largest magnitude.
+  double converge_tolerance = 0.02;
+};
+
+struct LoopSettings {
+  double sample_time = 0.05;  ///< Ts, s, fixed once the loop runs
+  double setpoint = 0.0;      ///< r, rad
+  Mode mode = Mode::pd;
+  bool identification = false;  ///< ERLS updates on or off
+  double voltage_limit = 10.0;  ///< the controller's output saturation, V
+  EstimatorSettings estimator;
+  PrbsSettings prbs;
+  PdConfig pd;
+  PolePlacementConfig pole_placement;
+  SupervisorConfig supervisor;
+
+  /// Checks every field; the first error names its dotted path.
+  [[nodiscard]] std::optional<ValidationError> validate() const;
+};
+
+/// A validated change for the loop, applied all at once between two samples.
+struct LoopCommand {
+  LoopSettings settings;
+  bool reset_estimator = false;  ///< back to theta0 and P(0)
+};
+
+}  // namespace selftune

@@ -1,0 +1,213 @@
+#include "server/cli.hpp"
+
+#include <CLI/CLI.hpp>
+#include <nlohmann/json.hpp>
+
+#include <cmath>
+#include <iostream>
+#include <memory>
+#include <sstream>
+
+#include "core/motor.hpp"
+#include "core/polynomial.hpp"
+#include "core/pole_placement.hpp"
+#include "server/csv_log.hpp"
+#include "server/experiment.hpp"
+#include "server/runner.hpp"
+
+namespace selftune {
+
+using nlohmann::json;
+
+namespace {
+
+json complex_pair(const std::complex<double>& z) { return json::array({z.real(), z.imag()}); }
+
+int run_model(const MotorParams& motor, double Ts, bool as_json) {
+  if (auto error = motor.validate()) {
+    std::cerr << "selftune model: " << error->message << "\n";
+    return kExitBadInput;
+  }
+  if (!(std::isfinite(Ts) && Ts > 0 && Ts <= 100)) {
+    std::cerr << "selftune model: Ts " << Ts << " must be in (0, 100] s\n";
+    return kExitBadInput;
+  }
+  const DiscreteModel m = zoh_transfer_function(motor, Ts);
+  if (as_json) {
+    json out = {{"Ts", Ts}, {"num", m.num}, {"den", m.den}};
+    out["continuous_poles"] = json::array();
+    out["discrete_poles"] = json::array();
+    for (const auto& p : m.continuous_poles) out["continuous_poles"].push_back(complex_pair(p));
+    for (const auto& p : m.discrete_poles) out["discrete_poles"].push_back(complex_pair(p));
+    std::cout << out.dump(2) << "\n";
+  } else {
+    std::cout.precision(10);
+    std::cout << "ZOH model at Ts = " << Ts << " s:\n"
+              << "  num: b1 = " << m.num[1] << ", b2 = " << m.num[2] << ", b3 = " << m.num[3] << "\n"
+              << "  den: a1 = " << m.den[1] << ", a2 = " << m.den[2] << ", a3 = " << m.den[3] << "\n"
+              << "  continuous poles (rad/s):";
+    for (const auto& p : m.continuous_poles) std::cout << " " << p;
+    std::cout << "\n  discrete poles:";
+    for (const auto& p : m.discrete_poles) std::cout << " " << p;
+    std::cout << "\n";
+  }
+  return kExitOk;
+}
+
+std::vector<double> parse_number_list(const std::string& text, const std::string& field) {
+  std::vector<double> values;
+  std::stringstream in(text);
+  std::string item;
+  while (std::getline(in, item, ',')) {
+    std::size_t used = 0;
+    double v = 0.0;
+    try {
+      v = std::stod(item, &used);
+    } catch (const std::exception&) {
+      throw InputError(field, field + ": \"" + item + "\" is not a number");
+    }
+    if (used != item.size() || !std::isfinite(v)) throw InputError(field, field + ": \"" + item + "\" is not a finite number");
+    values.push_back(v);
+  }
+  return values;
+}
+
+template <int N>
+json design_json(const std::vector<double>& model, const std::array<double, 2>& d, double min_rcond) {
+  std::array<double, N> a, b;
+  for (int k = 0; k < N; ++k) {
+    a[k] = model[k];
+    b[k] = model[N + k];
+  }
+  const DesignResult<N> r = design_pole_placement<N>(a, b, d, min_rcond);
+  json out;
+  for (int k = 0; k <= N; ++k) out["beta" + std::to_string(k)] = r.controller.beta[k];
+  out["alpha"] = r.controller.alpha[0];
+  if (N == 3) out["alpha2"] = r.controller.alpha[N - 2];
+  out["T"] = r.controller.T;
+  out["d"] = {1.0, d[0], d[1]};
+  out["rcond"] = r.rcond;
+  out["ok"] = r.ok;
+  // The closed loop actually obtained: roots of A (1 - z^-1) F + B G.
+  std::vector<double> A = {1.0}, B = {0.0}, F = {1.0}, G;
+  for (int k = 0; k < N; ++k) {
+    A.push_back(a[k]);
+    B.push_back(b[k]);
+  }
+  for (int k = 0; k < N - 1; ++k) F.push_back(r.controller.alpha[k]);
+  for (int k = 0; k <= N; ++k) G.push_back(r.controller.beta[k]);
+  const auto characteristic = poly_add(poly_multiply(poly_multiply(A, {1.0, -1.0}), F), poly_multiply(B, G));
+  out["closed_loop_poles"] = json::array();
+  for (const auto& p : poly_roots_z(characteristic)) out["closed_loop_poles"].push_back(complex_pair(p));
+  return out;
+}
+
+int run_design(const std::string& model_text, double zeta, double wn, double Ts, bool as_json) {
+  const std::vector<double> model = parse_number_list(model_text, "--model");
+  if (model.size() != 4 && model.size() != 6) {
+    throw InputError("--model", "--model needs a1,a2,b1,b2 (order 2) or a1,a2,a3,b1,b2,b3 (order 3), got " +
+                                    std::to_string(model.size()) + " values");
+  }
+  if (!(std::isfinite(Ts) && Ts > 0 && Ts <= 10)) throw InputError("--Ts", "--Ts must be in (0, 10] s");
+  PolePlacementConfig config;
+  config.zeta = zeta;
+  config.wn = wn;
+  if (auto error = config.validate(Ts, "--")) throw InputError(error->field, error->message);
+  const auto d = desired_polynomial(zeta, wn, Ts);
+  const json out = model.size() == 4 ? design_json<2>(model, d, config.min_rcond) : design_json<3>(model, d, config.min_rcond);
+  if (as_json) {
+    std::cout << out.dump(2) << "\n";
+  } else {
+    std::cout.precision(10);
+    for (const auto& [key, value] : out.items()) std::cout << key << " = " << value.dump() << "\n";
+  }
+  if (!out["ok"].get<bool>()) {
+    std::cerr << "selftune design: the model is ill-conditioned for pole placement (rcond "
+              << out["rcond"].get<double>() << "): a pole-zero cancellation or b = 0\n";
+    return kExitBadInput;
+  }
+  return kExitOk;
+}
+
+int run_run(const std::string& path, const std::string& csv_path) {
+  const Experiment ex = load_experiment(path);
+  std::unique_ptr<CsvLog> log;
+  if (!csv_path.empty()) {
+    std::vector<std::string> comments = {std::string("selftune ") + SELFTUNE_VERSION + " run " + path,
+                                         "experiment: " + (ex.name.empty() ? std::string("(unnamed)") : ex.name),
+                                         "settings: " + to_json(ex.settings).dump(),
+                                         "plant: " + to_json(ex.plant).dump(),
+                                         "units: t s, r y rad, u prbs V, e rad; ident 0 off 1 updating 2 frozen 3 rejected"};
+    log = std::make_unique<CsvLog>(csv_path, ex.settings.estimator.order, comments);
+  }
+  std::function<void(const Sample&)> on_sample;
+  if (log) on_sample = [&log](const Sample& s) { log->write(s); };
+  const RunSummary summary = run_experiment(ex, on_sample);
+  if (log) log->flush();
+  std::cout << to_json(summary).dump(2) << "\n";
+  return kExitOk;
+}
+
+}  // namespace
+
+int cli_main(int argc, char** argv) {
+  CLI::App app{"SelfTune: self-tuning pole-placement position control of a DC servo motor"};
+  app.set_version_flag("--version", std::string("selftune ") + SELFTUNE_VERSION);
+  app.require_subcommand(1);
+
+  std::string experiment_path, csv_path;
+  auto* run = app.add_subcommand("run", "Run an experiment on virtual time and print its JSON summary");
+  run->add_option("experiment", experiment_path, "Experiment JSON file")->required();
+  run->add_option("--csv", csv_path, "Write the sample log to this CSV file");
+
+  MotorParams motor;
+  double model_Ts = 0.05;
+  bool model_json = false;
+  auto* model = app.add_subcommand("model", "Print the exact ZOH discrete model of the motor");
+  model->add_option("--La", motor.La, "Armature inductance, H");
+  model->add_option("--Ra", motor.Ra, "Armature resistance, ohm");
+  model->add_option("--Jm", motor.Jm, "Rotor inertia, kg m^2");
+  model->add_option("--Bm", motor.Bm, "Viscous friction, N m s/rad");
+  model->add_option("--Kb", motor.Kb, "Back-EMF constant, V s/rad");
+  model->add_option("--Km", motor.Km, "Torque constant, N m/A");
+  model->add_option("--Ts", model_Ts, "Sample time, s");
+  model->add_flag("--json", model_json, "Print JSON");
+
+  std::string design_model;
+  double zeta = 1.0, wn = 2.0, design_Ts = 0.05;
+  bool design_json_flag = false;
+  auto* design = app.add_subcommand("design", "Pole-placement PID for an ARX model (corrected eq 21)");
+  design->add_option("--model", design_model, "a1,a2,b1,b2 or a1,a2,a3,b1,b2,b3")->required()->allow_extra_args(false);
+  design->add_option("--zeta", zeta, "Damping of the desired closed-loop pair");
+  design->add_option("--wn", wn, "Natural frequency, rad/s");
+  design->add_option("--Ts", design_Ts, "Sample time, s");
+  design->add_flag("--json", design_json_flag, "Print JSON");
+
+  try {
+    app.parse(argc, argv);
+  } catch (const CLI::CallForHelp& e) {
+    return app.exit(e);
+  } catch (const CLI::CallForAllHelp& e) {
+    return app.exit(e);
+  } catch (const CLI::CallForVersion& e) {
+    return app.exit(e);
+  } catch (const CLI::ParseError& e) {
+    app.exit(e);
+    return kExitBadInput;
+  }
+
+  try {
+    if (*run) return run_run(experiment_path, csv_path);
+    if (*model) return run_model(motor, model_Ts, model_json);
+    if (*design) return run_design(design_model, zeta, wn, design_Ts, design_json_flag);
+  } catch (const InputError& e) {
+    std::cerr << "selftune: " << e.what() << "\n";
+    return kExitBadInput;
+  } catch (const std::exception& e) {
+    std::cerr << "selftune: " << e.what() << "\n";
+    return kExitFailure;
+  }
+  return kExitBadInput;
+}
+
+}  // namespace selftune

@@ -1,0 +1,88 @@
+#include "server/experiment.hpp"
+
+#include <algorithm>
+#include <cmath>
+#include <fstream>
+#include <sstream>
+
+namespace selftune {
+
+using nlohmann::json;
+using namespace json_detail;
+
+Experiment parse_experiment(const json& document) {
+  require_object(document, "");
+  Experiment ex;
+  json settings_part = json::object();
+  const json* events = nullptr;
+  for (const auto& [key, value] : document.items()) {
+    if (key == "name") {
+      ex.name = get_string(value, key);
+    } else if (key == "description") {
+      ex.description = get_string(value, key);
+    } else if (key == "duration") {
+      ex.duration = get_number(value, key);
+    } else if (key == "plant") {
+      ex.plant = parse_plant_patch(value, ex.plant, "plant.");
+    } else if (key == "events") {
+      if (!value.is_array()) throw InputError("events", "events must be an array");
+      events = &value;
+    } else {
+      settings_part[key] = value;  // the loop settings, checked below
+    }
+  }
+  ex.settings = parse_settings_patch(settings_part, LoopSettings{}, SettingsScope::experiment);
+  const double Ts = ex.settings.sample_time;
+  if (!(ex.duration >= Ts && ex.duration <= 1e6)) {
+    throw InputError("duration", "duration " + std::to_string(ex.duration) + " must be in [sample_time, 1e6] s");
+  }
+  if (ex.duration / Ts > 5e9) throw InputError("duration", "duration / sample_time must be at most 5e9 samples");
+
+  if (events != nullptr) {
+    std::vector<std::pair<double, std::size_t>> order;
+    for (std::size_t i = 0; i < events->size(); ++i) {
+      const std::string field = "events[" + std::to_string(i) + "]";
+      const json& event = (*events)[i];
+      require_object(event, field);
+      if (!event.contains("t")) throw InputError(field + ".t", field + ".t is missing");
+      const double t = get_number(event["t"], field + ".t");
+      if (t < 0.0 || t > ex.duration) {
+        throw InputError(field + ".t", field + ".t " + std::to_string(t) + " must be in [0, duration]");
+      }
+      order.emplace_back(t, i);
+    }
+    std::stable_sort(order.begin(), order.end(), [](const auto& a, const auto& b) { return a.first < b.first; });
+    // Each event is validated against the settings it will meet when the run reaches it.
+    LoopSettings running = ex.settings;
+    SimPlantSettings plant = ex.plant;
+    for (const auto& [t, i] : order) {
+      const std::string field = "events[" + std::to_string(i) + "]";
+      json body = (*events)[i];
+      body.erase("t");
+      ExperimentEvent event;
+      event.t = t;
+      event.source = body;
+      event.command = parse_command(body, running, &plant, SettingsScope::live, field + ".");
+      running = event.command.loop.settings;
+      if (event.command.plant) plant = *event.command.plant;
+      ex.events.push_back(std::move(event));
+    }
+  }
+  return ex;
+}
+
+Experiment load_experiment(const std::string& path) {
+  std::ifstream in(path);
+  if (!in) throw InputError("file", "cannot open " + path);
+  std::stringstream buffer;
+  buffer << in.rdbuf();
+  json document;
+  try {
+    document = json::parse(buffer.str());
+  } catch (const json::parse_error& e) {
+    throw InputError("file", path + ": malformed JSON: " + e.what());
+  }
+  return parse_experiment(document);
+}
+
+}  // namespace selftune

@@ -1,0 +1,317 @@
+#include "server/json_settings.hpp"
+
+#include <cmath>
+#include <functional>
+#include <limits>
+#include <map>
+
+namespace selftune {
+
+using nlohmann::json;
+
+namespace json_detail {
+
+namespace {
+std::string type_name(const json& value) {
+  return value.is_null() ? "null" : value.type_name();
+}
+}  // namespace
+
+double get_number(const json& value, const std::string& field) {
+  if (!value.is_number()) throw InputError(field, field + " must be a number, not " + type_name(value));
+  const double v = value.get<double>();
+  if (!std::isfinite(v)) throw InputError(field, field + " must be finite");
+  return v;
+}
+
+int get_int(const json& value, const std::string& field) {
+  if (value.is_number_integer()) {
+    const auto v = value.get<std::int64_t>();
+    if (v < std::numeric_limits<int>::min() || v > std::numeric_limits<int>::max()) {
+      throw InputError(field, field + " " + value.dump() + " is out of range");
+    }
+    return static_cast<int>(v);
+  }
+  if (value.is_number_unsigned()) throw InputError(field, field + " " + value.dump() + " is out of range");
+  if (value.is_number_float()) {
+    const double v = value.get<double>();
+    if (std::isfinite(v) && v == std::floor(v) && std::abs(v) < 2e9) return static_cast<int>(v);
+  }
+  throw InputError(field, field + " must be an integer, not " + (value.is_number() ? value.dump() : type_name(value)));
+}
+
+bool get_bool(const json& value, const std::string& field) {
+  if (!value.is_boolean()) throw InputError(field, field + " must be true or false, not " + type_name(value));
+  return value.get<bool>();
+}
+
+std::string get_string(const json& value, const std::string& field) {
+  if (!value.is_string()) throw InputError(field, field + " must be a string, not " + type_name(value));
+  return value.get<std::string>();
+}
+
+void require_object(const json& value, const std::string& field) {
+  if (!value.is_object()) {
+    const std::string name = field.empty() ? "the body" : field;
+    throw InputError(field, name + " must be an object, not " + type_name(value));
+  }
+}
+
+void unknown_key(const std::string& field) { throw InputError(field, "unknown field " + field); }
+
+}  // namespace json_detail
+
+namespace {
+
+using namespace json_detail;
+using Setter = std::function<void(const json&, const std::string&)>;
+
+/// Visits every key of `object` with the setter of that name; any other key is an error.
+void read_object(const json& object, const std::string& prefix, const std::map<std::string, Setter>& setters) {
+  require_object(object, prefix.empty() ? "" : prefix.substr(0, prefix.size() - 1));
+  for (const auto& [key, value] : object.items()) {
+    const std::string field = prefix + key;
+    const auto it = setters.find(key);
+    if (it == setters.end()) unknown_key(field);
+    it->second(value, field);
+  }
+}
+
+Setter number_into(double& target) {
+  return [&target](const json& v, const std::string& f) { target = get_number(v, f); };
+}
+Setter int_into(int& target) {
+  return [&target](const json& v, const std::string& f) { target = get_int(v, f); };
+}
+Setter bool_into(bool& target) {
+  return [&target](const json& v, const std::string& f) { target = get_bool(v, f); };
+}
+
+void read_estimator(const json& j, EstimatorSettings& s, SettingsScope scope, const std::string& prefix) {
+  read_object(j, prefix,
+              {{"order",
+                [&](const json& v, const std::string& f) {
+                  const int order = get_int(v, f);
+                  if (scope == SettingsScope::live && order != s.order) {
+                    throw InputError(f, f + " cannot change while the loop runs (restart with the new order)");
+                  }
+                  s.order = order;
+                }},
+               {"lambda", number_into(s.erls.lambda)},
+               {"delta", number_into(s.erls.delta)},
+               {"forgetting",
+                [&](const json& v, const std::string& f) {
+                  const auto text = get_string(v, f);
+                  const auto parsed = forgetting_from_string(text);
+                  if (!parsed) throw InputError(f, f + " \"" + text + "\" must be \"exponential\" or \"directional\"");
+                  s.erls.forgetting = *parsed;
+                }},
+               {"trace_bound_factor", number_into(s.erls.trace_bound_factor)},
+               {"theta0",
+                [&](const json& v, const std::string& f) {
+                  if (!v.is_array()) throw InputError(f, f + " must be an array of numbers");
+                  const std::size_t expected = 2 * static_cast<std::size_t>(s.order);
+                  if (v.size() != expected) {
+                    throw InputError(f, f + " must have " + std::to_string(expected) + " entries [a1..aN, b1..bN] for order " +
+                                            std::to_string(s.order) + ", not " + std::to_string(v.size()));
+                  }
+                  s.theta0.fill(0.0);
+                  for (std::size_t i = 0; i < v.size(); ++i) {
+                    s.theta0[i] = get_number(v[i], f + "[" + std::to_string(i) + "]");
+                  }
+                }},
+               {"freeze_on_low_excitation", bool_into(s.freeze_on_low_excitation)},
+               {"excitation_threshold", number_into(s.excitation_threshold)},
+               {"excitation_window", int_into(s.excitation_window)},
+               {"freeze_after", int_into(s.freeze_after)}});
+}
+
+void read_prbs(const json& j, PrbsSettings& s, const std::string& prefix) {
+  read_object(j, prefix,
+              {{"enabled", bool_into(s.enabled)},
+               {"bits", int_into(s.config.bits)},
+               {"amplitude", number_into(s.config.amplitude)},
+               {"seed",
+                [&](const json& v, const std::string& f) {
+                  const int seed = get_int(v, f);
+                  if (seed < 0) throw InputError(f, f + " " + std::to_string(seed) + " must be >= 0");
+                  s.config.seed = static_cast<std::uint32_t>(seed);
+                }},
+               {"divider", int_into(s.config.divider)}});
+}
+
+void read_pd(const json& j, PdConfig& s, const std::string& prefix) {
+  read_object(j, prefix, {{"kp", number_into(s.kp)}, {"kd", number_into(s.kd)}, {"alpha", number_into(s.alpha)}});
+}
+
+void read_pole_placement(const json& j, PolePlacementConfig& s, const std::string& prefix) {
+  read_object(j, prefix,
+              {{"zeta", number_into(s.zeta)},
+               {"wn", number_into(s.wn)},
+               {"form",
+                [&](const json& v, const std::string& f) {
+                  const auto text = get_string(v, f);
+                  const auto parsed = form_from_string(text);
+                  if (!parsed) throw InputError(f, f + " \"" + text + "\" must be \"paper\" or \"2dof\"");
+                  s.form = *parsed;
+                }},
+               {"min_rcond", number_into(s.min_rcond)}});
+}
+
+void read_supervisor(const json& j, SupervisorConfig& s, const std::string& prefix) {
+  read_object(j, prefix,
+              {{"gain_sign", int_into(s.gain_sign)},
+               {"converge_window", int_into(s.converge_window)},
+               {"converge_tolerance", number_into(s.converge_tolerance)}});
+}
+
+Setter mode_into(Mode& target) {
+  return [&target](const json& v, const std::string& f) {
+    const auto text = get_string(v, f);
+    const auto parsed = mode_from_string(text);
+    if (!parsed) throw InputError(f, f + " \"" + text + "\" must be one of \"off\", \"pd\", \"adaptive\", \"auto\"");
+    target = *parsed;
+  };
+}
+
+/// The setters of the loop-settings keys, shared by config patches and commands.
+std::map<std::string, Setter> settings_setters(LoopSettings& s, SettingsScope scope) {
+  return {
+      {"sample_time",
+       [&s, scope](const json& v, const std::string& f) {
+         const double ts = get_number(v, f);
+         if (scope == SettingsScope::live && ts != s.sample_time) {
+           throw InputError(f, f + " cannot change while the loop runs (restart with --period)");
+         }
+         s.sample_time = ts;
+       }},
+      {"setpoint", number_into(s.setpoint)},
+      {"mode", mode_into(s.mode)},
+      {"identification", bool_into(s.identification)},
+      {"voltage_limit", number_into(s.voltage_limit)},
+      {"estimator", [&s, scope](const json& v, const std::string& f) { read_estimator(v, s.estimator, scope, f + "."); }},
+      {"prbs", [&s](const json& v, const std::string& f) { read_prbs(v, s.prbs, f + "."); }},
+      {"pd", [&s](const json& v, const std::string& f) { read_pd(v, s.pd, f + "."); }},
+      {"pole_placement", [&s](const json& v, const std::string& f) { read_pole_placement(v, s.pole_placement, f + "."); }},
+      {"supervisor", [&s](const json& v, const std::string& f) { read_supervisor(v, s.supervisor, f + "."); }},
+  };
+}
+
+void validate_or_throw(const LoopSettings& s, const std::string& prefix) {
+  if (auto error = s.validate()) throw InputError(prefix + error->field, prefix + error->message);
+}
+
+void apply_one_command(const json& j, ParsedCommand& out, const SimPlantSettings* plant_current, SettingsScope scope,
+                       const std::string& prefix) {
+  auto setters = settings_setters(out.loop.settings, scope);
+  setters["reset_estimator"] = [&out](const json& v, const std::string& f) {
+    if (get_bool(v, f)) out.loop.reset_estimator = true;
+  };
+  setters["plant"] = [&out, plant_current](const json& v, const std::string& f) {
+    if (plant_current == nullptr) throw InputError(f, f + " commands are available only with the simulator driver");
+    out.plant = parse_plant_patch(v, out.plant ? *out.plant : *plant_current, f + ".");
+  };
+  if (j.is_object() && j.empty()) throw InputError(prefix.empty() ? "" : prefix.substr(0, prefix.size() - 1), "empty command");
+  read_object(j, prefix, setters);
+}
+
+}  // namespace
+
+ParsedCommand parse_command(const json& command, const LoopSettings& current, const SimPlantSettings* plant,
+                            SettingsScope scope, const std::string& prefix) {
+  ParsedCommand out;
+  out.loop.settings = current;
+  if (command.is_array()) {
+    if (command.empty()) throw InputError(prefix, "empty command list");
+    for (std::size_t i = 0; i < command.size(); ++i) {
+      apply_one_command(command[i], out, plant, scope, prefix + "[" + std::to_string(i) + "].");
+    }
+  } else {
+    apply_one_command(command, out, plant, scope, prefix);
+  }
+  validate_or_throw(out.loop.settings, prefix);
+  return out;
+}
+
+LoopSettings parse_settings_patch(const json& patch, const LoopSettings& current, SettingsScope scope,
+                                  const std::string& prefix) {
+  LoopSettings s = current;
+  read_object(patch, prefix, settings_setters(s, scope));
+  validate_or_throw(s, prefix);
+  return s;
+}
+
+SimPlantSettings parse_plant_patch(const json& patch, const SimPlantSettings& current, const std::string& prefix) {
+  SimPlantSettings p = current;
+  auto motor_setters = [&p]() {
+    return std::map<std::string, Setter>{{"La", number_into(p.motor.La)}, {"Ra", number_into(p.motor.Ra)},
+                                         {"Jm", number_into(p.motor.Jm)}, {"Bm", number_into(p.motor.Bm)},
+                                         {"Kb", number_into(p.motor.Kb)}, {"Km", number_into(p.motor.Km)}};
+  };
+  std::map<std::string, Setter> setters = motor_setters();  // flat motor keys are accepted too
+  setters["motor"] = [&](const json& v, const std::string& f) { read_object(v, f + ".", motor_setters()); };
+  setters["noise_std"] = number_into(p.noise_std);
+  setters["quantization"] = number_into(p.quantization);
+  setters["voltage_limit"] = number_into(p.voltage_limit);
+  setters["load_torque"] = number_into(p.load_torque);
+  setters["initial_angle"] = number_into(p.initial_angle);
+  setters["seed"] = [&p](const json& v, const std::string& f) {
+    if (!v.is_number_integer() || v.get<std::int64_t>() < 0) throw InputError(f, f + " must be an integer >= 0");
+    p.seed = v.get<std::uint64_t>();
+  };
+  read_object(patch, prefix, setters);
+  // Motor keys are reported under plant.motor. whichever form was used.
+  if (auto error = p.validate(prefix)) throw InputError(error->field, error->message);
+  return p;
+}
+
+json to_json(const MotorParams& m) {
+  return {{"La", m.La}, {"Ra", m.Ra}, {"Jm", m.Jm}, {"Bm", m.Bm}, {"Kb", m.Kb}, {"Km", m.Km}};
+}
+
+json to_json(const SimPlantSettings& p) {
+  return {{"motor", to_json(p.motor)},     {"noise_std", p.noise_std},         {"seed", p.seed},
+          {"quantization", p.quantization}, {"voltage_limit", p.voltage_limit}, {"load_torque", p.load_torque},
+          {"initial_angle", p.initial_angle}};
+}
+
+json to_json(const LoopSettings& s) {
+  json theta0 = json::array();
+  for (int i = 0; i < 2 * s.estimator.order; ++i) theta0.push_back(s.estimator.theta0[i]);
+  return {
+      {"sample_time", s.sample_time},
+      {"setpoint", s.setpoint},
+      {"mode", to_string(s.mode)},
+      {"identification", s.identification},
+      {"voltage_limit", s.voltage_limit},
+      {"estimator",
+       {{"order", s.estimator.order},
+        {"lambda", s.estimator.erls.lambda},
+        {"delta", s.estimator.erls.delta},
+        {"forgetting", to_string(s.estimator.erls.forgetting)},
+        {"trace_bound_factor", s.estimator.erls.trace_bound_factor},
+        {"theta0", theta0},
+        {"freeze_on_low_excitation", s.estimator.freeze_on_low_excitation},
+        {"excitation_threshold", s.estimator.excitation_threshold},
+        {"excitation_window", s.estimator.excitation_window},
+        {"freeze_after", s.estimator.freeze_after}}},
+      {"prbs",
+       {{"enabled", s.prbs.enabled},
+        {"bits", s.prbs.config.bits},
+        {"amplitude", s.prbs.config.amplitude},
+        {"seed", s.prbs.config.seed},
+        {"divider", s.prbs.config.divider}}},
+      {"pd", {{"kp", s.pd.kp}, {"kd", s.pd.kd}, {"alpha", s.pd.alpha}}},
+      {"pole_placement",
+       {{"zeta", s.pole_placement.zeta},
+        {"wn", s.pole_placement.wn},
+        {"form", to_string(s.pole_placement.form)},
+        {"min_rcond", s.pole_placement.min_rcond}}},
+      {"supervisor",
+       {{"gain_sign", s.supervisor.gain_sign},
+        {"converge_window", s.supervisor.converge_window},
+        {"converge_tolerance", s.supervisor.converge_tolerance}}},
+  };
+}
+
+}  // namespace selftune

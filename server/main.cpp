@@ -1,0 +1,3 @@
+#include "server/cli.hpp"
+
+int main(int argc, char** argv) { return selftune::cli_main(argc, argv); }

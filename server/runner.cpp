@@ -1,0 +1,235 @@
+#include "server/runner.hpp"
+
+#include <algorithm>
+#include <cmath>
+
+#include "core/loop.hpp"
+
+namespace selftune {
+
+using nlohmann::json;
+
+namespace {
+
+std::vector<double> truth_for_order(const SimMotor& sim, int order) {
+  const DiscreteModel model = sim.true_model();
+  std::vector<double> truth;
+  for (int k = 1; k <= order; ++k) truth.push_back(model.den[k]);
+  for (int k = 1; k <= order; ++k) truth.push_back(model.num[k]);
+  return truth;
+}
+
+/// Step-response figures, accumulated sample by sample for the current setpoint segment.
+class StepTracker {
+ public:
+  StepTracker(double initial_setpoint, double Ts)
+      : last_r_(initial_setpoint), Ts_(Ts), tail_(static_cast<std::size_t>(std::max(1.0, std::round(1.0 / Ts)))) {}
+
+  void observe(const Sample& s) {
+    if (s.r != last_r_) {
+      finish();
+      begin(s.t, last_r_, s.r);
+      last_r_ = s.r;
+    }
+    if (!active_) return;
+    const double size = current_.to - current_.from;
+    const double beyond = (s.y - current_.to) * (size > 0 ? 1.0 : -1.0);
+    current_.overshoot_pct = std::max(current_.overshoot_pct, 100.0 * beyond / std::abs(size));
+    if (std::abs(s.y - current_.to) > 0.02 * std::abs(size)) {
+      last_outside_ = s.t;
+      ever_outside_ = true;
+    }
+    tail_[count_ % tail_.size()] = s.y;
+    ++count_;
+    last_t_ = s.t;
+  }
+
+  void finish() {
+    if (!active_) return;
+    active_ = false;
+    if (!ever_outside_) {
+      current_.settling_time = 0.0;
+    } else if (last_outside_ < last_t_) {
+      current_.settling_time = last_outside_ + Ts_ - current_.t;
+    }  // else still outside at the end: not settled
+    const std::size_t n = std::min(count_, tail_.size());
+    double mean = 0.0;
+    for (std::size_t i = 0; i < n; ++i) mean += tail_[i];
+    current_.steady_state_error = current_.to - mean / static_cast<double>(n);
+    steps_.push_back(current_);
+  }
+
+  [[nodiscard]] const std::vector<StepFigures>& steps() const { return steps_; }
+
+ private:
+  void begin(double t, double from, double to) {
+    active_ = true;
+    current_ = StepFigures{t, from, to, 0.0, std::nullopt, 0.0};
+    count_ = 0;
+    ever_outside_ = false;
+  }
+
+  double last_r_;
+  double Ts_;
+  std::vector<double> tail_;  ///< the segment's last second of y, for the steady-state error
+  std::size_t count_ = 0;
+  bool active_ = false;
+  double last_t_ = 0.0;
+  StepFigures current_;
+  bool ever_outside_ = false;
+  double last_outside_ = 0.0;  ///< last time y was outside the 2 % band
+  std::vector<StepFigures> steps_;
+};
+
+}  // namespace
+
+double relative_parameter_error(const std::vector<double>& estimate, const std::vector<double>& truth, int order) {
+  double worst = 0.0;
+  for (int part = 0; part < 2; ++part) {
+    double scale = 0.0;
+    for (int k = 0; k < order; ++k) scale = std::max(scale, std::abs(truth[part * order + k]));
+    for (int k = 0; k < order; ++k) {
+      const int i = part * order + k;
+      const double denominator = std::max(std::abs(truth[i]), 0.01 * scale);
+      worst = std::max(worst, std::abs(estimate[i] - truth[i]) / denominator);
+    }
+  }
+  return std::isfinite(worst) ? worst : INFINITY;
+}
+
+RunSummary run_experiment(const Experiment& ex, const std::function<void(const Sample&)>& on_sample) {
+  const double Ts = ex.settings.sample_time;
+  AnyLoop loop(ex.settings);
+  SimMotor sim(ex.plant, Ts);
+  const int order = ex.settings.estimator.order;
+  const auto last_n = static_cast<std::int64_t>(std::llround(ex.duration / Ts));
+
+  RunSummary summary;
+  summary.name = ex.name;
+  summary.order = order;
+  std::vector<double> truth = truth_for_order(sim, order);
+  StepTracker steps(ex.settings.setpoint, Ts);
+
+  std::optional<IdentificationEpisode> episode;
+  // Last time the error was at or above each bound; -inf: never.
+  constexpr double kNever = -INFINITY;
+  double last_above_5 = kNever, last_above_2 = kNever;
+  auto close_episode = [&](double t_end, double error) {
+    if (!episode) return;
+    episode->t_end = t_end;
+    episode->final_relative_error = error;
+    auto settle = [&](double last_above) -> std::optional<double> {
+      if (last_above == kNever) return 0.0;
+      if (last_above >= t_end) return std::nullopt;  // still above at the end
+      return last_above + Ts - episode->t_start;
+    };
+    episode->within_5pct = settle(last_above_5);
+    episode->within_2pct = settle(last_above_2);
+    summary.identification.push_back(*episode);
+    episode.reset();
+  };
+
+  std::size_t next_event = 0;
+  std::vector<double> estimate(2 * order);
+  double last_error = 0.0;
+  Sample s;
+  for (std::int64_t n = 0; n <= last_n; ++n) {
+    const double t = static_cast<double>(n) * Ts;
+    bool plant_changed = false;
+    const bool ident_before = loop.settings().identification;
+    while (next_event < ex.events.size() && ex.events[next_event].t <= t + 1e-9 * Ts) {
+      const ParsedCommand& command = ex.events[next_event].command;
+      loop.apply(command.loop);
+      if (command.plant) {
+        sim.set_parameters(*command.plant);
+        truth = truth_for_order(sim, order);
+        plant_changed = true;
+      }
+      ++next_event;
+    }
+    const bool ident_now = loop.settings().identification;
+    if (episode && (!ident_now || plant_changed)) close_episode(t - Ts, last_error);
+    if (ident_now && (!ident_before || plant_changed || !episode)) {
+      episode = IdentificationEpisode{t, t, std::nullopt, std::nullopt, 0.0};
+      last_above_5 = kNever;
+      last_above_2 = kNever;
+    }
+
+    s = loop.step(sim.read());
+    sim.write(s.u);
+
+    if (episode) {
+      for (int i = 0; i < 2 * order; ++i) estimate[i] = s.theta[i];
+      last_error = relative_parameter_error(estimate, truth, order);
+      if (!(last_error < 0.05)) last_above_5 = t;
+      if (!(last_error < 0.02)) last_above_2 = t;
+    }
+    if (s.converged && !summary.converged_at) summary.converged_at = t;
+    steps.observe(s);
+    summary.max_abs_u = std::max(summary.max_abs_u, std::abs(s.u));
+    summary.saturated_samples += s.saturated ? 1 : 0;
+    summary.max_p_trace = std::max(summary.max_p_trace, s.p_trace);
+    for (int i = 0; i < 2 * order; ++i) summary.max_abs_estimate = std::max(summary.max_abs_estimate, std::abs(s.theta[i]));
+    if (on_sample) on_sample(s);
+  }
+  close_episode(static_cast<double>(last_n) * Ts, last_error);
+  steps.finish();
+
+  summary.samples = last_n + 1;
+  summary.final_estimates.assign(s.theta.begin(), s.theta.begin() + 2 * order);
+  summary.true_parameters = truth;
+  summary.steps = steps.steps();
+  summary.final_p_trace = s.p_trace;
+  summary.final_mode = to_string(s.active);
+  return summary;
+}
+
+json to_json(const RunSummary& s) {
+  auto optional = [](const std::optional<double>& v) { return v ? json(*v) : json(nullptr); };
+  json ident = json::array();
+  for (const auto& e : s.identification) {
+    ident.push_back({{"t_start", e.t_start},
+                     {"t_end", e.t_end},
+                     {"within_5pct", optional(e.within_5pct)},
+                     {"within_2pct", optional(e.within_2pct)},
+                     {"final_relative_error", e.final_relative_error}});
+  }
+  json steps = json::array();
+  for (const auto& st : s.steps) {
+    steps.push_back({{"t", st.t},
+                     {"from", st.from},
+                     {"to", st.to},
+                     {"overshoot_pct", st.overshoot_pct},
+                     {"settling_time", optional(st.settling_time)},
+                     {"steady_state_error", st.steady_state_error}});
+  }
+  const int N = s.order;
+  auto named = [N](const std::vector<double>& theta) {
+    json out = json::object();
+    for (int k = 0; k < N; ++k) {
+      std::string a = "a", b = "b";  // not "a" + to_string(): GCC 12 warns falsely (PR 105329)
+      a += std::to_string(k + 1);
+      b += std::to_string(k + 1);
+      out[a] = theta[k];
+      out[b] = theta[N + k];
+    }
+    return out;
+  };
+  return {{"name", s.name},
+          {"samples", s.samples},
+          {"order", s.order},
+          {"final_estimates", named(s.final_estimates)},
+          {"true_parameters", named(s.true_parameters)},
+          {"final_relative_error", relative_parameter_error(s.final_estimates, s.true_parameters, s.order)},
+          {"converged_at", optional(s.converged_at)},
+          {"identification", ident},
+          {"steps", steps},
+          {"max_abs_u", s.max_abs_u},
+          {"saturated_samples", s.saturated_samples},
+          {"final_p_trace", s.final_p_trace},
+          {"max_p_trace", s.max_p_trace},
+          {"max_abs_estimate", s.max_abs_estimate},
+          {"final_mode", s.final_mode}};
+}
+
+}  // namespace selftune
