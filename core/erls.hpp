@@ -27,8 +27,10 @@ struct ErlsConfig {
   double delta = 1e-3;   ///< P(0) = I / delta, delta > 0
   Forgetting forgetting = Forgetting::exponential;
   /// Upper bound on trace(P) as a multiple of trace(P(0)) = Np / delta; P is scaled down to
-  /// it when an update would exceed it. >= 1; the paper run stays far below the default.
-  double trace_bound_factor = 10.0;
+  /// it when an update would exceed it. >= 1. A backstop behind the low-excitation freeze:
+  /// loose, because an ill-conditioned but exciting run (order 3 at a short Ts) legitimately
+  /// reaches about 100 trace(P(0)), and a uniform scale-down would stall it.
+  double trace_bound_factor = 1e4;
 
   [[nodiscard]] std::optional<ValidationError> validate(const std::string& prefix = "estimator.") const {
     if (auto e = detail::check_range(prefix + "lambda", lambda, 0.0, 1.0, false, true)) return e;

@@ -44,13 +44,14 @@ struct EstimatorSettings {
   /// Freeze the update when the input stops exciting the loop (ALGORITHMS.md section 3).
   bool freeze_on_low_excitation = true;
   /// RMS of the regressor's input increment u(n-1) - u(n-2) below which excitation counts as
-  /// lost, V. The paper's PRBS of 0.3 V gives about 0.4 V.
-  double excitation_threshold = 0.02;
-  /// Time constant of the excitation measure, samples.
-  int excitation_window = 20;
+  /// lost, V. The paper's PRBS of 0.3 V gives about 0.4 V; keep it well below the PRBS's.
+  double excitation_threshold = 0.05;
+  /// Time constant of the excitation measure (an exponential average of the squared
+  /// increment), samples. Short, because P grows by 1/lambda every sample it waits.
+  int excitation_window = 5;
   /// Updates are frozen after this many consecutive samples of low excitation, so a run that
-  /// starts from rest (the excitation still zero) is not frozen before the PRBS reaches phi.
-  int freeze_after = 20;
+  /// starts from rest (the measure still zero) is not frozen before the PRBS reaches phi.
+  int freeze_after = 5;
 };
 
 struct PrbsSettings {
@@ -66,7 +67,8 @@ struct SupervisorConfig {
   int converge_window = 0;
   /// Converged when, over two consecutive windows, the a- and b-parts of the estimate each
   /// changed by less than this fraction of their largest magnitude.
-  double converge_tolerance = 0.02;
+  /// 5 %: with lambda = 0.95 and 1 mrad of sensor noise the b estimates move by 2-5 % per window.
+  double converge_tolerance = 0.05;
 };
 
 struct LoopSettings {

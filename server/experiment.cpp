@@ -79,7 +79,7 @@ Experiment load_experiment(const std::string& path) {
   json document;
   try {
     document = json::parse(buffer.str());
-  } catch (const json::parse_error& e) {
+  } catch (const json::exception& e) {  // syntax errors and numbers out of range (1e400)
     throw InputError("file", path + ": malformed JSON: " + e.what());
   }
   return parse_experiment(document);

@@ -224,7 +224,9 @@ ParsedCommand parse_command(const json& command, const LoopSettings& current, co
   if (command.is_array()) {
     if (command.empty()) throw InputError(prefix, "empty command list");
     for (std::size_t i = 0; i < command.size(); ++i) {
-      apply_one_command(command[i], out, plant, scope, prefix + "[" + std::to_string(i) + "].");
+      const std::string element = prefix + "[" + std::to_string(i) + "].";
+      apply_one_command(command[i], out, plant, scope, element);
+      validate_or_throw(out.loop.settings, element);  // so the error names the element
     }
   } else {
     apply_one_command(command, out, plant, scope, prefix);

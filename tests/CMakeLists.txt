@@ -1,1 +1,27 @@
+find_package(doctest REQUIRED)
+include(doctest)
 
+add_library(selftune_test_main STATIC test_main.cpp)
+target_link_libraries(selftune_test_main PUBLIC doctest::doctest)
+
+function(selftune_test name)
+  add_executable(${name} ${ARGN})
+  target_link_libraries(${name} PRIVATE selftune_test_main selftune_warnings)
+  target_compile_definitions(${name} PRIVATE SELFTUNE_SOURCE_DIR="${PROJECT_SOURCE_DIR}"
+                                             SELFTUNE_BINARY="$<TARGET_FILE:selftune>")
+  doctest_discover_tests(${name} TEST_PREFIX "${name}: " PROPERTIES TIMEOUT 600)
+endfunction()
+
+selftune_test(test_core
+  core/test_motor.cpp core/test_prbs.cpp core/test_erls.cpp core/test_pd.cpp
+  core/test_pole_placement.cpp core/test_loop.cpp core/test_sim.cpp)
+target_link_libraries(test_core PRIVATE selftune_core selftune_sim)
+
+# Separate binary: EIGEN_RUNTIME_NO_MALLOC and a counting operator new apply to the whole program.
+selftune_test(test_no_malloc core/test_no_malloc.cpp)
+target_link_libraries(test_no_malloc PRIVATE selftune_core selftune_sim)
+
+selftune_test(test_app
+  server/test_json_settings.cpp server/test_experiment.cpp server/test_scenarios.cpp server/test_cli.cpp)
+target_link_libraries(test_app PRIVATE selftune_app)
+add_dependencies(test_app selftune)

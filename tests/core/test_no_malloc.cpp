@@ -1,0 +1,107 @@
+// Proves that a sample step allocates nothing: Eigen's runtime malloc check plus a counting
+// global operator new for everything else.
+#define EIGEN_RUNTIME_NO_MALLOC
+#include <doctest/doctest.h>
+
+#include <atomic>
+#include <cstdlib>
+#include <new>
+
+#include "core/loop.hpp"
+#include "drivers/sim/sim_motor.hpp"
+
+namespace {
+std::atomic<long> g_allocations{0};
+std::atomic<bool> g_counting{false};
+}  // namespace
+
+void* operator new(std::size_t size) {
+  if (g_counting.load(std::memory_order_relaxed)) g_allocations.fetch_add(1, std::memory_order_relaxed);
+  if (void* p = std::malloc(size == 0 ? 1 : size)) return p;
+  throw std::bad_alloc();
+}
+void operator delete(void* p) noexcept { std::free(p); }
+void operator delete(void* p, std::size_t) noexcept { std::free(p); }
+
+using namespace selftune;
+
+namespace {
+
+class NoAllocationScope {
+ public:
+  NoAllocationScope() {
+    g_allocations = 0;
+    g_counting = true;
+    Eigen::internal::set_is_malloc_allowed(false);
+  }
+  ~NoAllocationScope() {
+    Eigen::internal::set_is_malloc_allowed(true);
+    g_counting = false;
+  }
+};
+
+template <typename Loop>
+long run_all_modes(Loop& loop, SimMotor& sim, double Ts) {
+  // Every command is built before the scope: building it is the HTTP thread's job.
+  std::vector<LoopCommand> commands;
+  LoopSettings s = loop.settings();
+  s.setpoint = 1.0;
+  s.identification = true;
+  s.prbs.enabled = true;
+  commands.push_back({s});
+  s.mode = Mode::automatic;
+  commands.push_back({s});
+  s.mode = Mode::adaptive;
+  s.pole_placement.form = ControllerForm::two_dof;
+  commands.push_back({s});
+  s.prbs.enabled = false;
+  s.estimator.erls.forgetting = Forgetting::directional;
+  commands.push_back({s, true});
+  s.mode = Mode::off;
+  commands.push_back({s});
+  (void)Ts;
+
+  NoAllocationScope scope;
+  for (const auto& command : commands) {
+    loop.apply(command);
+    for (int n = 0; n < 400; ++n) {
+      const Sample sample = loop.step(sim.read());
+      sim.write(sample.u);
+    }
+  }
+  return g_allocations.load();
+}
+
+}  // namespace
+
+TEST_CASE("order-2 loop and simulator steps allocate nothing") {
+  LoopSettings settings;
+  SelfTuningLoop<2> loop(settings);
+  SimPlantSettings plant;
+  plant.noise_std = 0.001;
+  SimMotor sim(plant, settings.sample_time);
+  CHECK(run_all_modes(loop, sim, settings.sample_time) == 0);
+  // The check is live: an allocation inside the scope is counted.
+  {
+    static void* volatile sink;
+    NoAllocationScope scope;
+    sink = ::operator new(16);
+    ::operator delete(sink);
+    CHECK(g_allocations.load() == 1);
+  }
+}
+
+TEST_CASE("order-3 loop steps allocate nothing") {
+  LoopSettings settings;
+  settings.estimator.order = 3;
+  SelfTuningLoop<3> loop(settings);
+  SimMotor sim(SimPlantSettings{}, settings.sample_time);
+  CHECK(run_all_modes(loop, sim, settings.sample_time) == 0);
+}
+
+TEST_CASE("the run-time-order wrapper allocates nothing either") {
+  LoopSettings settings;
+  AnyLoop loop(settings);
+  SimMotor sim(SimPlantSettings{}, settings.sample_time);
+  CHECK(run_all_modes(loop, sim, settings.sample_time) == 0);
+}

@@ -1,0 +1,116 @@
+#include <doctest/doctest.h>
+
+#include <filesystem>
+#include <fstream>
+
+#include "server/experiment.hpp"
+
+using namespace selftune;
+using nlohmann::json;
+
+namespace {
+
+std::string refused(const std::string& text) {
+  try {
+    parse_experiment(json::parse(text));
+  } catch (const InputError& e) {
+    return e.field();
+  }
+  FAIL("accepted " << text);
+  return "";
+}
+
+}  // namespace
+
+TEST_CASE("defaults are the paper's values") {
+  const Experiment ex = parse_experiment(json::parse(R"({"events": []})"));
+  CHECK(ex.settings.sample_time == 0.05);
+  CHECK(ex.settings.estimator.erls.lambda == 0.95);
+  CHECK(ex.settings.estimator.erls.delta == 1e-3);
+  CHECK(ex.settings.prbs.config.bits == 5);
+  CHECK(ex.settings.prbs.config.amplitude == 0.3);
+  CHECK(ex.settings.pd.kp == 0.5);
+  CHECK(ex.plant.motor.Jm == 0.0019);
+  CHECK(ex.plant.voltage_limit == 10.0);
+}
+
+TEST_CASE("the ARCHITECTURE.md example parses, events sorted and validated in order") {
+  const Experiment ex = parse_experiment(json::parse(R"({
+    "name": "paper-identification", "sample_time": 0.05, "duration": 50,
+    "plant": {"motor": {"La": 0.56e-3, "Ra": 1.35, "Jm": 0.0019, "Bm": 0.000792, "Kb": 0.10, "Km": 0.1},
+              "noise_std": 0.0, "seed": 1, "voltage_limit": 10.0},
+    "estimator": {"order": 2, "lambda": 0.95, "delta": 1e-3},
+    "prbs": {"bits": 5, "amplitude": 0.3},
+    "pd": {"kp": 0.5, "kd": 2.5, "alpha": 0.1},
+    "pole_placement": {"zeta": 0.9, "wn": 4.0},
+    "mode": "pd",
+    "events": [
+      {"t": 5,  "identification": true, "prbs": {"enabled": true}},
+      {"t": 0,  "setpoint": 1.0},
+      {"t": 25, "prbs": {"enabled": false}},
+      {"t": 30, "mode": "adaptive"},
+      {"t": 32, "setpoint": 2.0},
+      {"t": 45, "plant": {"Jm": 0.0038}}
+    ]})"));
+  REQUIRE(ex.events.size() == 6);
+  CHECK(ex.events[0].t == 0);
+  CHECK(ex.events[1].t == 5);
+  CHECK(ex.events[1].command.loop.settings.setpoint == 1.0);  // carries the earlier event
+  CHECK(ex.events[5].command.plant->motor.Jm == 0.0038);
+  CHECK(ex.events[5].command.loop.settings.mode == Mode::adaptive);
+}
+
+TEST_CASE("bad experiments name the field") {
+  CHECK(refused(R"({"duraton": 5})") == "duraton");
+  CHECK(refused(R"({"duration": -1})") == "duration");
+  CHECK(refused(R"({"duration": "5"})") == "duration");
+  CHECK(refused(R"({"sample_time": 0})") == "sample_time");
+  CHECK(refused(R"({"estimator": {"lambda": 1.5}})") == "estimator.lambda");
+  CHECK(refused(R"({"plant": {"motor": {"Jm": -1}}})") == "plant.motor.Jm");
+  CHECK(refused(R"({"plant": {"motr": {}}})") == "plant.motr");
+  CHECK(refused(R"({"events": {}})") == "events");
+  CHECK(refused(R"({"events": [{"setpoint": 1}]})") == "events[0].t");
+  CHECK(refused(R"({"duration": 10, "events": [{"t": 11, "setpoint": 1}]})") == "events[0].t");
+  CHECK(refused(R"({"events": [{"t": 1}]})") == "events[0]");
+  CHECK(refused(R"({"events": [{"t": 1, "setpoint": 1}, {"t": 2, "prbs": {"amplitude": -1}}]})") == "events[1].prbs.amplitude");
+  CHECK(refused(R"({"events": [{"t": 1, "sample_time": 0.01}]})") == "events[0].sample_time");
+  CHECK(refused(R"({"events": [{"t": 1, "estimator": {"order": 3}}]})") == "events[0].estimator.order");
+  CHECK(refused(R"({"events": [3]})") == "events[0]");
+  CHECK(refused(R"({"name": 3})") == "name");
+  CHECK(refused(R"([1, 2])") == "");
+  // A later event is validated against the state the earlier ones leave: wn = 50 is fine at
+  // Ts = 0.05 (Nyquist 62.8) ...
+  CHECK_NOTHROW(parse_experiment(json::parse(R"({"events": [{"t": 1, "pole_placement": {"wn": 50}}]})")));
+  // ... but not at Ts = 0.1.
+  CHECK(refused(R"({"sample_time": 0.1, "events": [{"t": 1, "pole_placement": {"wn": 50}}]})") ==
+        "events[0].pole_placement.wn");
+}
+
+TEST_CASE("load_experiment reports a missing file and malformed JSON") {
+  try {
+    load_experiment("/nonexistent/experiment.json");
+    FAIL("no error");
+  } catch (const InputError& e) {
+    CHECK(std::string(e.what()).find("cannot open") != std::string::npos);
+  }
+  const auto path = std::filesystem::temp_directory_path() / "selftune_bad_experiment.json";
+  std::ofstream(path) << "{\"duration\": 5,";
+  try {
+    load_experiment(path.string());
+    FAIL("no error");
+  } catch (const InputError& e) {
+    CHECK(std::string(e.what()).find("malformed JSON") != std::string::npos);
+  }
+  std::filesystem::remove(path);
+}
+
+TEST_CASE("every shipped experiment file parses") {
+  int count = 0;
+  for (const auto& entry : std::filesystem::directory_iterator(std::string(SELFTUNE_SOURCE_DIR) + "/experiments")) {
+    if (entry.path().extension() != ".json") continue;
+    INFO(entry.path().string());
+    CHECK_NOTHROW(load_experiment(entry.path().string()));
+    ++count;
+  }
+  CHECK(count >= 4);
+}

@@ -1,0 +1,176 @@
+// Every validation error path of the shared command/settings parser.
+#include <doctest/doctest.h>
+
+#include "server/json_settings.hpp"
+
+using namespace selftune;
+using nlohmann::json;
+
+namespace {
+
+/// Expects the command to be refused naming `field`; returns the message.
+std::string refused(const json& command, const std::string& field, SettingsScope scope = SettingsScope::live) {
+  const LoopSettings current;
+  const SimPlantSettings plant;
+  try {
+    parse_command(command, current, &plant, scope);
+  } catch (const InputError& e) {
+    CHECK_MESSAGE(e.field() == field, command.dump() << " -> " << e.field() << ": " << e.what());
+    return e.what();
+  }
+  FAIL("accepted " << command.dump());
+  return "";
+}
+
+}  // namespace
+
+TEST_CASE("valid commands change exactly what they name") {
+  const LoopSettings current;
+  const SimPlantSettings plant;
+  auto c = parse_command(json::parse(R"({"setpoint": 1.5, "prbs": {"enabled": true, "amplitude": 0.2}})"), current, &plant);
+  CHECK(c.loop.settings.setpoint == 1.5);
+  CHECK(c.loop.settings.prbs.enabled);
+  CHECK(c.loop.settings.prbs.config.amplitude == 0.2);
+  CHECK(c.loop.settings.prbs.config.bits == 5);
+  CHECK_FALSE(c.loop.reset_estimator);
+  CHECK_FALSE(c.plant);
+
+  c = parse_command(json::parse(R"([{"mode": "auto"}, {"reset_estimator": true}, {"pole_placement": {"form": "2dof", "zeta": 0.8}}])"),
+                    current, &plant);
+  CHECK(c.loop.settings.mode == Mode::automatic);
+  CHECK(c.loop.reset_estimator);
+  CHECK(c.loop.settings.pole_placement.form == ControllerForm::two_dof);
+  CHECK(c.loop.settings.pole_placement.zeta == 0.8);
+  CHECK(c.loop.settings.pole_placement.wn == current.pole_placement.wn);
+
+  c = parse_command(json::parse(R"({"plant": {"Jm": 0.0038, "load_torque": 0.01}})"), current, &plant);
+  REQUIRE(c.plant);
+  CHECK(c.plant->motor.Jm == 0.0038);
+  CHECK(c.plant->load_torque == 0.01);
+  CHECK(c.plant->motor.La == plant.motor.La);
+  c = parse_command(json::parse(R"({"plant": {"motor": {"Kb": 0.2}}})"), current, &plant);
+  CHECK(c.plant->motor.Kb == 0.2);
+
+  c = parse_command(json::parse(R"({"estimator": {"lambda": 0.98, "forgetting": "directional"}, "identification": true,
+                                    "pd": {"kp": 1, "kd": 2, "alpha": 0.2}, "voltage_limit": 5})"),
+                    current, &plant);
+  CHECK(c.loop.settings.estimator.erls.lambda == 0.98);
+  CHECK(c.loop.settings.estimator.erls.forgetting == Forgetting::directional);
+  CHECK(c.loop.settings.pd.kp == 1.0);
+  CHECK(c.loop.settings.voltage_limit == 5.0);
+}
+
+TEST_CASE("every field rejects out-of-range values, naming the field") {
+  CHECK(refused({{"estimator", {{"lambda", 2}}}}, "estimator.lambda") == "estimator.lambda 2 must be in (0, 1]");
+  refused({{"estimator", {{"lambda", 0}}}}, "estimator.lambda");
+  refused({{"estimator", {{"delta", -1}}}}, "estimator.delta");
+  refused({{"estimator", {{"trace_bound_factor", 0.5}}}}, "estimator.trace_bound_factor");
+  refused({{"estimator", {{"excitation_threshold", -0.1}}}}, "estimator.excitation_threshold");
+  refused({{"estimator", {{"excitation_window", 0}}}}, "estimator.excitation_window");
+  refused({{"estimator", {{"freeze_after", 0}}}}, "estimator.freeze_after");
+  refused({{"estimator", {{"theta0", {1, 2, 3}}}}}, "estimator.theta0");
+  refused({{"estimator", {{"theta0", {1, 2, 3, "x"}}}}}, "estimator.theta0[3]");
+  refused({{"estimator", {{"theta0", {1, 2, 3, 1e7}}}}}, "estimator.theta0[3]");
+  refused({{"estimator", {{"forgetting", "sometimes"}}}}, "estimator.forgetting");
+  refused({{"estimator", {{"freeze_on_low_excitation", 1}}}}, "estimator.freeze_on_low_excitation");
+  refused({{"prbs", {{"bits", 1}}}}, "prbs.bits");
+  refused({{"prbs", {{"bits", 17}}}}, "prbs.bits");
+  refused({{"prbs", {{"amplitude", -0.3}}}}, "prbs.amplitude");
+  refused({{"prbs", {{"seed", 40}}}}, "prbs.seed");
+  refused({{"prbs", {{"seed", -1}}}}, "prbs.seed");
+  refused({{"prbs", {{"divider", 0}}}}, "prbs.divider");
+  refused({{"prbs", {{"enabled", "yes"}}}}, "prbs.enabled");
+  refused({{"pd", {{"alpha", 1}}}}, "pd.alpha");
+  refused({{"pd", {{"kp", 1e5}}}}, "pd.kp");
+  refused({{"pd", {{"kd", -1e5}}}}, "pd.kd");
+  refused({{"pole_placement", {{"zeta", 0}}}}, "pole_placement.zeta");
+  refused({{"pole_placement", {{"wn", -1}}}}, "pole_placement.wn");
+  refused({{"pole_placement", {{"wn", 100}}}}, "pole_placement.wn");  // beyond pi / Ts
+  refused({{"pole_placement", {{"form", "3dof"}}}}, "pole_placement.form");
+  refused({{"pole_placement", {{"min_rcond", 1}}}}, "pole_placement.min_rcond");
+  refused({{"supervisor", {{"gain_sign", 0}}}}, "supervisor.gain_sign");
+  refused({{"supervisor", {{"converge_window", -1}}}}, "supervisor.converge_window");
+  refused({{"supervisor", {{"converge_tolerance", 0}}}}, "supervisor.converge_tolerance");
+  refused({{"setpoint", 1e5}}, "setpoint");
+  refused({{"voltage_limit", 0}}, "voltage_limit");
+  refused({{"mode", "manual"}}, "mode");
+  refused({{"identification", "on"}}, "identification");
+  refused({{"reset_estimator", 1}}, "reset_estimator");
+  refused({{"plant", {{"Jm", 0}}}}, "plant.motor.Jm");
+  refused({{"plant", {{"noise_std", -1}}}}, "plant.noise_std");
+  refused({{"plant", {{"motor", {{"Ra", "1"}}}}}}, "plant.motor.Ra");
+  refused({{"plant", {{"seed", -2}}}}, "plant.seed");
+}
+
+TEST_CASE("wrong types, unknown fields, non-finite numbers and empty commands") {
+  refused({{"setpoint", "1"}}, "setpoint");
+  refused({{"setpoint", nullptr}}, "setpoint");
+  refused({{"setpoint", true}}, "setpoint");
+  refused({{"setpoint", json::array({1})}}, "setpoint");
+  CHECK(refused({{"setpont", 1}}, "setpont") == "unknown field setpont");
+  refused({{"estimator", {{"lamda", 0.9}}}}, "estimator.lamda");
+  refused({{"prbs", 1}}, "prbs");
+  refused({{"prbs", {{"bits", 5.5}}}}, "prbs.bits");
+  refused({{"prbs", {{"bits", 1e30}}}}, "prbs.bits");
+  refused({{"setpoint", std::numeric_limits<double>::infinity()}}, "setpoint");
+  refused({{"setpoint", std::nan("")}}, "setpoint");
+  CHECK_THROWS_AS(json::parse("{\"setpoint\": 1e400}"), json::out_of_range);  // refused by the parser itself
+  refused(json::object(), "");
+  refused(json::array(), "");
+  refused(json(3), "");
+  refused(json::parse(R"([{"setpoint": 1}, {"pd": {"alpha": 7}}])"), "[1].pd.alpha");
+}
+
+TEST_CASE("the live loop refuses settings that need a restart, experiments accept them") {
+  refused({{"sample_time", 0.01}}, "sample_time");
+  refused({{"estimator", {{"order", 3}}}}, "estimator.order");
+  const LoopSettings current;
+  const SimPlantSettings plant;
+  // Repeating the current value is fine.
+  CHECK_NOTHROW(parse_command({{"sample_time", 0.05}}, current, &plant));
+  const auto s = parse_settings_patch({{"sample_time", 0.01}, {"estimator", {{"order", 3}}}}, current,
+                                      SettingsScope::experiment);
+  CHECK(s.sample_time == 0.01);
+  CHECK(s.estimator.order == 3);
+  refused({{"estimator", {{"order", 4}}}}, "estimator.order", SettingsScope::experiment);
+  refused({{"sample_time", 20}}, "sample_time", SettingsScope::experiment);
+}
+
+TEST_CASE("plant commands need the simulator") {
+  const LoopSettings current;
+  try {
+    parse_command({{"plant", {{"Jm", 0.004}}}}, current, nullptr);
+    FAIL("accepted a plant command without the simulator");
+  } catch (const InputError& e) {
+    CHECK(e.field() == "plant");
+  }
+}
+
+TEST_CASE("a refused command leaves the caller's settings untouched") {
+  LoopSettings current;
+  current.setpoint = 0.5;
+  const SimPlantSettings plant;
+  CHECK_THROWS_AS(parse_command(json::parse(R"({"setpoint": 2.0, "pd": {"alpha": 3}})"), current, &plant), InputError);
+  CHECK(current.setpoint == 0.5);
+  CHECK(current.pd.alpha == 0.1);
+}
+
+TEST_CASE("settings round-trip through JSON") {
+  LoopSettings s;
+  s.setpoint = 0.25;
+  s.mode = Mode::automatic;
+  s.estimator.erls.lambda = 0.97;
+  s.estimator.theta0 = {-1.8, 0.8, 0.04, 0.04};
+  s.pole_placement.form = ControllerForm::two_dof;
+  s.prbs.config.bits = 7;
+  s.prbs.enabled = true;
+  const json j = to_json(s);
+  const LoopSettings back = parse_settings_patch(j, LoopSettings{}, SettingsScope::experiment);
+  CHECK(to_json(back) == j);
+  CHECK(back.mode == Mode::automatic);
+  CHECK(back.prbs.config.bits == 7);
+  SimPlantSettings p;
+  p.motor.Jm = 0.004;
+  p.noise_std = 0.002;
+  CHECK(to_json(parse_plant_patch(to_json(p), SimPlantSettings{})) == to_json(p));
+}
