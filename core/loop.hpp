@@ -89,10 +89,15 @@ class SelfTuningLoop {
     excitation_ms_ += (du * du - excitation_ms_) / settings_.estimator.excitation_window;
     s.excitation = std::sqrt(excitation_ms_);
     if (settings_.identification && y_ok) {
-      const bool low = s.excitation < settings_.estimator.excitation_threshold;
-      low_excitation_count_ = low ? low_excitation_count_ + 1 : 0;
+      const EstimatorSettings& est = settings_.estimator;
+      const bool frozen_before = low_excitation_count_ >= est.freeze_after;
+      const double base = est.excitation_threshold > 0.0 ? est.excitation_threshold
+                                                         : std::max(settings_.prbs.config.amplitude / 3.0, 0.01);
+      const double threshold = base * (frozen_before ? est.resume_factor : 1.0);
+      const bool low = s.excitation < threshold;
+      low_excitation_count_ = low ? std::min(low_excitation_count_ + 1, est.freeze_after) : 0;
       const Vector phi = arx_regressor<N>(y_past_, u_past_);
-      if (settings_.estimator.freeze_on_low_excitation && low_excitation_count_ >= settings_.estimator.freeze_after) {
+      if (est.freeze_on_low_excitation && low_excitation_count_ >= est.freeze_after) {
         s.ident = IdentState::frozen;
         s.e = y - erls_.theta().dot(phi);
       } else {

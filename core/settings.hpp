@@ -44,14 +44,18 @@ struct EstimatorSettings {
   /// Freeze the update when the input stops exciting the loop (ALGORITHMS.md section 3).
   bool freeze_on_low_excitation = true;
   /// RMS of the regressor's input increment u(n-1) - u(n-2) below which excitation counts as
-  /// lost, V. The paper's PRBS of 0.3 V gives about 0.4 V; keep it well below the PRBS's.
-  double excitation_threshold = 0.05;
+  /// lost, V. 0 (the default) means a third of the PRBS amplitude, at least 0.01 V: the PRBS
+  /// itself gives about 1.4 times its amplitude, closed-loop sensor noise far less.
+  double excitation_threshold = 0.0;
   /// Time constant of the excitation measure (an exponential average of the squared
   /// increment), samples. Short, because P grows by 1/lambda every sample it waits.
   int excitation_window = 5;
   /// Updates are frozen after this many consecutive samples of low excitation, so a run that
   /// starts from rest (the measure still zero) is not frozen before the PRBS reaches phi.
   int freeze_after = 5;
+  /// Once frozen, updates resume only when the measure exceeds this multiple of the threshold:
+  /// the hysteresis keeps sensor-noise bursts from unfreezing a loop at rest. >= 1.
+  double resume_factor = 2.0;
 };
 
 struct PrbsSettings {

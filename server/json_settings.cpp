@@ -123,7 +123,8 @@ void read_estimator(const json& j, EstimatorSettings& s, SettingsScope scope, co
                {"freeze_on_low_excitation", bool_into(s.freeze_on_low_excitation)},
                {"excitation_threshold", number_into(s.excitation_threshold)},
                {"excitation_window", int_into(s.excitation_window)},
-               {"freeze_after", int_into(s.freeze_after)}});
+               {"freeze_after", int_into(s.freeze_after)},
+               {"resume_factor", number_into(s.resume_factor)}});
 }
 
 void read_prbs(const json& j, PrbsSettings& s, const std::string& prefix) {
@@ -296,7 +297,8 @@ json to_json(const LoopSettings& s) {
         {"freeze_on_low_excitation", s.estimator.freeze_on_low_excitation},
         {"excitation_threshold", s.estimator.excitation_threshold},
         {"excitation_window", s.estimator.excitation_window},
-        {"freeze_after", s.estimator.freeze_after}}},
+        {"freeze_after", s.estimator.freeze_after},
+        {"resume_factor", s.estimator.resume_factor}}},
       {"prbs",
        {{"enabled", s.prbs.enabled},
         {"bits", s.prbs.config.bits},

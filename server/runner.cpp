@@ -97,6 +97,10 @@ double relative_parameter_error(const std::vector<double>& estimate, const std::
   return std::isfinite(worst) ? worst : INFINITY;
 }
 
+bool RunSummary::final_relative_error_below(double bound) const {
+  return relative_parameter_error(final_estimates, true_parameters, order) < bound;
+}
+
 RunSummary run_experiment(const Experiment& ex, const std::function<void(const Sample&)>& on_sample) {
   const double Ts = ex.settings.sample_time;
   AnyLoop loop(ex.settings);

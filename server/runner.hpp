@@ -48,6 +48,9 @@ struct RunSummary {
   double max_p_trace = 0.0;
   double max_abs_estimate = 0.0;
   std::string final_mode;
+
+  /// The final estimate's relative_parameter_error against the true plant is below `bound`.
+  [[nodiscard]] bool final_relative_error_below(double bound) const;
 };
 
 /// The relative error of an estimate against the truth used for convergence times: the
