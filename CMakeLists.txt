@@ -16,6 +16,9 @@ option(SELFTUNE_BUILD_BENCH "Build the benchmarks" ON)
 find_package(Eigen3 3.4 REQUIRED NO_MODULE)
 find_package(nlohmann_json 3.10 REQUIRED)
 find_package(CLI11 2.1 REQUIRED)
+find_package(PkgConfig REQUIRED)
+pkg_check_modules(HTTPLIB REQUIRED IMPORTED_TARGET cpp-httplib)
+find_package(Threads REQUIRED)
 
 add_library(selftune_warnings INTERFACE)
 target_compile_options(selftune_warnings INTERFACE -Wall -Wextra -Wpedantic -Wshadow -Wconversion
@@ -28,15 +31,20 @@ target_link_libraries(selftune_core PUBLIC Eigen3::Eigen PRIVATE selftune_warnin
 # Eigen's own asserts stay on in Debug; the loop never relies on them.
 target_compile_definitions(selftune_core PUBLIC $<$<NOT:$<CONFIG:Debug>>:EIGEN_NO_DEBUG>)
 
-add_library(selftune_sim STATIC drivers/sim/sim_motor.cpp)
+add_library(selftune_sim STATIC drivers/sim/sim_motor.cpp drivers/driver.cpp)
 target_link_libraries(selftune_sim PUBLIC selftune_core PRIVATE selftune_warnings)
+
+# Comedi hardware driver (comedilib via pkg-config).
+add_subdirectory(drivers/comedi)
 
 # The application layer: JSON settings and experiments, the headless runner, the CLI.
 add_library(selftune_app STATIC server/json_settings.cpp server/experiment.cpp server/runner.cpp
-                                server/csv_log.cpp server/cli.cpp)
+                                server/csv_log.cpp server/cli.cpp server/rt_loop.cpp server/control_server.cpp
+                                server/http_api.cpp server/serve.cpp server/driver_factory.cpp)
 target_link_libraries(selftune_app PUBLIC selftune_core selftune_sim nlohmann_json::nlohmann_json CLI11::CLI11
-                      PRIVATE selftune_warnings)
-target_compile_definitions(selftune_app PUBLIC SELFTUNE_VERSION="${PROJECT_VERSION}")
+                      selftune_comedi PkgConfig::HTTPLIB Threads::Threads PRIVATE selftune_warnings)
+target_compile_definitions(selftune_app PUBLIC SELFTUNE_VERSION="${PROJECT_VERSION}"
+                           SELFTUNE_WEB_DIR="${PROJECT_SOURCE_DIR}/web")
 
 add_executable(selftune server/main.cpp)
 target_link_libraries(selftune PRIVATE selftune_app selftune_warnings)

@@ -73,8 +73,10 @@ class SelfTuningLoop {
   }
 
   /// One sample: takes the measured angle y(n) (rad), returns the record whose `u` is the
-  /// voltage to hold until the next sample. Real-time safe.
-  Sample step(double y) {
+  /// voltage to hold until the next sample. `hold_off` forces 0 V and no identification for
+  /// this sample whatever the mode (the server's fault state), keeping the histories current
+  /// so the controller resumes without a kick. Real-time safe.
+  Sample step(double y, bool hold_off = false) {
     Sample s;
     s.n = n_;
     s.t = static_cast<double>(n_) * settings_.sample_time;
@@ -83,12 +85,13 @@ class SelfTuningLoop {
     s.mode = settings_.mode;
     s.order = N;
     const bool y_ok = std::isfinite(y);
+    const bool identify = settings_.identification && y_ok && !hold_off;
 
     // Identification with phi(n) built from the past applied inputs (section 2).
     const double du = u_past_[0] - u_past_[1];
     excitation_ms_ += (du * du - excitation_ms_) / settings_.estimator.excitation_window;
     s.excitation = std::sqrt(excitation_ms_);
-    if (settings_.identification && y_ok) {
+    if (identify) {
       const EstimatorSettings& est = settings_.estimator;
       const bool frozen_before = low_excitation_count_ >= est.freeze_after;
       const double base = est.excitation_threshold > 0.0 ? est.excitation_threshold
@@ -132,7 +135,7 @@ class SelfTuningLoop {
 
     // Supervisor.
     ActiveController active = ActiveController::pd;
-    switch (settings_.mode) {
+    switch (hold_off ? Mode::off : settings_.mode) {
       case Mode::off: active = ActiveController::off; break;
       case Mode::pd: active = ActiveController::pd; break;
       case Mode::adaptive: active = have_controller_ ? ActiveController::adaptive : ActiveController::pd; break;
@@ -285,8 +288,8 @@ class AnyLoop {
                                             : Variant(std::in_place_type<SelfTuningLoop<2>>, settings)) {}
 
   /// Real-time safe.
-  Sample step(double y) {
-    return std::visit([y](auto& loop) { return loop.step(y); }, loop_);
+  Sample step(double y, bool hold_off = false) {
+    return std::visit([y, hold_off](auto& loop) { return loop.step(y, hold_off); }, loop_);
   }
   /// Real-time safe.
   bool apply(const LoopCommand& command) {

@@ -14,6 +14,7 @@
 #include "server/csv_log.hpp"
 #include "server/experiment.hpp"
 #include "server/runner.hpp"
+#include "server/serve.hpp"
 
 namespace selftune {
 
@@ -183,6 +184,21 @@ int cli_main(int argc, char** argv) {
   design->add_option("--Ts", design_Ts, "Sample time, s");
   design->add_flag("--json", design_json_flag, "Print JSON");
 
+  ServeArgs serve_args;
+  serve_args.options.web_dir = SELFTUNE_WEB_DIR;
+  bool no_realtime = false;
+  auto* serve = app.add_subcommand("serve", "Run the loop in real time and serve the API and dashboard");
+  serve->add_option("--driver", serve_args.options.driver, "sim (default) or comedi");
+  serve->add_option("--config", serve_args.config_path, "JSON settings: loop settings, \"plant\", \"comedi\"");
+  auto* period = serve->add_option("--period", serve_args.options.period_s, "Sample period, s (0.0005 .. 1)");
+  serve->add_option("--bind", serve_args.options.bind, "Address to listen on (default 127.0.0.1)");
+  serve->add_option("--port", serve_args.options.port, "Port (default 8080; 0 picks a free one)");
+  serve->add_option("--log-dir", serve_args.options.log_dir, "Folder for run logs (default selftune-logs)");
+  serve->add_option("--token", serve_args.options.token, "Bearer token required by every write endpoint");
+  serve->add_option("--web-dir", serve_args.options.web_dir, "Dashboard files to serve");
+  serve->add_option("--max-stream-clients", serve_args.options.max_stream_clients, "Concurrent /api/stream clients");
+  serve->add_flag("--no-realtime", no_realtime, "Do not ask for SCHED_FIFO and mlockall");
+
   try {
     app.parse(argc, argv);
   } catch (const CLI::CallForHelp& e) {
@@ -198,6 +214,11 @@ int cli_main(int argc, char** argv) {
 
   try {
     if (*run) return run_run(experiment_path, csv_path);
+    if (*serve) {
+      serve_args.period_given = period->count() > 0;
+      serve_args.options.try_realtime = !no_realtime;
+      return serve_main(serve_args);
+    }
     if (*model) return run_model(motor, model_Ts, model_json);
     if (*design) return run_design(design_model, zeta, wn, design_Ts, design_json_flag);
   } catch (const InputError& e) {

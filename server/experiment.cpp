@@ -34,7 +34,7 @@ Experiment parse_experiment(const json& document) {
   ex.settings = parse_settings_patch(settings_part, LoopSettings{}, SettingsScope::experiment);
   const double Ts = ex.settings.sample_time;
   if (!(ex.duration >= Ts && ex.duration <= 1e6)) {
-    throw InputError("duration", "duration " + std::to_string(ex.duration) + " must be in [sample_time, 1e6] s");
+    throw InputError("duration", "duration " + detail::format_value(ex.duration) + " must be in [sample_time, 1e6] s");
   }
   if (ex.duration / Ts > 5e9) throw InputError("duration", "duration / sample_time must be at most 5e9 samples");
 
@@ -47,7 +47,7 @@ Experiment parse_experiment(const json& document) {
       if (!event.contains("t")) throw InputError(field + ".t", field + ".t is missing");
       const double t = get_number(event["t"], field + ".t");
       if (t < 0.0 || t > ex.duration) {
-        throw InputError(field + ".t", field + ".t " + std::to_string(t) + " must be in [0, duration]");
+        throw InputError(field + ".t", field + ".t " + detail::format_value(t) + " must be in [0, duration]");
       }
       order.emplace_back(t, i);
     }

@@ -11,17 +11,9 @@
 
 #include "core/sample.hpp"
 #include "server/experiment.hpp"
+#include "server/step_metrics.hpp"
 
 namespace selftune {
-
-/// Figures of one setpoint step, from the sample the setpoint changed to the next change.
-struct StepFigures {
-  double t = 0.0;              ///< s
-  double from = 0.0, to = 0.0; ///< rad
-  double overshoot_pct = 0.0;  ///< peak beyond `to`, % of the step size
-  std::optional<double> settling_time;  ///< s after t until |y - to| stays within 2 % of the step
-  double steady_state_error = 0.0;      ///< to - mean(y) over the segment's last 10 % (at most 1 s), rad
-};
 
 /// One stretch of identification against a fixed true plant: it starts when identification
 /// is switched on or the plant changes while it is on, and ends when either happens again.

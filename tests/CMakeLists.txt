@@ -25,3 +25,10 @@ selftune_test(test_app
   server/test_json_settings.cpp server/test_experiment.cpp server/test_scenarios.cpp server/test_cli.cpp)
 target_link_libraries(test_app PRIVATE selftune_app)
 add_dependencies(test_app selftune)
+
+# Headless API tests: real `selftune serve` processes on free ports, a real HTTP client.
+selftune_test(test_api server/test_api.cpp)
+target_link_libraries(test_api PRIVATE PkgConfig::HTTPLIB nlohmann_json::nlohmann_json Threads::Threads)
+add_dependencies(test_api selftune)
+
+add_subdirectory(drivers)

@@ -1,0 +1,67 @@
+#!/usr/bin/env bash
+# Loop timing of `selftune serve` on the simulator: for each period (50 Hz, 1 kHz), 60 s idle
+# and 60 s under load (20 stream clients plus a wrk request loop on /api/state), then the
+# jitter quantiles, overruns, CPU and memory of the server process. Prints a Markdown table.
+# Usage: bench/loop_timing.sh [seconds per case, default 60] [build dir, default build/release]
+set -euo pipefail
+cd "$(dirname "$0")/.."
+seconds=${1:-60}
+build=${2:-build/release}
+[ -x "$build/selftune" ] || { cmake --preset release >/dev/null; cmake --build "$build" --target selftune >/dev/null; }
+command -v wrk >/dev/null || { echo "wrk is missing: apt-get install wrk" >&2; exit 2; }
+py=/usr/bin/python3
+tick=$(getconf CLK_TCK)
+
+metric() { grep -E "^$1 " <<<"$2" | awk '{print $2}'; }
+
+run_case() {  # period load
+  local period=$1 load=$2 logs out pid port stats metrics
+  logs=$(mktemp -d)
+  out=$(mktemp)
+  "$build/selftune" serve --port 0 --period "$period" --log-dir "$logs" >"$out" 2>"$out.err" &
+  pid=$!
+  for _ in $(seq 50); do grep -q serving "$out" && break; sleep 0.1; done
+  port=$(grep -o '127.0.0.1:[0-9]*' "$out" | cut -d: -f2)
+  curl -s -X POST "localhost:$port/api/commands" -d '{"setpoint": 1.0, "identification": true, "prbs": {"enabled": true}, "mode": "auto"}' >/dev/null
+  sleep 1
+  local cpu0 cpu1 latency="-"
+  cpu0=$(awk '{print $14 + $15}' "/proc/$pid/stat")
+  if [ "$load" = load ]; then
+    $py bench/stream_clients.py "$port" 20 "$seconds" >"$out.stream" &
+    local spid=$!
+    wrk -t1 -c4 -d"${seconds}s" "http://127.0.0.1:$port/api/state" >"$out.wrk" 2>&1 || true
+    wait $spid
+    latency=$($py -c 'import json,sys; d=json.load(open(sys.argv[1])); print(f"{d[\"latency_ms_p95\"]} ms p95, {d[\"gaps\"]} gaps")' "$out.stream")
+    reqs=$(grep -o 'Requests/sec: *[0-9.]*' "$out.wrk" | awk '{print $2}')
+    latency="$latency; wrk ${reqs:-?} req/s"
+  else
+    sleep "$seconds"
+  fi
+  cpu1=$(awk '{print $14 + $15}' "/proc/$pid/stat")
+  local rss
+  rss=$(awk '/VmRSS/ {print $2}' "/proc/$pid/status")
+  metrics=$(curl -s "localhost:$port/metrics")
+  kill -TERM $pid
+  wait $pid || true
+  local p50 p99 max over rt
+  p50=$(metric 'selftune_loop_jitter_seconds\{quantile="0.5"\}' "$metrics")
+  p99=$(metric 'selftune_loop_jitter_seconds\{quantile="0.99"\}' "$metrics")
+  max=$(metric 'selftune_loop_jitter_seconds\{quantile="1"\}' "$metrics")
+  over=$(metric selftune_loop_overruns_total "$metrics")
+  rt=$(grep -q 'SCHED_FIFO not permitted' "$out.err" && echo "normal" || echo "SCHED_FIFO")
+  $py - "$period" "$load" "$p50" "$p99" "$max" "$over" "$cpu0" "$cpu1" "$tick" "$seconds" "$rss" "$rt" "$latency" <<'PY'
+import sys
+period, load, p50, p99, mx, over, c0, c1, tick, secs, rss, rt, lat = sys.argv[1:]
+cpu = (float(c1) - float(c0)) / float(tick) / float(secs) * 100
+us = lambda s: f"{float(s) * 1e6:.0f} us"
+print(f"| {1/float(period):.0f} Hz | {load} | {rt} | {us(p50)} | {us(p99)} | {us(mx)} | {over} | {cpu:.1f} % | {int(rss)/1024:.1f} MB | {lat} |")
+PY
+  rm -rf "$logs" "$out" "$out".*
+}
+
+echo "| rate | load | scheduling | jitter p50 | jitter p99 | jitter max | overruns | CPU | RSS | stream latency, requests |"
+echo "|---|---|---|---|---|---|---|---|---|---|"
+for period in 0.02 0.001; do
+  run_case "$period" idle
+  run_case "$period" load
+done

@@ -1,0 +1,59 @@
+#pragma once
+// The hardware interface (after ros2_control's hardware_interface): the server's real-time
+// thread owns the loop and calls a driver to move samples. Lifecycle:
+//   configure()  open the device, look up ranges and calibration   (not real-time; may throw)
+//   activate()   start: output at 0 V                              (not real-time; may throw)
+//   read()       one measurement, rad                              (real-time safe)
+//   write()      one command, V                                    (real-time safe)
+//   deactivate() output at 0 V, stop                               (not real-time; never throws)
+// Destruction deactivates, so the output is left at 0 V whatever happens.
+
+#include <stdexcept>
+#include <string>
+
+namespace selftune {
+
+/// Errors while opening or configuring a driver. Thrown only outside the loop.
+class DriverError : public std::runtime_error {
+ public:
+  using std::runtime_error::runtime_error;
+};
+
+/// Outcome of a real-time read or write.
+enum class IoStatus {
+  ok,
+  io_error,      ///< the driver call failed (errno-level failure)
+  out_of_range,  ///< the converter saturated: the reading is not a number
+  not_finite,    ///< the conversion produced NaN or infinity
+};
+
+const char* to_string(IoStatus status);
+
+struct Reading {
+  IoStatus status = IoStatus::ok;
+  double value = 0.0;  ///< rad; meaningful only when status is ok
+};
+
+class Driver {
+ public:
+  virtual ~Driver() = default;
+  Driver() = default;
+  Driver(const Driver&) = delete;
+  Driver& operator=(const Driver&) = delete;
+
+  virtual void configure() = 0;
+  virtual void activate() = 0;
+  /// Real-time safe.
+  virtual Reading read() = 0;
+  /// Real-time safe. `volts` is the motor voltage the controller wants.
+  virtual IoStatus write(double volts) = 0;
+  /// Puts the output at 0 V. Never throws; safe to call twice.
+  virtual void deactivate() noexcept = 0;
+
+  /// "sim" or "comedi".
+  [[nodiscard]] virtual std::string name() const = 0;
+  /// One line for the status: device, channels, calibration in use.
+  [[nodiscard]] virtual std::string description() const = 0;
+};
+
+}  // namespace selftune

@@ -1,0 +1,54 @@
+#pragma once
+// The simulator behind the driver interface, for `selftune serve` in real time.
+
+#include "drivers/driver.hpp"
+#include "drivers/sim/sim_motor.hpp"
+
+namespace selftune {
+
+class SimDriver final : public Driver {
+ public:
+  SimDriver(const SimPlantSettings& plant, double sample_time) : motor_(plant, sample_time) {}
+  ~SimDriver() override { deactivate(); }
+
+  void configure() override {}
+  void activate() override {
+    active_ = true;
+    started_ = false;
+  }
+  /// Advances the plant by one period under the held voltage (none before the first read),
+  /// then measures. Real-time safe.
+  Reading read() override {
+    if (started_) motor_.write(held_);
+    started_ = true;
+    return {IoStatus::ok, motor_.read()};
+  }
+  /// Sets the voltage held from now on, like a DAC; repeated writes are harmless. Real-time safe.
+  IoStatus write(double volts) override {
+    held_ = active_ ? volts : 0.0;
+    return IoStatus::ok;
+  }
+  void deactivate() noexcept override {
+    active_ = false;
+    held_ = 0.0;
+  }
+  /// Real time passed without a sample (missed deadlines): the plant moves on under the held voltage.
+  void hold_for_periods(std::uint32_t periods) {
+    for (std::uint32_t i = 0; i < periods; ++i) motor_.write(held_);
+  }
+
+  [[nodiscard]] std::string name() const override { return "sim"; }
+  [[nodiscard]] std::string description() const override { return "built-in simulator (exact ZOH of the third-order motor)"; }
+
+  /// Runtime plant change (recomputes the matrix exponential: fixed-size, no allocation).
+  void set_plant(const SimPlantSettings& plant) { motor_.set_parameters(plant); }
+  [[nodiscard]] const SimMotor& motor() const { return motor_; }
+
+ private:
+  SimMotor motor_;
+  bool active_ = false;
+  bool started_ = false;
+  double held_ = 0.0;
+};
+
+}  // namespace selftune

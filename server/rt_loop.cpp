@@ -1,0 +1,201 @@
+#include "server/rt_loop.hpp"
+
+#include <sys/mman.h>
+
+#include <cerrno>
+#include <cmath>
+#include <cstring>
+#include <ctime>
+
+namespace selftune {
+
+const char* to_string(LoopHealth health) { return health == LoopHealth::running ? "running" : "fault"; }
+
+const char* to_string(FaultReason reason) {
+  switch (reason) {
+    case FaultReason::none: return "none";
+    case FaultReason::sensor_read: return "sensor_read";
+    case FaultReason::actuator_write: return "actuator_write";
+    case FaultReason::overrun: return "overrun";
+  }
+  return "?";
+}
+
+namespace {
+
+std::int64_t now_ns() {
+  timespec ts{};
+  clock_gettime(CLOCK_MONOTONIC, &ts);
+  return static_cast<std::int64_t>(ts.tv_sec) * 1'000'000'000 + ts.tv_nsec;
+}
+
+timespec to_timespec(std::int64_t ns) {
+  timespec ts{};
+  ts.tv_sec = static_cast<time_t>(ns / 1'000'000'000);
+  ts.tv_nsec = static_cast<long>(ns % 1'000'000'000);
+  return ts;
+}
+
+}  // namespace
+
+RealtimeLoop::RealtimeLoop(const LoopSettings& settings, Driver& driver, SimDriver* sim, const RtOptions& options)
+    : loop_(settings), driver_(driver), sim_(sim), options_(options), ring_(options.ring_capacity) {}
+
+RealtimeLoop::~RealtimeLoop() { stop(); }
+
+RealtimeStatus RealtimeLoop::start() {
+  RealtimeStatus status;
+  driver_.activate();
+  running_ = true;
+
+  pthread_attr_t attr;
+  pthread_attr_init(&attr);
+  pthread_attr_setstacksize(&attr, 1 << 20);  // small and locked: no page faults in the loop
+  int error = EPERM;
+  if (options_.try_realtime) {
+    sched_param param{};
+    param.sched_priority = options_.priority;
+    pthread_attr_setinheritsched(&attr, PTHREAD_EXPLICIT_SCHED);
+    pthread_attr_setschedpolicy(&attr, SCHED_FIFO);
+    pthread_attr_setschedparam(&attr, &param);
+    error = pthread_create(&thread_, &attr, &RealtimeLoop::thread_main, this);
+    status.sched_fifo = error == 0;
+  }
+  if (error != 0) {
+    if (options_.try_realtime) {
+      status.warnings.push_back(std::string("warning: SCHED_FIFO not permitted (") + std::strerror(error) +
+                                "): the loop runs at normal priority; expect more jitter");
+    }
+    pthread_attr_setinheritsched(&attr, PTHREAD_INHERIT_SCHED);
+    error = pthread_create(&thread_, &attr, &RealtimeLoop::thread_main, this);
+  }
+  pthread_attr_destroy(&attr);
+  if (error != 0) {
+    running_ = false;
+    driver_.deactivate();
+    throw DriverError(std::string("cannot start the loop thread: ") + std::strerror(error));
+  }
+  thread_started_ = true;
+  pthread_setname_np(thread_, "selftune-rt");
+
+  if (options_.try_realtime) {
+    // MCL_CURRENT only: the loop's stack, the ring and the code are mapped now. MCL_FUTURE
+    // would also pin every HTTP thread's 8 MB stack.
+    if (mlockall(MCL_CURRENT) == 0) {
+      status.memory_locked = true;
+    } else {
+      status.warnings.push_back(std::string("warning: mlockall not permitted (") + std::strerror(errno) +
+                                "): page faults may delay the loop");
+    }
+  }
+  return status;
+}
+
+void RealtimeLoop::stop() {
+  running_ = false;
+  if (thread_started_) {
+    pthread_join(thread_, nullptr);
+    thread_started_ = false;
+  }
+  driver_.deactivate();
+}
+
+bool RealtimeLoop::submit(const RtCommand& command) {
+  std::lock_guard lock(queue_mutex_);
+  if (queue_size_ == kQueueCapacity) return false;
+  queue_[queue_size_++] = command;
+  return true;
+}
+
+void* RealtimeLoop::thread_main(void* self) {
+  static_cast<RealtimeLoop*>(self)->run();
+  return nullptr;
+}
+
+void RealtimeLoop::drain_commands() {
+  std::unique_lock lock(queue_mutex_, std::try_to_lock);
+  if (!lock.owns_lock()) return;  // a producer holds it: take the commands next sample
+  for (std::size_t i = 0; i < queue_size_; ++i) {
+    const RtCommand& c = queue_[i];
+    loop_.apply(c.loop);
+    if (c.has_plant && sim_ != nullptr) sim_->set_plant(c.plant);
+    if (c.clear_fault) {
+      health_ = LoopHealth::running;
+      fault_ = FaultReason::none;
+      fault_io_ = IoStatus::ok;
+      consecutive_overruns_ = 0;
+    }
+    applied_seq_ = c.seq;
+  }
+  queue_size_ = 0;
+}
+
+void RealtimeLoop::enter_fault(FaultReason reason, IoStatus io) {
+  if (health_ == LoopHealth::fault) return;  // keep the first reason
+  health_ = LoopHealth::fault;
+  fault_ = reason;
+  fault_io_ = io;
+}
+
+void RealtimeLoop::run() {
+  const auto period_ns = static_cast<std::int64_t>(std::llround(options_.period_s * 1e9));
+  std::int64_t deadline = now_ns() + period_ns;
+  while (running_.load(std::memory_order_relaxed)) {
+    const timespec wake_at = to_timespec(deadline);
+    while (clock_nanosleep(CLOCK_MONOTONIC, TIMER_ABSTIME, &wake_at, nullptr) == EINTR) {
+    }
+    const std::int64_t woke = now_ns();
+
+    drain_commands();
+    LoopRecord record;
+    record.monotonic_ns = woke;
+    record.wake_latency_ns = woke - deadline;
+
+    const Reading reading = driver_.read();
+    double y = reading.value;
+    if (reading.status != IoStatus::ok || !std::isfinite(y)) {
+      enter_fault(FaultReason::sensor_read, reading.status == IoStatus::ok ? IoStatus::not_finite : reading.status);
+      if (!std::isfinite(y) || reading.status != IoStatus::ok) y = NAN;
+    }
+    record.sample = loop_.step(y, health_ == LoopHealth::fault);
+    const double u = health_ == LoopHealth::fault ? 0.0 : record.sample.u;
+    record.sample.u = u;
+    const IoStatus written = driver_.write(u);
+    if (written != IoStatus::ok) {
+      enter_fault(FaultReason::actuator_write, written);
+      driver_.write(0.0);
+    }
+
+    if (const std::int64_t stall = stall_ns_.exchange(0); stall > 0) {
+      const timespec until = to_timespec(now_ns() + stall);
+      clock_nanosleep(CLOCK_MONOTONIC, TIMER_ABSTIME, &until, nullptr);
+    }
+    const std::int64_t done = now_ns();
+    record.compute_ns = done - woke;
+
+    // Deadlines that have already passed are counted as missed, never run late.
+    deadline += period_ns;
+    std::uint32_t missed = 0;
+    while (deadline <= done) {
+      deadline += period_ns;
+      ++missed;
+    }
+    record.missed_deadlines = missed;
+    if (sim_ != nullptr && missed > 0) sim_->hold_for_periods(missed);
+    consecutive_overruns_ = missed > 0 ? consecutive_overruns_ + 1 : 0;
+    if (consecutive_overruns_ >= options_.max_consecutive_overruns ||
+        missed >= static_cast<std::uint32_t>(options_.max_consecutive_overruns)) {
+      enter_fault(FaultReason::overrun, IoStatus::ok);
+      driver_.write(0.0);
+    }
+
+    record.applied_seq = applied_seq_;
+    record.health = health_;
+    record.fault = fault_;
+    record.io = fault_io_;
+    if (!ring_.push(record)) dropped_records_.fetch_add(1, std::memory_order_relaxed);
+  }
+  driver_.write(0.0);
+}
+
+}  // namespace selftune

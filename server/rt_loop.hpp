@@ -1,0 +1,129 @@
+#pragma once
+// The real-time thread of `selftune serve`: SelfTuningLoop at the sample period on the wall
+// clock, absolute deadlines on CLOCK_MONOTONIC, every period measured, faults put the output
+// at 0 V. It never blocks on anything but the driver and its own sleep: commands arrive
+// through a queue it only try_locks, records leave through a preallocated SPSC ring.
+
+#include <pthread.h>
+
+#include <array>
+#include <atomic>
+#include <cstdint>
+#include <mutex>
+#include <string>
+#include <vector>
+
+#include "core/loop.hpp"
+#include "drivers/driver.hpp"
+#include "drivers/sim/sim_driver.hpp"
+#include "server/spsc_ring.hpp"
+
+namespace selftune {
+
+/// A validated command for the real-time thread (plain data, copied through the queue).
+struct RtCommand {
+  std::uint64_t seq = 0;  ///< increasing; the records report the last one applied
+  LoopCommand loop;
+  bool has_plant = false;  ///< simulator only
+  SimPlantSettings plant;
+  bool clear_fault = false;
+};
+
+enum class LoopHealth : std::uint8_t { running, fault };
+
+enum class FaultReason : std::uint8_t {
+  none,
+  sensor_read,     ///< the driver's read failed or was out of range
+  actuator_write,  ///< the driver's write failed
+  overrun,         ///< the loop missed several deadlines in a row
+};
+
+const char* to_string(LoopHealth health);
+const char* to_string(FaultReason reason);
+
+/// What the real-time thread reports for every sample.
+struct LoopRecord {
+  Sample sample;
+  std::int64_t monotonic_ns = 0;     ///< CLOCK_MONOTONIC at the measurement
+  std::int64_t wake_latency_ns = 0;  ///< wake-up time minus the deadline: the jitter
+  std::int64_t compute_ns = 0;       ///< read + step + write
+  std::uint32_t missed_deadlines = 0;  ///< deadlines skipped after this sample
+  std::uint64_t applied_seq = 0;
+  LoopHealth health = LoopHealth::running;
+  FaultReason fault = FaultReason::none;
+  IoStatus io = IoStatus::ok;  ///< the driver status behind a sensor or actuator fault
+};
+
+struct RtOptions {
+  double period_s = 0.05;
+  /// Fault after this many consecutive overrunning samples, or one stall of this many periods.
+  int max_consecutive_overruns = 3;
+  bool try_realtime = true;  ///< SCHED_FIFO and mlockall when the process may
+  int priority = 80;         ///< SCHED_FIFO priority
+  std::size_t ring_capacity = 1 << 13;
+};
+
+/// What start() managed to get from the OS.
+struct RealtimeStatus {
+  bool sched_fifo = false;
+  bool memory_locked = false;
+  std::vector<std::string> warnings;  ///< one line each, printed at start-up
+};
+
+class RealtimeLoop {
+ public:
+  /// `sim` is the driver again when it is the simulator (for plant commands), else null.
+  RealtimeLoop(const LoopSettings& settings, Driver& driver, SimDriver* sim, const RtOptions& options);
+  ~RealtimeLoop();
+  RealtimeLoop(const RealtimeLoop&) = delete;
+  RealtimeLoop& operator=(const RealtimeLoop&) = delete;
+
+  /// Activates the driver and starts the thread. Throws DriverError if activation fails.
+  RealtimeStatus start();
+  /// Stops the thread; the driver is left deactivated at 0 V. Idempotent.
+  void stop();
+
+  /// From any thread. False when the queue is full (the command is not taken).
+  bool submit(const RtCommand& command);
+  /// The consumer side of the records (one consumer: the publisher).
+  SpscRing<LoopRecord>& records() { return ring_; }
+
+  [[nodiscard]] bool running() const { return running_.load(); }
+  [[nodiscard]] std::uint64_t dropped_records() const { return dropped_records_.load(); }
+  [[nodiscard]] const RtOptions& options() const { return options_; }
+
+  /// Test hook: the next sample sleeps this long inside the loop (a stalled loop).
+  void inject_stall_ns(std::int64_t ns) { stall_ns_.store(ns); }
+
+ private:
+  static void* thread_main(void* self);
+  void run();
+  void drain_commands();
+  void enter_fault(FaultReason reason, IoStatus io);
+
+  AnyLoop loop_;
+  Driver& driver_;
+  SimDriver* sim_;
+  RtOptions options_;
+  SpscRing<LoopRecord> ring_;
+
+  static constexpr std::size_t kQueueCapacity = 64;
+  std::mutex queue_mutex_;  ///< producers lock it; the real-time side only try_locks
+  std::array<RtCommand, kQueueCapacity> queue_{};
+  std::size_t queue_size_ = 0;
+
+  pthread_t thread_{};
+  bool thread_started_ = false;
+  std::atomic<bool> running_{false};
+  std::atomic<std::uint64_t> dropped_records_{0};
+  std::atomic<std::int64_t> stall_ns_{0};
+
+  // Real-time thread state.
+  std::uint64_t applied_seq_ = 0;
+  LoopHealth health_ = LoopHealth::running;
+  FaultReason fault_ = FaultReason::none;
+  IoStatus fault_io_ = IoStatus::ok;
+  int consecutive_overruns_ = 0;
+};
+
+}  // namespace selftune

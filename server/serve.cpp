@@ -1,0 +1,126 @@
+#include "server/serve.hpp"
+
+#include <arpa/inet.h>
+#include <signal.h>
+
+#include <cmath>
+#include <fstream>
+#include <iostream>
+#include <sstream>
+#include <thread>
+
+#include "drivers/sim/sim_driver.hpp"
+#include "server/cli.hpp"
+#include "server/driver_factory.hpp"
+#include "server/http_api.hpp"
+
+namespace selftune {
+
+using nlohmann::json;
+
+namespace {
+
+bool is_loopback(const std::string& address) {
+  if (address == "localhost" || address == "::1") return true;
+  in_addr v4{};
+  if (inet_pton(AF_INET, address.c_str(), &v4) == 1) return (ntohl(v4.s_addr) >> 24) == 127;
+  return false;
+}
+
+json read_json_file(const std::string& path) {
+  std::ifstream in(path);
+  if (!in) throw InputError("--config", "cannot open " + path);
+  std::stringstream buffer;
+  buffer << in.rdbuf();
+  try {
+    return json::parse(buffer.str());
+  } catch (const json::exception& e) {
+    throw InputError("--config", path + ": malformed JSON: " + e.what());
+  }
+}
+
+}  // namespace
+
+int serve_main(ServeArgs args) {
+  ServeOptions& options = args.options;
+  try {
+    if (!(std::isfinite(options.period_s) && options.period_s >= 0.0005 && options.period_s <= 1.0)) {
+      throw InputError("--period", "--period " + detail::format_value(options.period_s) + " must be in [0.0005, 1] s");
+    }
+    if (options.port < 0 || options.port > 65535) throw InputError("--port", "--port must be in [0, 65535]");
+    if (!is_loopback(options.bind) && options.token.empty()) {
+      throw InputError("--token", "binding " + options.bind +
+                                      " reaches beyond this machine: give --token so that writes need it");
+    }
+    if (options.driver != "sim" && options.driver != "comedi") {
+      throw InputError("--driver", "--driver \"" + options.driver + "\" must be sim or comedi");
+    }
+
+    // Settings: defaults, then the config file, then the command line's period.
+    json config = args.config_path.empty() ? json::object() : read_json_file(args.config_path);
+    json_detail::require_object(config, "--config");
+    json plant_part = config.contains("plant") ? config["plant"] : json::object();
+    json driver_part = config.contains(options.driver) ? config[options.driver] : json::object();
+    json loop_part = config;
+    for (const char* key : {"plant", "comedi", "sim"}) loop_part.erase(key);
+    if (!args.period_given && loop_part.contains("sample_time")) {
+      options.period_s = json_detail::get_number(loop_part["sample_time"], "sample_time");
+    }
+    loop_part["sample_time"] = options.period_s;
+    const LoopSettings settings = parse_settings_patch(loop_part, LoopSettings{}, SettingsScope::experiment);
+    std::optional<SimPlantSettings> plant;
+    if (options.driver == "sim") plant = parse_plant_patch(plant_part, SimPlantSettings{});
+
+    std::unique_ptr<Driver> driver = make_driver(options.driver, driver_part, plant, options.period_s);
+
+    // Signals go to the thread that waits for them, not to the loop or the HTTP threads.
+    sigset_t signals;
+    sigemptyset(&signals);
+    sigaddset(&signals, SIGINT);
+    sigaddset(&signals, SIGTERM);
+    pthread_sigmask(SIG_BLOCK, &signals, nullptr);
+    signal(SIGPIPE, SIG_IGN);
+
+    ControlServer server(options, settings, plant, std::move(driver));
+    const RealtimeStatus status = server.start();
+    for (const auto& warning : status.warnings) std::cerr << "selftune: " << warning << "\n";
+
+    httplib::Server http;
+    const std::size_t threads = options.max_stream_clients + 8;  // streams hold a thread each
+    http.new_task_queue = [threads] { return new httplib::ThreadPool(threads); };
+    install_http_api(http, server);
+    int port = options.port;
+    if (port == 0) {
+      port = http.bind_to_any_port(options.bind);
+    } else if (!http.bind_to_port(options.bind, port)) {
+      port = -1;
+    }
+    if (port < 0) {
+      server.stop();
+      std::cerr << "selftune: cannot listen on " << options.bind << ":" << options.port << "\n";
+      return kExitBadInput;
+    }
+    std::cout << "selftune: serving http://" << options.bind << ":" << port << "/ (driver " << options.driver
+              << ", period " << options.period_s << " s, logs in " << options.log_dir << ")" << std::endl;
+    std::thread http_thread([&http] { http.listen_after_bind(); });
+
+    int received = 0;
+    sigwait(&signals, &received);
+    std::cerr << "selftune: " << (received == SIGINT ? "SIGINT" : "SIGTERM") << ": output to 0 V, closing logs\n";
+    server.stop();  // the motor first
+    http.stop();
+    http_thread.join();
+    return kExitOk;
+  } catch (const InputError& e) {
+    std::cerr << "selftune serve: " << e.what() << "\n";
+    return kExitBadInput;
+  } catch (const DriverError& e) {
+    std::cerr << "selftune serve: " << e.what() << "\n";
+    return kExitBadInput;
+  } catch (const std::exception& e) {
+    std::cerr << "selftune serve: " << e.what() << "\n";
+    return kExitFailure;
+  }
+}
+
+}  // namespace selftune

@@ -1,0 +1,481 @@
+// Headless API tests: a real `selftune serve` process on a real port, driven over HTTP.
+#include <doctest/doctest.h>
+
+#include <fstream>
+#include <sstream>
+
+#include "server_process.hpp"
+
+using namespace selftune::testing;
+using nlohmann::json;
+
+namespace {
+
+json get_json(httplib::Client& c, const std::string& path) {
+  auto res = c.Get(path);
+  REQUIRE(res);
+  REQUIRE_MESSAGE(res->status == 200, path << " -> " << res->status << " " << res->body);
+  return json::parse(res->body);
+}
+
+httplib::Result post(httplib::Client& c, const std::string& path, const std::string& body) {
+  return c.Post(path, body, "application/json");
+}
+
+/// Waits until `predicate(state)` holds, up to `seconds`.
+template <typename P>
+json wait_for_state(httplib::Client& c, P predicate, double seconds) {
+  const auto deadline = std::chrono::steady_clock::now() + std::chrono::duration<double>(seconds);
+  json state;
+  while (std::chrono::steady_clock::now() < deadline) {
+    state = get_json(c, "/api/state");
+    if (predicate(state)) return state;
+    std::this_thread::sleep_for(std::chrono::milliseconds(50));
+  }
+  return state;
+}
+
+json wait_for_run(httplib::Client& c, int id, double seconds) {
+  const auto deadline = std::chrono::steady_clock::now() + std::chrono::duration<double>(seconds);
+  json run;
+  while (std::chrono::steady_clock::now() < deadline) {
+    run = get_json(c, "/api/runs/" + std::to_string(id));
+    if (run["state"] != "pending" && run["state"] != "recording") break;
+    std::this_thread::sleep_for(std::chrono::milliseconds(50));
+  }
+  return run;
+}
+
+struct Csv {
+  std::vector<std::string> comments;
+  std::vector<std::string> header;
+  std::vector<std::vector<std::string>> rows;
+};
+
+Csv parse_csv(const std::string& text) {
+  Csv csv;
+  std::istringstream in(text);
+  std::string line;
+  while (std::getline(in, line)) {
+    if (line.rfind("#", 0) == 0) {
+      csv.comments.push_back(line);
+      continue;
+    }
+    std::vector<std::string> fields;
+    std::stringstream ls(line);
+    for (std::string f; std::getline(ls, f, ',');) fields.push_back(f);
+    if (csv.header.empty()) csv.header = fields;
+    else csv.rows.push_back(fields);
+  }
+  return csv;
+}
+
+std::size_t column(const Csv& csv, const std::string& name) {
+  for (std::size_t i = 0; i < csv.header.size(); ++i) {
+    if (csv.header[i] == name) return i;
+  }
+  FAIL("no column " << name);
+  return 0;
+}
+
+}  // namespace
+
+TEST_CASE("health, state, config, metrics and the dashboard are served") {
+  ServerProcess server({"--period", "0.01", "--no-realtime"});
+  auto c = server.client();
+  const json health = get_json(*c, "/api/health");
+  CHECK(health["ok"] == true);
+  CHECK(health["driver"] == "sim");
+  CHECK(health["loop_running"] == true);
+
+  const json state = get_json(*c, "/api/state");
+  for (const char* key : {"sample", "status", "settings", "loop", "driver", "poles", "true_parameters"}) {
+    CHECK_MESSAGE(state.contains(key), key);
+  }
+  CHECK(state["loop"]["period_s"] == 0.01);
+  CHECK(state["status"]["mode"] == "pd");
+  CHECK(state["status"]["health"] == "running");
+  CHECK(state["true_parameters"]["b1"].get<double>() > 0);
+  CHECK(state["poles"]["desired_poles"].size() == 2);
+
+  const json config = get_json(*c, "/api/config");
+  CHECK(config["sample_time"] == 0.01);
+  CHECK(config["estimator"]["lambda"] == 0.95);
+  CHECK(config["plant"]["motor"]["Jm"] == 0.0019);
+
+  auto metrics = c->Get("/metrics");
+  REQUIRE(metrics);
+  CHECK(metrics->status == 200);
+  for (const char* name : {"selftune_loop_period_seconds 0.01", "selftune_loop_jitter_seconds{quantile=\"0.5\"}",
+                           "selftune_loop_jitter_seconds{quantile=\"0.99\"}", "selftune_loop_jitter_seconds{quantile=\"1\"}",
+                           "selftune_loop_overruns_total", "selftune_loop_compute_seconds", "selftune_stream_clients",
+                           "selftune_samples_total"}) {
+    CHECK_MESSAGE(metrics->body.find(name) != std::string::npos, name);
+  }
+
+  auto page = c->Get("/");
+  REQUIRE(page);
+  CHECK(page->status == 200);
+  CHECK(page->get_header_value("Content-Type").find("text/html") == 0);
+  CHECK(page->body.find("SelfTune") != std::string::npos);
+}
+
+TEST_CASE("a command is applied at a sample boundary and the loop follows it") {
+  ServerProcess server({"--period", "0.01", "--no-realtime"});
+  auto c = server.client();
+  auto res = post(*c, "/api/commands", R"({"setpoint": 1.0})");
+  REQUIRE(res);
+  REQUIRE(res->status == 200);
+  const json answer = json::parse(res->body);
+  CHECK(answer["applied"] == true);
+  CHECK(answer["settings"]["setpoint"] == 1.0);
+  const json state = wait_for_state(*c, [](const json& s) { return std::abs(s["sample"]["y"].get<double>() - 1.0) < 0.01; }, 5.0);
+  CHECK(state["sample"]["r"] == 1.0);
+  CHECK(std::abs(state["sample"]["y"].get<double>() - 1.0) < 0.01);
+  CHECK(state["applied_seq"].get<int>() >= answer["seq"].get<int>());
+
+  // An array is applied whole, in order, at one sample.
+  res = post(*c, "/api/commands", R"([{"mode": "off"}, {"setpoint": 0.5}, {"pd": {"kp": 1.0}}])");
+  REQUIRE(res->status == 200);
+  const json s = get_json(*c, "/api/state");
+  CHECK(s["status"]["mode"] == "off");
+  CHECK(s["settings"]["setpoint"] == 0.5);
+  CHECK(s["settings"]["pd"]["kp"] == 1.0);
+  CHECK(s["sample"]["u"] == 0.0);  // off: 0 V
+}
+
+TEST_CASE("PATCH /api/config changes settings and refuses what needs a restart") {
+  ServerProcess server({"--period", "0.01", "--no-realtime"});
+  auto c = server.client();
+  auto res = c->Patch("/api/config", R"({"pole_placement": {"zeta": 0.8, "form": "2dof"}, "plant": {"noise_std": 0.001}})",
+                      "application/json");
+  REQUIRE(res);
+  REQUIRE(res->status == 200);
+  json config = get_json(*c, "/api/config");
+  CHECK(config["pole_placement"]["zeta"] == 0.8);
+  CHECK(config["pole_placement"]["form"] == "2dof");
+  CHECK(config["plant"]["noise_std"] == 0.001);
+  for (const char* body : {R"({"sample_time": 0.02})", R"({"estimator": {"order": 3}})", R"({"reset_estimator": true})"}) {
+    res = c->Patch("/api/config", body, "application/json");
+    REQUIRE(res);
+    CHECK_MESSAGE(res->status == 400, body);
+  }
+  CHECK(get_json(*c, "/api/config") == config);
+}
+
+TEST_CASE("bad input gets a clear 4xx naming the field and changes nothing") {
+  ServerProcess server({"--period", "0.01", "--no-realtime"});
+  auto c = server.client();
+  const json before = get_json(*c, "/api/config");
+  struct Case {
+    std::string method, path, body;
+    int status;
+    std::string field;
+  };
+  const std::vector<Case> cases = {
+      {"POST", "/api/commands", "{not json", 400, ""},
+      {"POST", "/api/commands", "", 400, ""},
+      {"POST", "/api/commands", "[]", 400, ""},
+      {"POST", "/api/commands", "{}", 400, ""},
+      {"POST", "/api/commands", "42", 400, ""},
+      {"POST", "/api/commands", R"({"estimator": {"lambda": 2}})", 400, "estimator.lambda"},
+      {"POST", "/api/commands", R"({"estimator": {"lambda": "0.9"}})", 400, "estimator.lambda"},
+      {"POST", "/api/commands", R"({"estimator": {"delta": 0}})", 400, "estimator.delta"},
+      {"POST", "/api/commands", R"({"setpoint": 1e300})", 400, "setpoint"},
+      {"POST", "/api/commands", R"({"setpoint": 1e400})", 400, ""},
+      {"POST", "/api/commands", R"({"setpoint": null})", 400, "setpoint"},
+      {"POST", "/api/commands", R"({"setpoint": 1, "sepoint": 2})", 400, "sepoint"},
+      {"POST", "/api/commands", R"({"mode": "turbo"})", 400, "mode"},
+      {"POST", "/api/commands", R"({"prbs": {"amplitude": -1}})", 400, "prbs.amplitude"},
+      {"POST", "/api/commands", R"({"prbs": {"bits": 30}})", 400, "prbs.bits"},
+      {"POST", "/api/commands", R"({"pd": {"alpha": 1.5}})", 400, "pd.alpha"},
+      {"POST", "/api/commands", R"({"pole_placement": {"wn": 1000}})", 400, "pole_placement.wn"},
+      {"POST", "/api/commands", R"({"pole_placement": {"zeta": -1}})", 400, "pole_placement.zeta"},
+      {"POST", "/api/commands", R"({"voltage_limit": -5})", 400, "voltage_limit"},
+      {"POST", "/api/commands", R"({"plant": {"Jm": -1}})", 400, "plant.motor.Jm"},
+      {"POST", "/api/commands", R"({"clear_fault": "yes"})", 400, "clear_fault"},
+      {"POST", "/api/commands", R"([{"setpoint": 2}, {"pd": {"kp": "x"}}])", 400, "[1].pd.kp"},
+      {"PATCH", "/api/config", R"({"supervisor": {"gain_sign": 2}})", 400, "supervisor.gain_sign"},
+      {"PATCH", "/api/config", R"([1])", 400, ""},
+      {"POST", "/api/runs", R"({"kind": "sine"})", 400, "kind"},
+      {"POST", "/api/runs", R"({"kind": "step"})", 400, "to"},
+      {"POST", "/api/runs", R"({"kind": "step", "to": 1, "duration": -3})", 400, "duration"},
+      {"POST", "/api/runs", R"({"kind": "step", "to": 1, "color": "red"})", 400, "color"},
+      {"POST", "/api/runs", R"({"kind": "prbs", "amplitude": -1})", 400, "commands[0].prbs.amplitude"},
+  };
+  for (const auto& t : cases) {
+    httplib::Result res = t.method == "POST" ? post(*c, t.path, t.body) : c->Patch(t.path, t.body, "application/json");
+    REQUIRE(res);
+    INFO(t.method << " " << t.path << " " << t.body << " -> " << res->status << " " << res->body);
+    CHECK(res->status == t.status);
+    const json error = json::parse(res->body);
+    CHECK(error.contains("error"));
+    CHECK_FALSE(error["error"].get<std::string>().empty());
+    CHECK(error["field"] == t.field);
+  }
+  CHECK(get_json(*c, "/api/config") == before);
+  CHECK(get_json(*c, "/api/runs").empty());
+}
+
+TEST_CASE("wrong methods, unknown endpoints, bad run ids and huge bodies") {
+  ServerProcess server({"--period", "0.01", "--no-realtime"});
+  auto c = server.client();
+  auto res = c->Get("/api/commands");
+  REQUIRE(res);
+  CHECK(res->status == 405);
+  CHECK(res->get_header_value("Allow") == "POST");
+  res = c->Delete("/api/state");
+  CHECK(res->status == 405);
+  res = c->Get("/api/nothing");
+  CHECK(res->status == 404);
+  CHECK(json::parse(res->body).contains("error"));
+  for (const char* path : {"/api/runs/999", "/api/runs/999/log.csv", "/api/runs/abc", "/api/runs/1/../../etc/passwd",
+                           "/api/runs/%2e%2e/log.csv"}) {
+    res = c->Get(path);
+    REQUIRE(res);
+    CHECK_MESSAGE(res->status == 404, path);
+  }
+  for (const char* path : {"/../../../../etc/passwd", "/..%2f..%2f..%2fetc/passwd", "/%2e%2e/%2e%2e/etc/passwd"}) {
+    res = c->Get(path);
+    REQUIRE(res);
+    CHECK_MESSAGE((res->status == 400 || res->status == 404), path << " -> " << res->status);
+    CHECK(res->body.find("root:") == std::string::npos);
+  }
+  const std::string huge = "{\"setpoint\": 1, \"pad\": \"" + std::string(200000, 'x') + "\"}";
+  res = post(*c, "/api/commands", huge);
+  REQUIRE(res);
+  CHECK(res->status == 413);
+  CHECK(get_json(*c, "/api/config")["setpoint"] == 0.0);
+}
+
+TEST_CASE("the stream delivers every sample in order, in batches at about 20 Hz") {
+  ServerProcess server({"--period", "0.005", "--no-realtime"});
+  auto c = server.client();
+  std::string buffer;
+  const auto start = std::chrono::steady_clock::now();
+  const double seconds = 3.0;
+  c->Get("/api/stream", [&](const char* data, std::size_t length) {
+    buffer.append(data, length);
+    return std::chrono::steady_clock::now() - start < std::chrono::duration<double>(seconds);
+  });
+  int batches = 0, statuses = 0;
+  std::int64_t expected_n = -1, samples = 0;
+  std::size_t pos = 0;
+  while (true) {
+    const std::size_t end = buffer.find("\n\n", pos);
+    if (end == std::string::npos) break;
+    const std::string event = buffer.substr(pos, end - pos);
+    pos = end + 2;
+    const auto data_at = event.find("data: ");
+    if (data_at == std::string::npos) continue;
+    const json data = json::parse(event.substr(data_at + 6));
+    if (event.find("event: status") != std::string::npos) {
+      ++statuses;
+      CHECK(data.contains("status"));
+      continue;
+    }
+    REQUIRE(event.find("event: samples") != std::string::npos);
+    ++batches;
+    const std::int64_t n0 = data["n0"].get<std::int64_t>();
+    const auto count = data["count"].get<std::int64_t>();
+    if (expected_n >= 0) REQUIRE_MESSAGE(n0 == expected_n, "a gap or reordering in the stream");
+    expected_n = n0 + count;
+    samples += count;
+    CHECK(data["t"].size() == static_cast<std::size_t>(count));
+    CHECK(data["y"].size() == static_cast<std::size_t>(count));
+    CHECK(data["b1"].size() == static_cast<std::size_t>(count));
+    CHECK(data["wall_ms"].size() == static_cast<std::size_t>(count));
+  }
+  CHECK(statuses >= 1);  // the first event is the current state
+  // 20 Hz for 3 s, with slack for a shared machine.
+  CHECK(batches >= 40);
+  CHECK(batches <= 70);
+  // Every sample of 200 Hz arrives: about 600 in 3 s, none missing (checked above).
+  CHECK(samples >= 500);
+}
+
+TEST_CASE("a step run's log downloads as CSV and shows the position reaching the setpoint") {
+  ServerProcess server({"--period", "0.01", "--no-realtime"});
+  auto c = server.client();
+  auto res = post(*c, "/api/runs", R"({"kind": "step", "to": 1.0, "duration": 4})");
+  REQUIRE(res);
+  REQUIRE(res->status == 201);
+  const json started = json::parse(res->body);
+  const int id = started["id"];
+  CHECK(started["samples_wanted"] == 400);
+  // Only one run at a time.
+  res = post(*c, "/api/runs", R"({"kind": "prbs"})");
+  CHECK(res->status == 409);
+
+  const json run = wait_for_run(*c, id, 10.0);
+  REQUIRE(run["state"] == "done");
+  CHECK(run["samples"] == 400);
+  const json step = run["summary"]["step"];
+  CHECK(step["to"] == 1.0);
+
+  res = c->Get("/api/runs/" + std::to_string(id) + "/log.csv");
+  REQUIRE(res);
+  REQUIRE(res->status == 200);
+  CHECK(res->get_header_value("Content-Type").find("text/csv") == 0);
+  const Csv csv = parse_csv(res->body);
+  CHECK(csv.comments.size() >= 4);
+  REQUIRE(csv.header.size() == 17);
+  CHECK(csv.header[0] == "t");
+  CHECK(csv.rows.size() == 400);
+  for (const auto& row : csv.rows) REQUIRE(row.size() == 17);
+  const double final_y = std::stod(csv.rows.back()[column(csv, "y")]);
+  CHECK(std::abs(final_y - 1.0) < 0.02);
+  // The run's summary is computed from exactly these samples.
+  double peak = 0.0, last_outside = -1.0;
+  const double t0 = std::stod(csv.rows.front()[0]);
+  for (const auto& row : csv.rows) {
+    const double y = std::stod(row[column(csv, "y")]), t = std::stod(row[0]);
+    peak = std::max(peak, y);
+    if (std::abs(y - 1.0) > 0.02 * std::abs(1.0 - step["from"].get<double>())) last_outside = t;
+  }
+  CHECK(step["overshoot_pct"].get<double>() == doctest::Approx(100.0 * std::max(0.0, peak - 1.0) / (1.0 - step["from"].get<double>())));
+  CHECK(step["settling_time"].get<double>() == doctest::Approx(last_outside + 0.01 - t0));
+  CHECK(std::stod(csv.rows.front()[column(csv, "r")]) == 1.0);
+  // Sample times are consecutive: nothing lost between the loop and the file.
+  for (std::size_t i = 1; i < csv.rows.size(); ++i) {
+    REQUIRE(std::stod(csv.rows[i][0]) - std::stod(csv.rows[i - 1][0]) == doctest::Approx(0.01).epsilon(1e-6));
+  }
+  const json runs = get_json(*c, "/api/runs");
+  REQUIRE(runs.size() == 1);
+  CHECK(runs[0]["id"] == id);
+}
+
+TEST_CASE("identification with PRBS converges to the simulator's true values; off freezes the estimates") {
+  ServerProcess server({"--period", "0.005", "--no-realtime"});
+  auto c = server.client();
+  REQUIRE(post(*c, "/api/commands", R"({"setpoint": 1.0})")->status == 200);
+  std::this_thread::sleep_for(std::chrono::milliseconds(500));
+  json state = get_json(*c, "/api/state");
+  CHECK(state["sample"]["estimates"]["b1"] == 0.0);  // identification is off by default
+  REQUIRE(post(*c, "/api/commands", R"({"identification": true, "prbs": {"enabled": true}})")->status == 200);
+  const json truth = state["true_parameters"];
+  auto close_to_truth = [&truth](const json& s) {
+    for (const char* k : {"a1", "a2", "b1", "b2"}) {
+      const double est = s["sample"]["estimates"][k].get<double>(), tru = truth[k].get<double>();
+      if (std::abs(est - tru) > 0.01 * std::abs(tru)) return false;
+    }
+    return true;
+  };
+  state = wait_for_state(*c, close_to_truth, 15.0);
+  REQUIRE(close_to_truth(state));
+  CHECK(state["status"]["identification"] != "off");
+  REQUIRE(post(*c, "/api/commands", R"({"identification": false, "prbs": {"enabled": false}})")->status == 200);
+  const json frozen = get_json(*c, "/api/state")["sample"]["estimates"];
+  REQUIRE(post(*c, "/api/commands", R"({"setpoint": 2.0})")->status == 200);
+  std::this_thread::sleep_for(std::chrono::milliseconds(500));
+  state = get_json(*c, "/api/state");
+  CHECK(state["sample"]["estimates"] == frozen);
+  CHECK(state["status"]["identification"] == "off");
+  // And reset puts them back to theta0.
+  REQUIRE(post(*c, "/api/commands", R"({"reset_estimator": true})")->status == 200);
+  CHECK(get_json(*c, "/api/state")["sample"]["estimates"]["b1"] == 0.0);
+}
+
+TEST_CASE("a write token: reads are open, writes need Authorization: Bearer") {
+  ServerProcess server({"--period", "0.01", "--no-realtime", "--token", "s3cret"});
+  auto c = server.client();
+  CHECK(c->Get("/api/state")->status == 200);
+  auto res = post(*c, "/api/commands", R"({"setpoint": 1})");
+  REQUIRE(res);
+  CHECK(res->status == 401);
+  CHECK(res->get_header_value("WWW-Authenticate") == "Bearer");
+  httplib::Headers wrong = {{"Authorization", "Bearer nope"}};
+  CHECK(c->Post("/api/commands", wrong, R"({"setpoint": 1})", "application/json")->status == 401);
+  CHECK(c->Patch("/api/config", R"({"setpoint": 1})", "application/json")->status == 401);
+  CHECK(post(*c, "/api/runs", R"({"kind": "step", "to": 1})")->status == 401);
+  CHECK(get_json(*c, "/api/config")["setpoint"] == 0.0);
+  httplib::Headers right = {{"Authorization", "Bearer s3cret"}};
+  res = c->Post("/api/commands", right, R"({"setpoint": 1})", "application/json");
+  REQUIRE(res);
+  CHECK(res->status == 200);
+  CHECK(get_json(*c, "/api/config")["setpoint"] == 1.0);
+}
+
+TEST_CASE("start-up refusals: beyond loopback without a token, bad options, exit status 2") {
+  auto [status, out] = run_selftune("serve --bind 0.0.0.0 --port 0 --no-realtime");
+  CHECK(status == 2);
+  CHECK(out.find("--token") != std::string::npos);
+  std::tie(status, out) = run_selftune("serve --period 5 --port 0");
+  CHECK(status == 2);
+  CHECK(out.find("--period") != std::string::npos);
+  std::tie(status, out) = run_selftune("serve --driver quantum --port 0");
+  CHECK(status == 2);
+  std::tie(status, out) = run_selftune("serve --config /nonexistent.json --port 0");
+  CHECK(status == 2);
+  CHECK(out.find("cannot open") != std::string::npos);
+  // A missing Comedi device: one clear line at start-up.
+  const std::string dir = make_temp_dir("selftune-comedi");
+  std::ofstream(dir + "/rig.json") << R"({"comedi": {"device": "/dev/comedi-missing", "ai": {"aref": "diff"}}})";
+  std::tie(status, out) = run_selftune("serve --driver comedi --config " + dir + "/rig.json --port 0 --no-realtime");
+  CHECK(status == 2);
+  CHECK(out.find("cannot open /dev/comedi-missing: No such file or directory") != std::string::npos);
+  std::ofstream(dir + "/bad.json") << R"({"comedi": {"ai": {"aref": "diag"}}})";
+  std::tie(status, out) = run_selftune("serve --driver comedi --config " + dir + "/bad.json --port 0 --no-realtime");
+  CHECK(status == 2);
+  CHECK(out.find("comedi.ai.aref") != std::string::npos);
+  std::ofstream(dir + "/typo.json") << R"({"comedi": {"sensor_gian": 1}})";
+  std::tie(status, out) = run_selftune("serve --driver comedi --config " + dir + "/typo.json --port 0 --no-realtime");
+  CHECK(status == 2);
+  CHECK(out.find("unknown field comedi.sensor_gian") != std::string::npos);
+}
+
+TEST_CASE("too many stream clients get 503, not a starved API") {
+  ServerProcess server({"--period", "0.01", "--no-realtime", "--max-stream-clients", "2"});
+  std::atomic<bool> stop{false};
+  std::vector<std::thread> streams;
+  for (int i = 0; i < 2; ++i) {
+    streams.emplace_back([&server, &stop] {
+      auto c = server.client();
+      c->Get("/api/stream", [&](const char*, std::size_t) { return !stop.load(); });
+    });
+  }
+  auto c = server.client();
+  wait_for_state(*c, [](const json& s) { return s["stream_clients"] == 2; }, 5.0);
+  auto res = c->Get("/api/stream");
+  REQUIRE(res);
+  CHECK(res->status == 503);
+  CHECK(c->Get("/api/state")->status == 200);  // the API still answers
+  stop = true;
+  for (auto& t : streams) t.join();
+}
+
+TEST_CASE("SIGTERM: exit 0 within a second, the run's log is complete CSV") {
+  ServerProcess server({"--period", "0.005", "--no-realtime"});
+  auto c = server.client();
+  auto res = post(*c, "/api/runs", R"({"kind": "prbs", "duration": 60})");
+  REQUIRE(res->status == 201);
+  const int id = json::parse(res->body)["id"];
+  std::this_thread::sleep_for(std::chrono::milliseconds(1500));
+  const auto [status, seconds] = server.stop(SIGTERM);
+  CHECK(status == 0);
+  CHECK(seconds < 1.0);
+  const std::string dir = server.log_dir();
+  std::ifstream meta_in(dir + "/run-" + std::to_string(id) + ".json");
+  const json meta = json::parse(meta_in);
+  CHECK(meta["state"] == "interrupted");
+  std::ifstream log_in(dir + "/" + meta["log_file"].get<std::string>());
+  std::stringstream text;
+  text << log_in.rdbuf();
+  const Csv csv = parse_csv(text.str());
+  REQUIRE(csv.header.size() == 17);
+  CHECK(csv.rows.size() >= 200);  // about 300 samples in 1.5 s at 200 Hz
+  CHECK(static_cast<std::int64_t>(csv.rows.size()) == meta["samples"].get<std::int64_t>());
+  for (const auto& row : csv.rows) REQUIRE(row.size() == 17);
+  CHECK(text.str().back() == '\n');
+
+  // A new server starts cleanly on the same folder and lists the interrupted run.
+  ServerProcess again({"--period", "0.01", "--no-realtime"}, dir);
+  auto c2 = again.client();
+  const json runs = get_json(*c2, "/api/runs");
+  REQUIRE(runs.size() == 1);
+  CHECK(runs[0]["state"] == "interrupted");
+  CHECK(c2->Get("/api/runs/" + std::to_string(id) + "/log.csv")->status == 200);
+  res = post(*c2, "/api/runs", R"({"kind": "step", "to": 0.5, "duration": 0.5})");
+  REQUIRE(res->status == 201);
+  CHECK(json::parse(res->body)["id"] == id + 1);
+}
