@@ -31,7 +31,7 @@ run_case() {  # period load
     local spid=$!
     wrk -t1 -c4 -d"${seconds}s" "http://127.0.0.1:$port/api/state" >"$out.wrk" 2>&1 || true
     wait $spid
-    latency=$($py -c 'import json,sys; d=json.load(open(sys.argv[1])); print(f"{d[\"latency_ms_p95\"]} ms p95, {d[\"gaps\"]} gaps")' "$out.stream")
+    latency=$($py -c 'import json,sys; d=json.load(open(sys.argv[1])); print("%s ms p95, %s gaps, %s errors" % (d["latency_ms_p95"], d["gaps"], d["errors"]))' "$out.stream")
     reqs=$(grep -o 'Requests/sec: *[0-9.]*' "$out.wrk" | awk '{print $2}')
     latency="$latency; wrk ${reqs:-?} req/s"
   else

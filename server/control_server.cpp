@@ -145,13 +145,16 @@ void ControlServer::stop() {
 
 // ---- commands ----
 
-std::uint64_t ControlServer::submit_parsed(const ParsedCommand& command, bool clear_fault) {
+std::uint64_t ControlServer::submit_parsed(const ParsedCommand& command, const ServerActions& actions) {
   RtCommand rt;
   rt.seq = next_seq_;
   rt.loop = command.loop;
   rt.has_plant = command.plant.has_value();
   if (command.plant) rt.plant = *command.plant;
-  rt.clear_fault = clear_fault;
+  rt.clear_fault = actions.clear_fault;
+  rt.has_sensor_fault = actions.sensor_fault.has_value();
+  if (actions.sensor_fault) rt.sensor_fault = *actions.sensor_fault;
+  rt.stall_ns = static_cast<std::int64_t>(std::llround(actions.stall_s * 1e9));
   if (!rt_->submit(rt)) throw std::runtime_error("the loop's command queue is full; try again");
   ++next_seq_;
   settings_ = command.loop.settings;
@@ -161,12 +164,40 @@ std::uint64_t ControlServer::submit_parsed(const ParsedCommand& command, bool cl
 
 namespace {
 
-/// Takes the server's own action keys out of a command (or each element of an array).
-json strip_server_actions(const json& body, bool& clear_fault) {
-  auto strip_one = [&clear_fault](json element, const std::string& field) {
-    if (element.is_object() && element.contains("clear_fault")) {
-      if (json_detail::get_bool(element["clear_fault"], field + "clear_fault")) clear_fault = true;
+/// Takes the server's own action keys out of a command (or each element of an array):
+/// clear_fault, and with the simulator the fault injection {"inject": {"sensor", "stall"}}.
+template <typename Actions>
+json strip_server_actions(const json& body, Actions& actions, bool simulator) {
+  using namespace json_detail;
+  auto strip_one = [&actions, simulator](json element, const std::string& field) {
+    if (!element.is_object()) return element;
+    if (element.contains("clear_fault")) {
+      if (get_bool(element["clear_fault"], field + "clear_fault")) actions.clear_fault = true;
       element.erase("clear_fault");
+    }
+    if (element.contains("inject")) {
+      const std::string f = field + "inject";
+      if (!simulator) throw InputError(f, f + " is available only with the simulator driver");
+      const json& inject = element["inject"];
+      require_object(inject, f);
+      for (const auto& [key, value] : inject.items()) {
+        if (key == "sensor") {
+          const std::string text = get_string(value, f + ".sensor");
+          const auto fault = sensor_fault_from_string(text);
+          if (!fault) {
+            throw InputError(f + ".sensor", f + ".sensor \"" + text +
+                                                "\" must be none, read_error, nan, stuck or out_of_range");
+          }
+          actions.sensor_fault = *fault;
+        } else if (key == "stall") {
+          const double stall = get_number(value, f + ".stall");
+          if (!(stall > 0 && stall <= 10)) throw InputError(f + ".stall", f + ".stall must be in (0, 10] s");
+          actions.stall_s = stall;
+        } else {
+          unknown_key(f + "." + key);
+        }
+      }
+      element.erase("inject");
     }
     return element;
   };
@@ -182,16 +213,18 @@ json strip_server_actions(const json& body, bool& clear_fault) {
 }  // namespace
 
 ControlServer::CommandResult ControlServer::submit(const json& body, bool actions) {
-  bool clear_fault = false;
+  ServerActions server_actions;
   json command = body;
   if (actions) {
-    command = strip_server_actions(body, clear_fault);
+    command = strip_server_actions(body, server_actions, plant_.has_value());
   } else if (body.is_object()) {
-    for (const char* key : {"reset_estimator", "clear_fault"}) {
+    for (const char* key : {"reset_estimator", "clear_fault", "inject"}) {
       if (body.contains(key)) throw InputError(key, std::string(key) + " is a command: POST it to /api/commands");
     }
   }
-  const bool only_actions = clear_fault && ((command.is_object() && command.empty()) || (command.is_array() && command.empty()));
+  const bool any_action = server_actions.clear_fault || server_actions.sensor_fault || server_actions.stall_s > 0;
+  const bool only_actions =
+      any_action && ((command.is_object() && command.empty()) || (command.is_array() && command.empty()));
   std::uint64_t seq = 0;
   CommandResult result;
   {
@@ -202,7 +235,7 @@ ControlServer::CommandResult ControlServer::submit(const json& body, bool action
     } else {
       parsed = parse_command(command, settings_, plant_ ? &*plant_ : nullptr, SettingsScope::live);
     }
-    seq = submit_parsed(parsed, clear_fault);
+    seq = submit_parsed(parsed, server_actions);
     result.settings = to_json(settings_);
     if (plant_) result.settings["plant"] = to_json(*plant_);
   }
@@ -422,7 +455,7 @@ json ControlServer::start_run(const json& request) {
     std::lock_guard lock(settings_mutex_);
     const ParsedCommand parsed = parse_command(commands, settings_, plant_ ? &*plant_ : nullptr, SettingsScope::live,
                                                "commands");
-    run.start_seq = submit_parsed(parsed, false);
+    run.start_seq = submit_parsed(parsed, ServerActions{});
   }
   ++next_run_id_;
   runs_.push_back(run);
@@ -491,7 +524,7 @@ void ControlServer::finish_run(RunRecord& run, const std::string& state) {
   if (!run.end_command.is_null() && publishing_.load()) {
     try {
       std::lock_guard lock(settings_mutex_);
-      submit_parsed(parse_command(run.end_command, settings_, plant_ ? &*plant_ : nullptr), false);
+      submit_parsed(parse_command(run.end_command, settings_, plant_ ? &*plant_ : nullptr), ServerActions{});
     } catch (const std::exception&) {
       // The end command repeats a validated one; a full queue is retried by nobody: report it.
       run.summary["end_command_failed"] = true;

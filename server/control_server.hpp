@@ -100,7 +100,13 @@ class ControlServer {
   void finish_run(RunRecord& run, const std::string& state);
   void load_previous_runs();
   void save_run_meta(const RunRecord& run);
-  std::uint64_t submit_parsed(const ParsedCommand& command, bool clear_fault);
+  /// The server's own command keys, taken out before the loop's parser sees the rest.
+  struct ServerActions {
+    bool clear_fault = false;
+    std::optional<SensorFault> sensor_fault;  ///< simulator only
+    double stall_s = 0.0;                      ///< simulator only
+  };
+  std::uint64_t submit_parsed(const ParsedCommand& command, const ServerActions& actions);
   nlohmann::json state_locked();
   nlohmann::json run_json(const RunRecord& run) const;
 

@@ -1,5 +1,7 @@
 #include "server/http_api.hpp"
 
+#include <netinet/tcp.h>
+
 #include <chrono>
 #include <fstream>
 #include <sstream>
@@ -67,6 +69,13 @@ void method_not_allowed(httplib::Server& http, const std::string& pattern, const
 void install_http_api(httplib::Server& http, ControlServer& server) {
   const ServeOptions& options = server.options();
   http.set_payload_max_length(kMaxBodyBytes);
+  // TCP_NODELAY, inherited by the accepted sockets: without it Nagle's algorithm and delayed
+  // ACKs hold each keep-alive response ~40 ms (measured: 150 instead of thousands of req/s).
+  http.set_socket_options([](socket_t sock) {
+    httplib::default_socket_options(sock);
+    int one = 1;
+    setsockopt(sock, IPPROTO_TCP, TCP_NODELAY, &one, sizeof one);
+  });
   // A client that stops reading is given up on after this long, freeing its thread.
   http.set_write_timeout(2, 0);
   http.set_read_timeout(5, 0);

@@ -119,6 +119,8 @@ void RealtimeLoop::drain_commands() {
     const RtCommand& c = queue_[i];
     loop_.apply(c.loop);
     if (c.has_plant && sim_ != nullptr) sim_->set_plant(c.plant);
+    if (c.has_sensor_fault && sim_ != nullptr) sim_->set_sensor_fault(c.sensor_fault);
+    if (c.stall_ns > 0) stall_ns_.store(c.stall_ns);
     if (c.clear_fault) {
       health_ = LoopHealth::running;
       fault_ = FaultReason::none;

@@ -27,6 +27,10 @@ struct RtCommand {
   bool has_plant = false;  ///< simulator only
   SimPlantSettings plant;
   bool clear_fault = false;
+  // Fault injection, simulator only.
+  bool has_sensor_fault = false;
+  SensorFault sensor_fault = SensorFault::none;
+  std::int64_t stall_ns = 0;  ///< the loop sleeps this long inside the next sample
 };
 
 enum class LoopHealth : std::uint8_t { running, fault };
@@ -91,9 +95,6 @@ class RealtimeLoop {
   [[nodiscard]] bool running() const { return running_.load(); }
   [[nodiscard]] std::uint64_t dropped_records() const { return dropped_records_.load(); }
   [[nodiscard]] const RtOptions& options() const { return options_; }
-
-  /// Test hook: the next sample sleeps this long inside the loop (a stalled loop).
-  void inject_stall_ns(std::int64_t ns) { stall_ns_.store(ns); }
 
  private:
   static void* thread_main(void* self);

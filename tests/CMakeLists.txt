@@ -32,3 +32,4 @@ target_link_libraries(test_api PRIVATE PkgConfig::HTTPLIB nlohmann_json::nlohman
 add_dependencies(test_api selftune)
 
 add_subdirectory(drivers)
+add_subdirectory(browser)

@@ -1,10 +1,20 @@
 #pragma once
 // The simulator behind the driver interface, for `selftune serve` in real time.
 
+#include <limits>
+#include <optional>
+#include <string>
+
 #include "drivers/driver.hpp"
 #include "drivers/sim/sim_motor.hpp"
 
 namespace selftune {
+
+/// Sensor faults the simulator can be told to produce, to test the server's fault handling.
+enum class SensorFault { none, read_error, nan, stuck, out_of_range };
+
+const char* to_string(SensorFault fault);
+std::optional<SensorFault> sensor_fault_from_string(const std::string& text);
 
 class SimDriver final : public Driver {
  public:
@@ -21,7 +31,15 @@ class SimDriver final : public Driver {
   Reading read() override {
     if (started_) motor_.write(held_);
     started_ = true;
-    return {IoStatus::ok, motor_.read()};
+    switch (sensor_fault_) {
+      case SensorFault::none: break;
+      case SensorFault::read_error: return {IoStatus::io_error, 0.0};
+      case SensorFault::nan: return {IoStatus::ok, std::numeric_limits<double>::quiet_NaN()};
+      case SensorFault::stuck: return {IoStatus::ok, stuck_value_};
+      case SensorFault::out_of_range: return {IoStatus::out_of_range, 0.0};
+    }
+    stuck_value_ = motor_.read();
+    return {IoStatus::ok, stuck_value_};
   }
   /// Sets the voltage held from now on, like a DAC; repeated writes are harmless. Real-time safe.
   IoStatus write(double volts) override {
@@ -43,12 +61,16 @@ class SimDriver final : public Driver {
   /// Runtime plant change (recomputes the matrix exponential: fixed-size, no allocation).
   void set_plant(const SimPlantSettings& plant) { motor_.set_parameters(plant); }
   [[nodiscard]] const SimMotor& motor() const { return motor_; }
+  /// Real-time safe.
+  void set_sensor_fault(SensorFault fault) { sensor_fault_ = fault; }
 
  private:
   SimMotor motor_;
   bool active_ = false;
   bool started_ = false;
   double held_ = 0.0;
+  SensorFault sensor_fault_ = SensorFault::none;
+  double stuck_value_ = 0.0;  ///< the last good reading, repeated by a stuck sensor
 };
 
 }  // namespace selftune

@@ -479,3 +479,48 @@ TEST_CASE("SIGTERM: exit 0 within a second, the run's log is complete CSV") {
   REQUIRE(res->status == 201);
   CHECK(json::parse(res->body)["id"] == id + 1);
 }
+
+TEST_CASE("a failing sensor or a stalled loop: 0 V, fault reported, cleared by a command") {
+  ServerProcess server({"--period", "0.01", "--no-realtime"});
+  auto c = server.client();
+  REQUIRE(post(*c, "/api/commands", R"({"setpoint": 1.0})")->status == 200);
+  wait_for_state(*c, [](const json& s) { return std::abs(s["sample"]["y"].get<double>() - 1.0) < 0.05; }, 5.0);
+  REQUIRE(post(*c, "/api/commands", R"({"setpoint": 2.0, "inject": {"sensor": "read_error"}})")->status == 200);
+  json state = wait_for_state(*c, [](const json& s) { return s["status"]["health"] == "fault"; }, 2.0);
+  REQUIRE(state["status"]["health"] == "fault");
+  CHECK(state["status"]["fault"]["reason"] == "sensor_read");
+  CHECK(state["status"]["fault"]["io"] == "io_error");
+  CHECK(state["sample"]["u"] == 0.0);
+  CHECK(state["status"]["active"] == "off");
+  CHECK(get_json(*c, "/api/health")["health"] == "fault");
+  // Clearing while the sensor still fails faults again at once.
+  REQUIRE(post(*c, "/api/commands", R"({"clear_fault": true})")->status == 200);
+  std::this_thread::sleep_for(std::chrono::milliseconds(100));
+  CHECK(get_json(*c, "/api/state")["status"]["health"] == "fault");
+  // Sensor back, fault cleared: the loop resumes and reaches the setpoint.
+  REQUIRE(post(*c, "/api/commands", R"([{"inject": {"sensor": "none"}}, {"clear_fault": true}])")->status == 200);
+  state = wait_for_state(*c, [](const json& s) { return std::abs(s["sample"]["y"].get<double>() - 2.0) < 0.05; }, 5.0);
+  CHECK(state["status"]["health"] == "running");
+  CHECK(std::abs(state["sample"]["y"].get<double>() - 2.0) < 0.05);
+
+  // A NaN reading is a fault too, never a number sent on.
+  REQUIRE(post(*c, "/api/commands", R"({"inject": {"sensor": "nan"}})")->status == 200);
+  state = wait_for_state(*c, [](const json& s) { return s["status"]["health"] == "fault"; }, 2.0);
+  CHECK(state["status"]["fault"]["io"] == "not_finite");
+  CHECK(state["sample"]["u"] == 0.0);
+  REQUIRE(post(*c, "/api/commands", R"([{"inject": {"sensor": "none"}}, {"clear_fault": true}])")->status == 200);
+
+  // A loop stalled for 30 periods: counted as missed deadlines and a fault.
+  REQUIRE(post(*c, "/api/commands", R"({"inject": {"stall": 0.3}})")->status == 200);
+  state = wait_for_state(*c, [](const json& s) { return s["status"]["health"] == "fault"; }, 2.0);
+  CHECK(state["status"]["fault"]["reason"] == "overrun");
+  CHECK(state["loop"]["overruns"].get<int>() >= 29);
+  CHECK(state["sample"]["u"] == 0.0);
+  REQUIRE(post(*c, "/api/commands", R"({"clear_fault": true})")->status == 200);
+  state = wait_for_state(*c, [](const json& s) { return s["status"]["health"] == "running"; }, 2.0);
+  CHECK(state["status"]["health"] == "running");
+  // Injection is refused with a clear message when it makes no sense.
+  auto res = post(*c, "/api/commands", R"({"inject": {"sensor": "gremlins"}})");
+  CHECK(res->status == 400);
+  CHECK(json::parse(res->body)["field"] == "inject.sensor");
+}
