@@ -33,3 +33,6 @@ add_dependencies(test_api selftune)
 
 add_subdirectory(drivers)
 add_subdirectory(browser)
+if(EXISTS ${CMAKE_CURRENT_SOURCE_DIR}/fuzz/CMakeLists.txt)
+  add_subdirectory(fuzz)
+endif()
