@@ -84,6 +84,7 @@ class SelfTuningLoop {
     s.y = y;
     s.mode = settings_.mode;
     s.order = N;
+    s.held = hold_off;
     const bool y_ok = std::isfinite(y);
     const bool identify = settings_.identification && y_ok && !hold_off;
 

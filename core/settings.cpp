@@ -105,6 +105,20 @@ std::optional<ValidationError> LoopSettings::validate() const {
   if (auto e = check_range("supervisor.converge_tolerance", supervisor.converge_tolerance, 0.0, 1.0, false, true)) {
     return e;
   }
+  if (auto e = check_range("safety.position_min", safety.position_min, -1e4, 1e4, true, true)) return e;
+  if (auto e = check_range("safety.position_max", safety.position_max, -1e4, 1e4, true, true)) return e;
+  if (!(safety.position_min < safety.position_max)) {
+    return ValidationError{"safety.position_max", "safety.position_max " + detail::format_value(safety.position_max) +
+                                                      " must be above safety.position_min " +
+                                                      detail::format_value(safety.position_min)};
+  }
+  if (setpoint < safety.position_min || setpoint > safety.position_max) {
+    return ValidationError{"setpoint", "setpoint " + detail::format_value(setpoint) + " is outside the soft limits [" +
+                                           detail::format_value(safety.position_min) + ", " +
+                                           detail::format_value(safety.position_max) + "]"};
+  }
+  if (auto e = check_range("safety.max_rate", safety.max_rate, 0.0, 1e7, true, true)) return e;
+  if (auto e = check_range("safety.stuck_after", safety.stuck_after, 0.0, 3600.0, true, true)) return e;
   return std::nullopt;
 }
 

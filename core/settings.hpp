@@ -75,6 +75,18 @@ struct SupervisorConfig {
   double converge_tolerance = 0.05;
 };
 
+/// Limits the server checks every sample; crossing one is a fault (0 V until cleared).
+struct SafetyConfig {
+  double position_min = -1e4;  ///< soft limit, rad: a reading below it is a fault
+  double position_max = 1e4;   ///< soft limit, rad
+  /// Largest believable speed, rad/s: a reading that jumps by more than max_rate Ts from the
+  /// last one is a sensor fault (a noise burst, a glitch). 0 turns the check off.
+  double max_rate = 0.0;
+  /// A reading that does not change at all for this long while the output is saturated means
+  /// a stuck sensor or a stalled motor: a fault. s; 0 turns the check off.
+  double stuck_after = 0.0;
+};
+
 struct LoopSettings {
   double sample_time = 0.05;  ///< Ts, s, fixed once the loop runs
   double setpoint = 0.0;      ///< r, rad
@@ -86,6 +98,7 @@ struct LoopSettings {
   PdConfig pd;
   PolePlacementConfig pole_placement;
   SupervisorConfig supervisor;
+  SafetyConfig safety;
 
   /// Checks every field; the first error names its dotted path.
   [[nodiscard]] std::optional<ValidationError> validate() const;

@@ -198,6 +198,9 @@ int cli_main(int argc, char** argv) {
   serve->add_option("--web-dir", serve_args.options.web_dir, "Dashboard files to serve");
   serve->add_option("--max-stream-clients", serve_args.options.max_stream_clients, "Concurrent /api/stream clients");
   serve->add_flag("--no-realtime", no_realtime, "Do not ask for SCHED_FIFO and mlockall");
+  serve->add_option("--max-overruns", serve_args.options.max_overruns,
+                    "Overrunning samples in a row that put the loop in fault (default 3)")
+      ->check(CLI::Range(1, 1000000));
 
   try {
     app.parse(argc, argv);

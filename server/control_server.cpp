@@ -118,6 +118,8 @@ ControlServer::ControlServer(const ServeOptions& options, const LoopSettings& se
   RtOptions rt;
   rt.period_s = options.period_s;
   rt.try_realtime = options.try_realtime;
+  rt.cpu = options.rt_cpu;
+  rt.max_consecutive_overruns = options.max_overruns;
   rt_ = std::make_unique<RealtimeLoop>(settings, *driver_, dynamic_cast<SimDriver*>(driver_.get()), rt);
 }
 
@@ -403,7 +405,7 @@ void ControlServer::load_previous_runs() {
 json ControlServer::start_run(const json& request) {
   using namespace json_detail;
   require_object(request, "");
-  if (!request.contains("kind")) throw InputError("kind", "kind is missing: \"step\" or \"prbs\"");
+  if (!request.contains("kind")) throw InputError("kind", "kind is missing: \"step\", \"prbs\" or \"record\"");
   const std::string kind = get_string(request["kind"], "kind");
   double duration = kind == "prbs" ? 20.0 : 10.0;
   json start = json::object(), end = nullptr;
@@ -425,13 +427,13 @@ json ControlServer::start_run(const json& request) {
     start["prbs"] = {{"enabled", true}};
     if (amplitude) start["prbs"]["amplitude"] = *amplitude;
     end = {{"prbs", {{"enabled", false}}}};
-  } else {
-    throw InputError("kind", "kind \"" + kind + "\" must be \"step\" or \"prbs\"");
+  } else if (kind != "record") {  // record: log whatever happens, changing nothing
+    throw InputError("kind", "kind \"" + kind + "\" must be \"step\", \"prbs\" or \"record\"");
   }
   if (!(duration > 0 && duration <= 3600)) {
     throw InputError("duration", "duration " + detail::format_value(duration) + " must be in (0, 3600] s");
   }
-  json commands = json::array({start});
+  json commands = start.empty() ? json::array() : json::array({start});
   if (!extra.is_null()) {
     require_object(extra, "commands");
     commands.insert(commands.begin(), extra);  // the run's own keys win
@@ -453,8 +455,11 @@ json ControlServer::start_run(const json& request) {
   run.end_command = end;
   {
     std::lock_guard lock(settings_mutex_);
-    const ParsedCommand parsed = parse_command(commands, settings_, plant_ ? &*plant_ : nullptr, SettingsScope::live,
-                                               "commands");
+    ParsedCommand parsed;
+    parsed.loop.settings = settings_;  // a record run with no commands marks its start only
+    if (!commands.empty()) {
+      parsed = parse_command(commands, settings_, plant_ ? &*plant_ : nullptr, SettingsScope::live, "commands");
+    }
     run.start_seq = submit_parsed(parsed, ServerActions{});
   }
   ++next_run_id_;
@@ -485,10 +490,20 @@ void ControlServer::observe_runs(const std::vector<LoopRecord>& records) {
       run_log_ = std::make_unique<CsvLog>((fs::path(options_.log_dir) / run.log_file).string(), r.sample.order, comments);
       // The step starts from where the motor is, so the figures measure this step alone.
       run_steps_.emplace(run.kind == "step" ? r.sample.y : r.sample.r, options_.period_s);
+      run_in_fault_ = false;
       save_run_meta(run);
     }
     run_log_->write(r.sample);
     run_steps_->observe(r.sample);
+    // Faults are part of the run's record: where they began and why.
+    const bool faulted = r.health == LoopHealth::fault;
+    if (faulted && !run_in_fault_) {
+      if (!run.summary.contains("faults")) run.summary["faults"] = json::array();
+      run.summary["faults"].push_back({{"t", r.sample.t}, {"n", r.sample.n}, {"reason", to_string(r.fault)},
+                                       {"io", to_string(r.io)}});
+      save_run_meta(run);
+    }
+    run_in_fault_ = faulted;
     if (++run.samples_written >= run.samples_wanted) {
       run.summary["final_sample"] = sample_json(r.sample);
       finish_run(run, "done");

@@ -36,12 +36,14 @@ struct ServeOptions {
   bool try_realtime = true;
   std::size_t max_stream_clients = 64;
   double publish_hz = 20.0;  ///< stream batches per second, whatever the loop rate
+  int rt_cpu = -1;           ///< pin the loop thread to this CPU (-1: no pinning)
+  int max_overruns = 3;      ///< consecutive overrunning samples (or one stall of as many periods) that fault
 };
 
 /// A recorded run: a step or a PRBS identification, logged to its own CSV file.
 struct RunRecord {
   int id = 0;
-  std::string kind;  ///< "step" or "prbs"
+  std::string kind;  ///< "step", "prbs" or "record"
   nlohmann::json request;
   std::string state = "pending";  ///< pending, recording, done, interrupted
   std::uint64_t start_seq = 0;    ///< the command that starts it
@@ -140,6 +142,7 @@ class ControlServer {
   int next_run_id_ = 1;
   std::unique_ptr<CsvLog> run_log_;
   std::optional<StepTracker> run_steps_;
+  bool run_in_fault_ = false;
 
   std::thread publisher_;
   std::atomic<bool> publishing_{false};

@@ -14,7 +14,8 @@ namespace {
 
 void send_json(httplib::Response& res, int status, const json& body) {
   res.status = status;
-  res.set_content(body.dump(), "application/json");
+  // Replace invalid UTF-8 (an error message may quote the client's bytes) instead of throwing.
+  res.set_content(body.dump(-1, ' ', false, json::error_handler_t::replace), "application/json");
 }
 
 void send_error(httplib::Response& res, int status, const std::string& message, const std::string& field = "") {
@@ -81,6 +82,11 @@ void install_http_api(httplib::Server& http, ControlServer& server) {
   http.set_read_timeout(5, 0);
 
   http.set_pre_routing_handler([&options](const httplib::Request& req, httplib::Response& res) {
+    // No response compression: on a lab network it costs far more than it saves (cpp-httplib
+    // uses brotli at its slowest setting: ~250 ms of CPU per page load, and on every stream
+    // batch). httplib decides from this header when it writes the response; the Request it
+    // passes here is its own non-const object, so removing the header is well defined.
+    const_cast<httplib::Request&>(req).headers.erase("Accept-Encoding");
     if (!options.token.empty() && is_write(req.method)) {
       const std::string expected = "Bearer " + options.token;
       if (req.get_header_value("Authorization") != expected) {
@@ -133,7 +139,7 @@ void install_http_api(httplib::Server& http, ControlServer& server) {
     res.set_header("X-Accel-Buffering", "no");
     res.set_chunked_content_provider(
         "text/event-stream",
-        [client](std::size_t, httplib::DataSink& sink) {
+        [client, &server](std::size_t, httplib::DataSink& sink) {
           std::shared_ptr<const std::string> event;
           {
             std::unique_lock lock(client->mutex);
@@ -149,7 +155,9 @@ void install_http_api(httplib::Server& http, ControlServer& server) {
             static const std::string keepalive = ": keepalive\n\n";
             return sink.write(keepalive.data(), keepalive.size());
           }
-          return sink.write(event->data(), event->size());
+          if (sink.write(event->data(), event->size())) return true;
+          server.hub().count_failed_write();
+          return false;
         },
         [&server, client](bool) { server.hub().disconnect(client); });
   });

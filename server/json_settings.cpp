@@ -159,6 +159,14 @@ void read_pole_placement(const json& j, PolePlacementConfig& s, const std::strin
                {"min_rcond", number_into(s.min_rcond)}});
 }
 
+void read_safety(const json& j, SafetyConfig& s, const std::string& prefix) {
+  read_object(j, prefix,
+              {{"position_min", number_into(s.position_min)},
+               {"position_max", number_into(s.position_max)},
+               {"max_rate", number_into(s.max_rate)},
+               {"stuck_after", number_into(s.stuck_after)}});
+}
+
 void read_supervisor(const json& j, SupervisorConfig& s, const std::string& prefix) {
   read_object(j, prefix,
               {{"gain_sign", int_into(s.gain_sign)},
@@ -195,6 +203,7 @@ std::map<std::string, Setter> settings_setters(LoopSettings& s, SettingsScope sc
       {"pd", [&s](const json& v, const std::string& f) { read_pd(v, s.pd, f + "."); }},
       {"pole_placement", [&s](const json& v, const std::string& f) { read_pole_placement(v, s.pole_placement, f + "."); }},
       {"supervisor", [&s](const json& v, const std::string& f) { read_supervisor(v, s.supervisor, f + "."); }},
+      {"safety", [&s](const json& v, const std::string& f) { read_safety(v, s.safety, f + "."); }},
   };
 }
 
@@ -315,6 +324,11 @@ json to_json(const LoopSettings& s) {
        {{"gain_sign", s.supervisor.gain_sign},
         {"converge_window", s.supervisor.converge_window},
         {"converge_tolerance", s.supervisor.converge_tolerance}}},
+      {"safety",
+       {{"position_min", s.safety.position_min},
+        {"position_max", s.safety.position_max},
+        {"max_rate", s.safety.max_rate},
+        {"stuck_after", s.safety.stuck_after}}},
   };
 }
 

@@ -17,6 +17,9 @@ const char* to_string(FaultReason reason) {
     case FaultReason::sensor_read: return "sensor_read";
     case FaultReason::actuator_write: return "actuator_write";
     case FaultReason::overrun: return "overrun";
+    case FaultReason::soft_limit: return "soft_limit";
+    case FaultReason::sensor_jump: return "sensor_jump";
+    case FaultReason::sensor_stuck: return "sensor_stuck";
   }
   return "?";
 }
@@ -51,6 +54,12 @@ RealtimeStatus RealtimeLoop::start() {
   pthread_attr_t attr;
   pthread_attr_init(&attr);
   pthread_attr_setstacksize(&attr, 1 << 20);  // small and locked: no page faults in the loop
+  if (options_.cpu >= 0) {
+    cpu_set_t set;
+    CPU_ZERO(&set);
+    CPU_SET(options_.cpu, &set);
+    if (pthread_attr_setaffinity_np(&attr, sizeof set, &set) == 0) status.cpu = options_.cpu;
+  }
   int error = EPERM;
   if (options_.try_realtime) {
     sched_param param{};
@@ -126,6 +135,8 @@ void RealtimeLoop::drain_commands() {
       fault_ = FaultReason::none;
       fault_io_ = IoStatus::ok;
       consecutive_overruns_ = 0;
+      stuck_samples_ = 0;
+      last_y_ = NAN;  // a jump across the fault is not a new fault
     }
     applied_seq_ = c.seq;
   }
@@ -159,7 +170,27 @@ void RealtimeLoop::run() {
       enter_fault(FaultReason::sensor_read, reading.status == IoStatus::ok ? IoStatus::not_finite : reading.status);
       if (!std::isfinite(y) || reading.status != IoStatus::ok) y = NAN;
     }
+    const SafetyConfig& safety = loop_.settings().safety;
+    if (std::isfinite(y)) {
+      if (y < safety.position_min || y > safety.position_max) enter_fault(FaultReason::soft_limit, IoStatus::ok);
+      // Real time since the last reading: one period, plus any deadlines missed in between.
+      const double elapsed = options_.period_s * static_cast<double>(1 + missed_since_last_y_);
+      if (safety.max_rate > 0.0 && std::isfinite(last_y_) && std::abs(y - last_y_) > safety.max_rate * elapsed) {
+        enter_fault(FaultReason::sensor_jump, IoStatus::ok);
+      }
+    }
     record.sample = loop_.step(y, health_ == LoopHealth::fault);
+    if (safety.stuck_after > 0.0 && health_ == LoopHealth::running) {
+      stuck_samples_ = (record.sample.saturated && y == last_y_) ? stuck_samples_ + 1 : 0;
+      if (static_cast<double>(stuck_samples_) * options_.period_s >= safety.stuck_after) {
+        enter_fault(FaultReason::sensor_stuck, IoStatus::ok);
+        record.sample.held = true;  // this sample already goes out at 0 V (below)
+      }
+    }
+    if (std::isfinite(y)) {
+      last_y_ = y;
+      missed_since_last_y_ = 0;
+    }
     const double u = health_ == LoopHealth::fault ? 0.0 : record.sample.u;
     record.sample.u = u;
     const IoStatus written = driver_.write(u);
@@ -183,6 +214,7 @@ void RealtimeLoop::run() {
       ++missed;
     }
     record.missed_deadlines = missed;
+    missed_since_last_y_ += missed;
     if (sim_ != nullptr && missed > 0) sim_->hold_for_periods(missed);
     consecutive_overruns_ = missed > 0 ? consecutive_overruns_ + 1 : 0;
     if (consecutive_overruns_ >= options_.max_consecutive_overruns ||

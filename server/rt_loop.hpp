@@ -40,6 +40,9 @@ enum class FaultReason : std::uint8_t {
   sensor_read,     ///< the driver's read failed or was out of range
   actuator_write,  ///< the driver's write failed
   overrun,         ///< the loop missed several deadlines in a row
+  soft_limit,      ///< the position left [safety.position_min, safety.position_max]
+  sensor_jump,     ///< the reading jumped faster than safety.max_rate
+  sensor_stuck,    ///< saturated output, unchanging reading: stuck sensor or stalled motor
 };
 
 const char* to_string(LoopHealth health);
@@ -64,6 +67,9 @@ struct RtOptions {
   int max_consecutive_overruns = 3;
   bool try_realtime = true;  ///< SCHED_FIFO and mlockall when the process may
   int priority = 80;         ///< SCHED_FIFO priority
+  /// CPU the loop thread is pinned to (-1: not pinned). serve pins it to the last CPU and keeps
+  /// its other threads off that CPU, so HTTP and stream work cannot queue behind it.
+  int cpu = -1;
   std::size_t ring_capacity = 1 << 13;
 };
 
@@ -71,6 +77,7 @@ struct RtOptions {
 struct RealtimeStatus {
   bool sched_fifo = false;
   bool memory_locked = false;
+  int cpu = -1;  ///< the CPU the loop is pinned to, -1 if none
   std::vector<std::string> warnings;  ///< one line each, printed at start-up
 };
 
@@ -125,6 +132,9 @@ class RealtimeLoop {
   FaultReason fault_ = FaultReason::none;
   IoStatus fault_io_ = IoStatus::ok;
   int consecutive_overruns_ = 0;
+  double last_y_ = NAN;       ///< the last good reading, for the jump and stuck checks
+  std::int64_t stuck_samples_ = 0;
+  std::uint32_t missed_since_last_y_ = 0;
 };
 
 }  // namespace selftune

@@ -1,7 +1,9 @@
 #include "server/serve.hpp"
 
 #include <arpa/inet.h>
+#include <sched.h>
 #include <signal.h>
+#include <unistd.h>
 
 #include <cmath>
 #include <fstream>
@@ -80,6 +82,16 @@ int serve_main(ServeArgs args) {
     sigaddset(&signals, SIGTERM);
     pthread_sigmask(SIG_BLOCK, &signals, nullptr);
     signal(SIGPIPE, SIG_IGN);
+
+    // With two or more CPUs the loop gets the last one to itself: every other thread of the
+    // process (created after this) stays on the others.
+    const long cpus = sysconf(_SC_NPROCESSORS_ONLN);
+    if (options.try_realtime && cpus >= 2) {
+      cpu_set_t others;
+      CPU_ZERO(&others);
+      for (long i = 0; i + 1 < cpus; ++i) CPU_SET(static_cast<int>(i), &others);
+      if (sched_setaffinity(0, sizeof others, &others) == 0) options.rt_cpu = static_cast<int>(cpus - 1);
+    }
 
     ControlServer server(options, settings, plant, std::move(driver));
     const RealtimeStatus status = server.start();

@@ -58,6 +58,12 @@ class StreamHub {
     }
   }
 
+  /// A client whose connection failed (it vanished, or a write timed out): counted as dropped.
+  void count_failed_write() {
+    std::lock_guard lock(mutex_);
+    ++dropped_total_;
+  }
+
   /// Wakes every client so its connection ends.
   void shutdown() {
     std::lock_guard lock(mutex_);

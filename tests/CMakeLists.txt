@@ -4,12 +4,19 @@ include(doctest)
 add_library(selftune_test_main STATIC test_main.cpp)
 target_link_libraries(selftune_test_main PUBLIC doctest::doctest)
 
+# selftune_test(NAME [SERIAL] SOURCES...): a doctest binary, each TEST_CASE a ctest test.
+# SERIAL: its tests measure timing and run alone.
 function(selftune_test name)
-  add_executable(${name} ${ARGN})
+  cmake_parse_arguments(PARSE_ARGV 1 ARG "SERIAL" "" "")
+  add_executable(${name} ${ARG_UNPARSED_ARGUMENTS})
   target_link_libraries(${name} PRIVATE selftune_test_main selftune_warnings)
   target_compile_definitions(${name} PRIVATE SELFTUNE_SOURCE_DIR="${PROJECT_SOURCE_DIR}"
                                              SELFTUNE_BINARY="$<TARGET_FILE:selftune>")
-  doctest_discover_tests(${name} TEST_PREFIX "${name}: " PROPERTIES TIMEOUT 600)
+  set(serial FALSE)
+  if(ARG_SERIAL)
+    set(serial TRUE)
+  endif()
+  doctest_discover_tests(${name} TEST_PREFIX "${name}: " PROPERTIES TIMEOUT 600 RUN_SERIAL ${serial})
 endfunction()
 
 selftune_test(test_core
@@ -27,9 +34,14 @@ target_link_libraries(test_app PRIVATE selftune_app)
 add_dependencies(test_app selftune)
 
 # Headless API tests: real `selftune serve` processes on free ports, a real HTTP client.
-selftune_test(test_api server/test_api.cpp)
+selftune_test(test_api SERIAL server/test_api.cpp)
 target_link_libraries(test_api PRIVATE PkgConfig::HTTPLIB nlohmann_json::nlohmann_json Threads::Threads)
 add_dependencies(test_api selftune)
+
+# Reliability: malformed requests, injected faults, load, SIGKILL, memory.
+selftune_test(test_reliability SERIAL server/test_reliability.cpp)
+target_link_libraries(test_reliability PRIVATE PkgConfig::HTTPLIB nlohmann_json::nlohmann_json Threads::Threads)
+add_dependencies(test_reliability selftune)
 
 add_subdirectory(drivers)
 add_subdirectory(browser)

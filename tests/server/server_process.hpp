@@ -7,7 +7,7 @@
 #undef _res
 #include <nlohmann/json.hpp>
 #include <signal.h>
-#include <spawn.h>
+#include <sys/prctl.h>
 #include <sys/wait.h>
 #include <unistd.h>
 
@@ -77,15 +77,20 @@ class ServerProcess {
   void start(const std::vector<std::string>& argv) {
     int pipe_fds[2];
     REQUIRE(pipe(pipe_fds) == 0);
-    posix_spawn_file_actions_t actions;
-    posix_spawn_file_actions_init(&actions);
-    posix_spawn_file_actions_adddup2(&actions, pipe_fds[1], STDOUT_FILENO);
-    posix_spawn_file_actions_addclose(&actions, pipe_fds[0]);
     std::vector<char*> raw;
     for (const auto& a : argv) raw.push_back(const_cast<char*>(a.c_str()));
     raw.push_back(nullptr);
-    REQUIRE(posix_spawn(&pid_, raw[0], &actions, nullptr, raw.data(), environ) == 0);
-    posix_spawn_file_actions_destroy(&actions);
+    pid_ = fork();
+    REQUIRE(pid_ >= 0);
+    if (pid_ == 0) {
+      // The server dies with the test, even if the test crashes: no orphan holding ctest's pipes.
+      prctl(PR_SET_PDEATHSIG, SIGKILL);
+      dup2(pipe_fds[1], STDOUT_FILENO);
+      close(pipe_fds[0]);
+      close(pipe_fds[1]);
+      execv(raw[0], raw.data());
+      _exit(127);
+    }
     close(pipe_fds[1]);
     out_ = fdopen(pipe_fds[0], "r");
     char line[512];

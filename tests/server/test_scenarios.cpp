@@ -104,3 +104,21 @@ TEST_CASE("windup-guard: ten minutes without excitation, with noise: bounded, an
   CHECK(bad.max_p_trace > 1e8);
   CHECK(bad.max_abs_estimate > 10.0);
 }
+
+TEST_CASE("long-run: a simulated hour at 1 kHz with noise and no excitation stays bounded") {
+  const RunSummary s = run_experiment(shipped("long-run"));
+  CHECK(s.samples == 3'600'001);
+  CHECK(s.max_abs_u <= 10.0);
+  CHECK(s.max_abs_estimate < 10.0);
+  CHECK(s.max_p_trace <= 1e4 * 4 / 1e-3);  // never beyond the trace bound
+  CHECK(std::isfinite(s.final_p_trace));
+  CHECK(s.final_mode == "adaptive");
+  REQUIRE(s.steps.size() == 3);
+  for (int i : {1, 2}) {  // the steps after 30 and 60 minutes without excitation
+    INFO("step at " << s.steps[i].t);
+    CHECK(s.steps[i].overshoot_pct < 1.0);
+    REQUIRE(s.steps[i].settling_time);
+    CHECK(*s.steps[i].settling_time < 3.0);
+    CHECK(std::abs(s.steps[i].steady_state_error) < 1e-3);
+  }
+}

@@ -1,0 +1,206 @@
+// The controls: each form, toggle or button sends one API command and shows the answer.
+//
+// Inputs carry data-field, the command's dotted path ("estimator.lambda"), which is also the
+// setting's path in the server's settings: sync() writes the server's values into every input
+// the user is not editing. An input being edited is "dirty" until it is sent (or Esc).
+// A 400 answer names the field; the message is shown beside that input.
+
+import { sendCommand, startRun } from './api.js';
+
+const ANSWER_CLEAR_MS = 6000;
+
+export function getPath(obj, path) {
+  return path.split('.').reduce((o, k) => (o && typeof o === 'object' ? o[k] : undefined), obj);
+}
+
+function setPath(obj, path, value) {
+  const keys = path.split('.');
+  let o = obj;
+  for (const k of keys.slice(0, -1)) o = o[k] = o[k] || {};
+  o[keys[keys.length - 1]] = value;
+  return obj;
+}
+
+function inputValue(input) {
+  if (input.type === 'checkbox') return input.checked;
+  if (input.type === 'number') return input.value.trim() === '' ? null : Number(input.value);
+  return input.value;
+}
+
+function show(value) {
+  return typeof value === 'number' ? String(Number(value.toPrecision(12))) : String(value ?? '');
+}
+
+export class Controls {
+  /** onRunStarted(run) after a run was created. */
+  constructor(root, { onRunStarted = () => {} } = {}) {
+    this.root = root;
+    this.settings = null;
+    this.seq = -1;
+    this.onRunStarted = onRunStarted;
+    for (const form of root.querySelectorAll('form.cmd')) this.bindForm(form);
+    this.bindStop();
+  }
+
+  fieldInputs(form) { return [...form.querySelectorAll('input[data-field]')]; }
+
+  bindForm(form) {
+    for (const input of this.fieldInputs(form)) {
+      if (input.type === 'hidden') continue;
+      const error = document.createElement('span');
+      error.className = 'field-error';
+      error.id = `err-${form.id}-${input.dataset.field.replace(/\W/g, '-')}`;
+      error.setAttribute('aria-live', 'polite');
+      (input.closest('label') || input).after(error);
+      input.setAttribute('aria-describedby', error.id);
+      if (input.type === 'checkbox') {
+        input.addEventListener('change', async () => {
+          const cmd = setPath({}, input.dataset.field, input.checked);
+          input.dataset.pending = '1';  // no status event may flip it back meanwhile
+          try { await this.send(form, cmd, [input]); } finally { delete input.dataset.pending; }
+          if (this.settings) this.syncInput(input, this.settings);
+        });
+      } else {
+        if (form.dataset.kind === 'command') {
+          input.addEventListener('input', () => { input.dataset.dirty = '1'; input.classList.add('dirty'); });
+        }
+        input.addEventListener('keydown', (e) => {
+          if (e.key === 'Escape') { e.stopPropagation(); this.revert(input); }
+        });
+      }
+    }
+    for (const group of form.querySelectorAll('.seg[data-field]')) {
+      for (const button of group.querySelectorAll('button')) {
+        button.setAttribute('aria-pressed', 'false');
+        button.addEventListener('click', () => this.send(form, setPath({}, group.dataset.field, button.value), []));
+      }
+    }
+    for (const button of form.querySelectorAll('button[data-send]')) {
+      button.addEventListener('click', () => this.send(form, JSON.parse(button.dataset.send), []));
+    }
+    form.addEventListener('submit', (e) => {
+      e.preventDefault();
+      const inputs = this.fieldInputs(form).filter((i) => i.type !== 'checkbox');
+      const body = {};
+      for (const input of inputs) setPath(body, input.dataset.field, inputValue(input));
+      if (form.dataset.kind === 'run') this.run(form, body, inputs);
+      else this.send(form, body, inputs);
+    });
+  }
+
+  bindStop() {
+    const stop = document.getElementById('stop');
+    const clear = document.getElementById('clear-fault');
+    const answer = document.getElementById('stop-answer');
+    stop.addEventListener('click', () => this.send(null, { mode: 'off' }, [], answer, 'stopped: mode off, 0 V'));
+    clear.addEventListener('click', () => this.send(null, { clear_fault: true }, [], answer, 'fault cleared'));
+    // Esc anywhere but in a field or a dialog is the emergency stop.
+    document.addEventListener('keydown', (e) => {
+      if (e.key !== 'Escape' || e.defaultPrevented) return;
+      const t = e.target;
+      if (t.closest && (t.closest('dialog') || t.matches('input, select, textarea'))) return;
+      stop.click();
+    });
+  }
+
+  revert(input) {
+    delete input.dataset.dirty;
+    input.classList.remove('dirty');
+    this.clearError(input);
+    const answer = input.form && input.form.querySelector('.answer');
+    if (answer && answer.dataset.kind === 'error') this.answer(answer, '', '');
+    if (this.settings) this.syncInput(input, this.settings);
+  }
+
+  clearError(input) {
+    input.removeAttribute('aria-invalid');
+    const err = document.getElementById(input.getAttribute('aria-describedby'));
+    if (err) err.textContent = '';
+  }
+
+  answer(el, text, kind) {
+    if (!el) return;
+    clearTimeout(el.clearTimer);
+    el.textContent = text;
+    el.dataset.kind = kind;
+    if (kind === 'ok') el.clearTimer = setTimeout(() => { el.textContent = ''; }, ANSWER_CLEAR_MS);
+  }
+
+  /** Shows an error: beside the input the server's field names, else in the answer line. */
+  showError(form, err, inputs, answerEl) {
+    const field = (err.field || '').replace(/^\[\d+\]\.?/, '');
+    const scope = form || this.root;
+    const input = field && this.fieldInputs(scope).find((i) => i.dataset.field === field);
+    if (input && input.type !== 'hidden') {
+      input.setAttribute('aria-invalid', 'true');
+      const el = document.getElementById(input.getAttribute('aria-describedby'));
+      const now = this.settings && form && form.dataset.kind === 'command' ? getPath(this.settings, field) : undefined;
+      if (el) el.textContent = err.message + (now !== undefined ? ` (still ${show(now)})` : '');
+      this.answer(answerEl, `not applied (HTTP ${err.status})`, 'error');
+    } else {
+      this.answer(answerEl, `not applied: ${err.message}${err.status ? ` (HTTP ${err.status})` : ''}`, 'error');
+    }
+    for (const i of inputs) if (i.type === 'checkbox' && this.settings) this.syncInput(i, this.settings);
+  }
+
+  async send(form, command, inputs, answerEl = form && form.querySelector('.answer'), okText = 'applied') {
+    for (const i of inputs) this.clearError(i);
+    this.answer(answerEl, 'sending…', 'pending');
+    try {
+      const res = await sendCommand(command);
+      for (const i of inputs) { delete i.dataset.dirty; i.classList.remove('dirty'); }
+      this.answer(answerEl, `${okText}${res && res.seq !== undefined ? ` (#${res.seq})` : ''}`, 'ok');
+      if (res && res.settings) this.sync(res.settings, res.seq);
+      return res;
+    } catch (err) {
+      this.showError(form, err, inputs, answerEl);
+      return null;
+    }
+  }
+
+  async run(form, body, inputs) {
+    const answerEl = form.querySelector('.answer');
+    for (const i of inputs) this.clearError(i);
+    this.answer(answerEl, 'starting…', 'pending');
+    try {
+      const run = await startRun(body);
+      this.answer(answerEl, `run ${run.id} started (${run.kind}, ${run.samples_wanted} samples)`, 'ok');
+      this.onRunStarted(run);
+    } catch (err) {
+      this.showError(form, err, inputs, answerEl);
+    }
+  }
+
+  syncInput(input, settings) {
+    const v = getPath(settings, input.dataset.field);
+    if (v === undefined) return;
+    if (input.type === 'checkbox') input.checked = Boolean(v);
+    else if (input.value !== show(v)) input.value = show(v);
+  }
+
+  /** A new server (or a restart): its command numbers start again. */
+  resetSeq() { this.seq = -1; }
+
+  /**
+   * Writes the server's settings into every command input the user is not editing. `seq`
+   * (the server's applied_seq) keeps an answer that left before a newer one from winning.
+   */
+  sync(settings, seq) {
+    if (!settings) return;
+    if (Number.isFinite(seq)) {
+      if (seq < this.seq) return;
+      this.seq = seq;
+    }
+    this.settings = settings;
+    for (const form of this.root.querySelectorAll('form.cmd[data-kind="command"]')) {
+      for (const input of this.fieldInputs(form)) {
+        if (input.dataset.dirty || input.dataset.pending) continue;
+        this.syncInput(input, settings);
+      }
+      for (const group of form.querySelectorAll('.seg[data-field]')) {
+        const v = getPath(settings, group.dataset.field);
+        for (const b of group.querySelectorAll('button')) b.setAttribute('aria-pressed', String(b.value === v));
+      }
+    }
+  }
+}

@@ -1,0 +1,86 @@
+// The list of recorded runs (GET api/runs) with a download link for each log.
+
+import { getRuns, runLogUrl } from './api.js';
+import { fmt } from './plots.js';
+
+function cell(row, text) {
+  const td = row.insertCell();
+  td.textContent = text;
+  return td;
+}
+
+function result(run) {
+  const s = run.summary || {};
+  const parts = [];
+  if (s.step) {
+    const st = s.step;
+    parts.push(`overshoot ${fmt(st.overshoot_pct, '%', 3)}, settling ${fmt(st.settling_time, 's', 3)}, error ${fmt(st.steady_state_error, 'rad', 3)}`);
+  } else if (s.final_sample && s.final_sample.estimates) {
+    parts.push(Object.entries(s.final_sample.estimates).map(([k, v]) => `${k} ${fmt(v, '', 4)}`).join(', '));
+  }
+  if (Array.isArray(s.faults) && s.faults.length) {
+    const f = s.faults[0];
+    parts.push(`${s.faults.length} fault${s.faults.length > 1 ? 's' : ''} (first: ${f.reason} at ${fmt(f.t, 's')})`);
+  }
+  return parts.join('; ');
+}
+
+export class RunsList {
+  constructor(table) {
+    this.tbody = table.tBodies[0];
+    this.timer = 0;
+    this.loading = false;
+    this.again = false;
+    this.signature = '';
+  }
+
+  /** Fetches the list again; while a run is recording, keeps doing so every second. */
+  async refresh() {
+    if (this.loading) { this.again = true; return; }
+    this.loading = true;
+    let runs = null;
+    try { runs = await getRuns(); } catch { /* the stream shows the connection state */ }
+    this.loading = false;
+    if (runs) this.render(runs);
+    clearTimeout(this.timer);
+    if (this.again) { this.again = false; this.refresh(); return; }
+    const active = runs && runs.some((r) => r.state === 'pending' || r.state === 'recording');
+    if (active) this.timer = setTimeout(() => this.refresh(), 1000);
+  }
+
+  render(runs) {
+    const signature = JSON.stringify(runs.map((r) => [r.id, r.state, r.samples]));
+    if (signature === this.signature) return;
+    this.signature = signature;
+    const tbody = this.tbody;
+    while (tbody.rows.length) tbody.deleteRow(0);
+    if (!runs.length) {
+      const row = tbody.insertRow();
+      const td = cell(row, 'no runs yet');
+      td.colSpan = 6;
+      td.className = 'small';
+      return;
+    }
+    for (const run of runs.slice().sort((a, b) => b.id - a.id)) {
+      const row = tbody.insertRow();
+      row.dataset.runId = String(run.id);
+      row.dataset.state = run.state;
+      cell(row, String(run.id));
+      const req = run.request || {};
+      cell(row, run.kind === 'step' ? `step to ${fmt(req.to, 'rad')}, ${fmt(req.duration, 's')}`
+        : `${run.kind}, ${fmt(req.duration, 's')}${req.amplitude !== undefined ? `, ${fmt(req.amplitude, 'V')}` : ''}`);
+      cell(row, run.state).className = `run-state ${run.state}`;
+      cell(row, `${run.samples}/${run.samples_wanted}`);
+      cell(row, result(run)).className = 'small';
+      const link = cell(row, '');
+      if (run.samples > 0 || run.state === 'done' || run.state === 'interrupted') {
+        const a = document.createElement('a');
+        a.href = runLogUrl(run.id);
+        a.download = `run-${run.id}-${run.kind}.csv`;
+        a.textContent = 'CSV';
+        a.setAttribute('aria-label', `download the log of run ${run.id} (CSV)`);
+        link.appendChild(a);
+      }
+    }
+  }
+}

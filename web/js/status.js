@@ -1,0 +1,100 @@
+// The status panel: what the server says the loop is doing, with units.
+
+import { fmt } from './plots.js';
+
+const $ = (id) => document.getElementById(id);
+const us = (s) => (Number.isFinite(s) ? `${Math.round(s * 1e6)} µs` : '–');
+
+function set(id, text, state) {
+  const el = $(id);
+  if (!el) return;
+  if (el.textContent !== text) el.textContent = text;
+  if (state !== undefined) el.dataset.state = state; else delete el.dataset.state;
+}
+
+export class StatusPanel {
+  constructor() {
+    this.state = null;
+    this.estimateRows = '';
+  }
+
+  /** Renders a full state (GET api/state or a status event). */
+  render(state) {
+    this.state = state;
+    const st = state.status || {};
+    const loop = state.loop || {};
+    const settings = state.settings || {};
+    set('st-mode', st.mode ?? settings.mode ?? '–');
+    set('st-active', st.active ?? '–');
+    set('st-form', st.form ?? settings.pole_placement?.form ?? '–');
+    set('st-ident', st.identification ?? '–', st.identification);
+    set('st-converged', st.converged === undefined ? '–'
+      : `${st.converged ? 'yes' : 'no'}${st.estimate_valid === false ? ' (estimate not valid)' : ''}`,
+      st.converged ? 'ok' : undefined);
+    set('st-ptrace', fmt(st.p_trace));
+    set('st-excitation', fmt(st.excitation, 'V'));
+    const fault = st.fault;
+    set('st-fault', fault ? `${fault.reason}${fault.io && fault.io !== 'none' && fault.io !== 'ok' ? ` (${fault.io})` : ''}` : 'none',
+      fault ? 'bad' : 'ok');
+    const drv = state.driver || {};
+    set('st-driver', drv.name ? `${drv.name}: ${drv.description || ''}` : '–');
+    set('st-health', st.health ?? '–', st.health === 'running' ? 'ok' : st.health === 'fault' ? 'bad' : undefined);
+    set('st-period', Number.isFinite(loop.period_s)
+      ? `${fmt(loop.period_s, 's')} (${fmt(1 / loop.period_s, 'Hz', 4)})${loop.sched_fifo ? ', SCHED_FIFO' : ''}${loop.memory_locked ? ', mlockall' : ''}` : '–');
+    set('st-jitter', `${us(loop.jitter_p50_s)} / ${us(loop.jitter_p99_s)} / ${us(loop.jitter_max_s)}`);
+    set('st-compute', `${us(loop.compute_p50_s)} / ${us(loop.compute_max_s)}`);
+    set('st-overruns', Number.isFinite(loop.overruns) ? String(loop.overruns) : '–', loop.overruns > 0 ? 'warn' : undefined);
+    set('st-samples', Number.isFinite(loop.samples)
+      ? `${loop.samples}${loop.dropped_records ? `, ${loop.dropped_records} dropped` : ''}` : '–');
+
+    const badgeMode = $('badge-mode');
+    badgeMode.textContent = `mode ${st.mode ?? '–'} · active ${st.active ?? '–'}`;
+    badgeMode.dataset.state = st.mode === 'off' ? 'warn' : 'ok';
+    const badgeHealth = $('badge-health');
+    badgeHealth.textContent = fault ? `FAULT: ${fault.reason}` : (st.health ?? '–');
+    badgeHealth.dataset.state = fault ? 'bad' : 'ok';
+    document.getElementById('clear-fault').dataset.state = fault ? 'bad' : '';
+  }
+
+  /** Stream connection state and stream statistics. */
+  connection(stateName, batches, clients) {
+    const conn = $('conn');
+    conn.textContent = stateName;
+    conn.dataset.state = stateName;
+    set('st-stream', `${stateName}, ${batches} batches${Number.isFinite(clients) ? `, ${clients} clients` : ''}`,
+      stateName === 'connected' ? 'ok' : 'warn');
+  }
+
+  /** Newest values from the history and the estimates against the true values. */
+  live(history, latencyP50, latencyP95) {
+    set('st-latency', Number.isFinite(latencyP95) ? `${Math.round(latencyP50)} ms / ${Math.round(latencyP95)} ms` : '–');
+    if (!history.size) return;
+    const v = (n) => history.latest(n);
+    set('lt-t', fmt(v('t'), 's', 7));
+    set('lt-ry', `${fmt(v('r'), 'rad')} / ${fmt(v('y'), 'rad')}`);
+    set('lt-u', `${fmt(v('u'), 'V')} / ${fmt(v('prbs'), 'V')}`);
+    set('lt-e', fmt(v('e'), 'rad'));
+    const truth = (this.state && this.state.true_parameters) || {};
+    const names = ['a1', 'a2', 'a3', 'b1', 'b2', 'b3'].filter((n) => history.has(n));
+    const tbody = document.querySelector('#estimates tbody');
+    if (this.estimateRows !== names.join()) {
+      this.estimateRows = names.join();
+      tbody.innerHTML = names.map((n) =>
+        `<tr data-param="${n}"><th scope="row">${n}</th><td class="est"></td><td class="true"></td><td class="err"></td></tr>`).join('');
+    }
+    for (const row of tbody.rows) {
+      const n = row.dataset.param;
+      const est = v(n), tru = truth[n];
+      row.cells[1].textContent = fmt(est, '', 6);
+      row.cells[1].dataset.value = String(est);
+      row.cells[2].textContent = typeof tru === 'number' ? fmt(tru, '', 6) : 'n/a';
+      // Relative to the largest true value of its group (a or b), as the convergence test
+      // of the supervisor measures it: a true a3 of 1e-53 must not make a huge percentage.
+      const group = names.filter((m) => m[0] === n[0]).map((m) => Math.abs(truth[m])).filter(Number.isFinite);
+      const scale = group.length ? Math.max(...group) : NaN;
+      const rel = typeof tru === 'number' && scale > 0 ? (est - tru) / scale : NaN;
+      row.cells[3].textContent = Number.isFinite(rel) ? `${(Math.abs(rel) < 5e-5 ? 0 : rel * 100).toFixed(2)} %` : '–';
+      row.cells[3].dataset.state = Number.isFinite(rel) ? (Math.abs(rel) < 0.02 ? 'ok' : 'warn') : '';
+    }
+  }
+}
