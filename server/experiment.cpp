@@ -2,8 +2,6 @@
 
 #include <algorithm>
 #include <cmath>
-#include <fstream>
-#include <sstream>
 
 namespace selftune {
 
@@ -71,18 +69,6 @@ Experiment parse_experiment(const json& document) {
   return ex;
 }
 
-Experiment load_experiment(const std::string& path) {
-  std::ifstream in(path);
-  if (!in) throw InputError("file", "cannot open " + path);
-  std::stringstream buffer;
-  buffer << in.rdbuf();
-  json document;
-  try {
-    document = json::parse(buffer.str());
-  } catch (const json::exception& e) {  // syntax errors and numbers out of range (1e400)
-    throw InputError("file", path + ": malformed JSON: " + e.what());
-  }
-  return parse_experiment(document);
-}
+Experiment load_experiment(const std::string& path) { return parse_experiment(read_json_file(path, "file")); }
 
 }  // namespace selftune

@@ -1,7 +1,9 @@
 #include "server/json_settings.hpp"
 
 #include <cmath>
+#include <fstream>
 #include <functional>
+#include <sstream>
 #include <limits>
 #include <map>
 
@@ -275,6 +277,18 @@ SimPlantSettings parse_plant_patch(const json& patch, const SimPlantSettings& cu
   // Motor keys are reported under plant.motor. whichever form was used.
   if (auto error = p.validate(prefix)) throw InputError(error->field, error->message);
   return p;
+}
+
+json read_json_file(const std::string& path, const std::string& field) {
+  std::ifstream in(path);
+  if (!in) throw InputError(field, "cannot open " + path);
+  std::stringstream buffer;
+  buffer << in.rdbuf();
+  try {
+    return json::parse(buffer.str());
+  } catch (const json::exception& e) {  // syntax errors and numbers out of range (1e400)
+    throw InputError(field, path + ": malformed JSON: " + e.what());
+  }
 }
 
 json to_json(const MotorParams& m) {

@@ -53,6 +53,9 @@ LoopSettings parse_settings_patch(const nlohmann::json& patch, const LoopSetting
 SimPlantSettings parse_plant_patch(const nlohmann::json& patch, const SimPlantSettings& current,
                                    const std::string& prefix = "plant.");
 
+/// Reads and parses a JSON file; a missing file or malformed JSON is an InputError on `field`.
+nlohmann::json read_json_file(const std::string& path, const std::string& field);
+
 nlohmann::json to_json(const LoopSettings& settings);
 nlohmann::json to_json(const SimPlantSettings& plant);
 nlohmann::json to_json(const MotorParams& motor);

@@ -6,9 +6,7 @@
 #include <unistd.h>
 
 #include <cmath>
-#include <fstream>
 #include <iostream>
-#include <sstream>
 #include <thread>
 
 #include "drivers/sim/sim_driver.hpp"
@@ -29,18 +27,6 @@ bool is_loopback(const std::string& address) {
   return false;
 }
 
-json read_json_file(const std::string& path) {
-  std::ifstream in(path);
-  if (!in) throw InputError("--config", "cannot open " + path);
-  std::stringstream buffer;
-  buffer << in.rdbuf();
-  try {
-    return json::parse(buffer.str());
-  } catch (const json::exception& e) {
-    throw InputError("--config", path + ": malformed JSON: " + e.what());
-  }
-}
-
 }  // namespace
 
 int serve_main(ServeArgs args) {
@@ -59,7 +45,7 @@ int serve_main(ServeArgs args) {
     }
 
     // Settings: defaults, then the config file, then the command line's period.
-    json config = args.config_path.empty() ? json::object() : read_json_file(args.config_path);
+    json config = args.config_path.empty() ? json::object() : read_json_file(args.config_path, "--config");
     json_detail::require_object(config, "--config");
     json plant_part = config.contains("plant") ? config["plant"] : json::object();
     json driver_part = config.contains(options.driver) ? config[options.driver] : json::object();

@@ -117,6 +117,27 @@ class ServerProcess {
   std::string banner_;
 };
 
+/// GET `path`, which must answer 200 with JSON.
+inline nlohmann::json get_json(httplib::Client& c, const std::string& path) {
+  auto res = c.Get(path);
+  REQUIRE(res);
+  REQUIRE_MESSAGE(res->status == 200, path << " -> " << res->status << " " << res->body);
+  return nlohmann::json::parse(res->body);
+}
+
+/// Polls /api/state until `predicate(state)` holds or `seconds` pass; returns the last state.
+template <typename P>
+nlohmann::json wait_for_state(httplib::Client& c, P predicate, double seconds) {
+  const auto deadline = std::chrono::steady_clock::now() + std::chrono::duration<double>(seconds);
+  nlohmann::json state;
+  while (std::chrono::steady_clock::now() < deadline) {
+    state = get_json(c, "/api/state");
+    if (predicate(state)) return state;
+    std::this_thread::sleep_for(std::chrono::milliseconds(20));
+  }
+  return state;
+}
+
 /// Runs `selftune ARGS` to completion (for start-up failures); returns {status, stderr+stdout}.
 inline std::pair<int, std::string> run_selftune(const std::string& args) {
   const std::string command = std::string(SELFTUNE_BINARY) + " " + args + " 2>&1";

@@ -11,28 +11,8 @@ using nlohmann::json;
 
 namespace {
 
-json get_json(httplib::Client& c, const std::string& path) {
-  auto res = c.Get(path);
-  REQUIRE(res);
-  REQUIRE_MESSAGE(res->status == 200, path << " -> " << res->status << " " << res->body);
-  return json::parse(res->body);
-}
-
 httplib::Result post(httplib::Client& c, const std::string& path, const std::string& body) {
   return c.Post(path, body, "application/json");
-}
-
-/// Waits until `predicate(state)` holds, up to `seconds`.
-template <typename P>
-json wait_for_state(httplib::Client& c, P predicate, double seconds) {
-  const auto deadline = std::chrono::steady_clock::now() + std::chrono::duration<double>(seconds);
-  json state;
-  while (std::chrono::steady_clock::now() < deadline) {
-    state = get_json(c, "/api/state");
-    if (predicate(state)) return state;
-    std::this_thread::sleep_for(std::chrono::milliseconds(50));
-  }
-  return state;
 }
 
 json wait_for_run(httplib::Client& c, int id, double seconds) {

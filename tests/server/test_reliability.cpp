@@ -16,29 +16,10 @@ using nlohmann::json;
 
 namespace {
 
-json get_json(httplib::Client& c, const std::string& path) {
-  auto res = c.Get(path);
-  REQUIRE(res);
-  REQUIRE_MESSAGE(res->status == 200, path << " -> " << res->status);
-  return json::parse(res->body);
-}
-
 int post_status(httplib::Client& c, const std::string& path, const std::string& body) {
   auto res = c.Post(path, body, "application/json");
   REQUIRE(res);
   return res->status;
-}
-
-template <typename P>
-json wait_for(httplib::Client& c, P predicate, double seconds) {
-  const auto deadline = std::chrono::steady_clock::now() + std::chrono::duration<double>(seconds);
-  json state;
-  while (std::chrono::steady_clock::now() < deadline) {
-    state = get_json(c, "/api/state");
-    if (predicate(state)) return state;
-    std::this_thread::sleep_for(std::chrono::milliseconds(20));
-  }
-  return state;
 }
 
 std::vector<std::vector<std::string>> csv_rows(const std::string& text, std::vector<std::string>* header = nullptr) {
@@ -240,7 +221,7 @@ TEST_CASE("injected faults: 0 V within one sample, reported, logged, recovered o
   for (const auto& f : faults) {
     INFO("fault " << f.reason << " from " << f.inject);
     REQUIRE(post_status(*c, "/api/commands", f.inject) == 200);
-    json state = wait_for(*c, [](const json& s) { return s["status"]["health"] == "fault"; }, 10.0);
+    json state = wait_for_state(*c, [](const json& s) { return s["status"]["health"] == "fault"; }, 10.0);
     REQUIRE(state["status"]["health"] == "fault");
     CHECK(state["status"]["fault"]["reason"] == f.reason);
     CHECK(state["sample"]["u"] == 0.0);
@@ -248,14 +229,14 @@ TEST_CASE("injected faults: 0 V within one sample, reported, logged, recovered o
     if (f.reason == "soft_limit") {
       // Bring the simulated motor back inside the limits before clearing.
       REQUIRE(post_status(*c, "/api/commands", R"({"plant": {"load_torque": -0.05}})") == 200);
-      const json back = wait_for(*c, [](const json& s) { return s["sample"]["y"].get<double>() > -8.0; }, 10.0);
+      const json back = wait_for_state(*c, [](const json& s) { return s["sample"]["y"].get<double>() > -8.0; }, 10.0);
       REQUIRE(back["sample"]["y"].get<double>() > -8.0);
       REQUIRE(post_status(*c, "/api/commands", R"({"plant": {"load_torque": 0.0}})") == 200);
     }
     REQUIRE(post_status(*c, "/api/commands", R"({"clear_fault": true})") == 200);
-    state = wait_for(*c, [](const json& s) { return s["status"]["health"] == "running"; }, 5.0);
+    state = wait_for_state(*c, [](const json& s) { return s["status"]["health"] == "running"; }, 5.0);
     REQUIRE_MESSAGE(state["status"]["health"] == "running", state["status"].dump() << " y " << state["sample"]["y"]);
-    state = wait_for(*c, [](const json& s) { return std::abs(s["sample"]["u"].get<double>()) > 0.0; }, 5.0);
+    state = wait_for_state(*c, [](const json& s) { return std::abs(s["sample"]["u"].get<double>()) > 0.0; }, 5.0);
     CHECK(std::abs(state["sample"]["u"].get<double>()) > 0.0);  // the loop drives again
     ++survived;
   }
