@@ -7,13 +7,20 @@
 namespace selftune {
 
 std::optional<ValidationError> MotorParams::validate(const std::string& prefix) const {
+  // Wide but bounded: beyond these no servo exists, and the matrix exponential of such a model
+  // overflows (Kb = 1e30 and La = 5e-324 gave NaN plants when fuzzing).
   for (const auto& [name, value] : {std::pair{"La", La}, {"Ra", Ra}, {"Jm", Jm}, {"Kb", Kb}, {"Km", Km}}) {
-    if (auto error = detail::check_positive(prefix + name, value)) return error;
+    if (auto error = detail::check_range(prefix + name, value, 1e-9, 1e4, true, true)) return error;
   }
-  if (!std::isfinite(Bm) || Bm < 0) {
-    return ValidationError{prefix + "Bm", prefix + "Bm " + detail::format_value(Bm) + " must be finite and >= 0"};
-  }
+  if (auto error = detail::check_range(prefix + "Bm", Bm, 0.0, 1e4, true, true)) return error;
   return std::nullopt;
+}
+
+std::optional<ValidationError> validate_discretization(const MotorParams& motor, double Ts, const std::string& prefix) {
+  const DiscreteStateSpace d = discretize_zoh(motor, Ts);
+  if (d.Ad.allFinite() && d.Bd.allFinite() && d.Ed.allFinite()) return std::nullopt;
+  return ValidationError{prefix + "La", prefix.substr(0, prefix.size() - 1) + " cannot be simulated at Ts = " +
+                                            detail::format_value(Ts) + " s: its discretization is not finite"};
 }
 
 MotorStateSpace motor_state_space(const MotorParams& m) {

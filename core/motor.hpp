@@ -50,6 +50,11 @@ struct DiscreteStateSpace {
 /// scaling and squaring). Not real-time safe in general: call it between samples.
 DiscreteStateSpace discretize_zoh(const MotorParams& motor, double Ts);
 
+/// Fails if the exact discretization at Ts is not finite (a motor too stiff to simulate).
+/// Not real-time safe (matrix exponential).
+std::optional<ValidationError> validate_discretization(const MotorParams& motor, double Ts,
+                                                       const std::string& prefix = "plant.motor.");
+
 /// Discrete transfer function from voltage to angle, paper eq 2:
 /// (b1 z^-1 + b2 z^-2 + b3 z^-3) / (1 + a1 z^-1 + a2 z^-2 + a3 z^-3).
 struct DiscreteModel {

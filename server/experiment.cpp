@@ -9,6 +9,7 @@ using nlohmann::json;
 using namespace json_detail;
 
 Experiment parse_experiment(const json& document) {
+  check_depth(document);
   require_object(document, "");
   Experiment ex;
   json settings_part = json::object();
@@ -31,6 +32,7 @@ Experiment parse_experiment(const json& document) {
   }
   ex.settings = parse_settings_patch(settings_part, LoopSettings{}, SettingsScope::experiment);
   const double Ts = ex.settings.sample_time;
+  check_plant_at(ex.plant, Ts, "plant.");
   if (!(ex.duration >= Ts && ex.duration <= 1e6)) {
     throw InputError("duration", "duration " + detail::format_value(ex.duration) + " must be in [sample_time, 1e6] s");
   }

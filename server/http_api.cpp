@@ -25,10 +25,10 @@ void send_error(httplib::Response& res, int status, const std::string& message, 
 /// Parses the request body as JSON; answers 400 and returns false if it is not.
 bool parse_body(const httplib::Request& req, httplib::Response& res, json& out) {
   try {
-    out = json::parse(req.body);
+    out = parse_json_text(req.body);
     return true;
-  } catch (const json::exception& e) {
-    send_error(res, 400, std::string("malformed JSON: ") + e.what(), "");
+  } catch (const InputError& e) {
+    send_error(res, 400, e.what(), e.field());
     return false;
   }
 }

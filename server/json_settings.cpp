@@ -27,6 +27,15 @@ double get_number(const json& value, const std::string& field) {
 }
 
 int get_int(const json& value, const std::string& field) {
+  // is_number_integer() is true for unsigned values too, and get<int64_t>() would wrap
+  // 18446744073709551615 to -1: unsigned ones are checked on their own (found by fuzzing).
+  if (value.is_number_unsigned()) {
+    const auto v = value.get<std::uint64_t>();
+    if (v > static_cast<std::uint64_t>(std::numeric_limits<int>::max())) {
+      throw InputError(field, field + " " + value.dump() + " is out of range");
+    }
+    return static_cast<int>(v);
+  }
   if (value.is_number_integer()) {
     const auto v = value.get<std::int64_t>();
     if (v < std::numeric_limits<int>::min() || v > std::numeric_limits<int>::max()) {
@@ -34,7 +43,6 @@ int get_int(const json& value, const std::string& field) {
     }
     return static_cast<int>(v);
   }
-  if (value.is_number_unsigned()) throw InputError(field, field + " " + value.dump() + " is out of range");
   if (value.is_number_float()) {
     const double v = value.get<double>();
     if (std::isfinite(v) && v == std::floor(v) && std::abs(v) < 2e9) return static_cast<int>(v);
@@ -60,6 +68,25 @@ void require_object(const json& value, const std::string& field) {
 }
 
 void unknown_key(const std::string& field) { throw InputError(field, "unknown field " + field); }
+
+void check_depth(const json& value, std::size_t max_depth) {
+  std::vector<std::pair<const json*, std::size_t>> pending = {{&value, 1}};
+  while (!pending.empty()) {
+    const auto [node, depth] = pending.back();
+    pending.pop_back();
+    if (!node->is_structured()) continue;
+    if (depth > max_depth) {
+      throw InputError("", "input nested deeper than " + std::to_string(max_depth) + " levels");
+    }
+    for (const auto& child : *node) pending.emplace_back(&child, depth + 1);
+  }
+}
+
+void check_plant_at(const SimPlantSettings& plant, double Ts, const std::string& prefix) {
+  if (auto error = validate_discretization(plant.motor, Ts, prefix + "motor.")) {
+    throw InputError(error->field, error->message);
+  }
+}
 
 }  // namespace json_detail
 
@@ -112,6 +139,11 @@ void read_estimator(const json& j, EstimatorSettings& s, SettingsScope scope, co
                {"theta0",
                 [&](const json& v, const std::string& f) {
                   if (!v.is_array()) throw InputError(f, f + " must be an array of numbers");
+                  // "order" sorts first and is not validated yet: an order of 4 must not size
+                  // the copy into the 6-entry array (found by fuzzing).
+                  if (s.order != 2 && s.order != 3) {
+                    throw InputError(prefix + "order", prefix + "order " + std::to_string(s.order) + " must be 2 or 3");
+                  }
                   const std::size_t expected = 2 * static_cast<std::size_t>(s.order);
                   if (v.size() != expected) {
                     throw InputError(f, f + " must have " + std::to_string(expected) + " entries [a1..aN, b1..bN] for order " +
@@ -231,6 +263,7 @@ void apply_one_command(const json& j, ParsedCommand& out, const SimPlantSettings
 
 ParsedCommand parse_command(const json& command, const LoopSettings& current, const SimPlantSettings* plant,
                             SettingsScope scope, const std::string& prefix) {
+  check_depth(command);
   ParsedCommand out;
   out.loop.settings = current;
   if (command.is_array()) {
@@ -244,11 +277,13 @@ ParsedCommand parse_command(const json& command, const LoopSettings& current, co
     apply_one_command(command, out, plant, scope, prefix);
   }
   validate_or_throw(out.loop.settings, prefix);
+  if (out.plant) check_plant_at(*out.plant, out.loop.settings.sample_time, prefix + "plant.");
   return out;
 }
 
 LoopSettings parse_settings_patch(const json& patch, const LoopSettings& current, SettingsScope scope,
                                   const std::string& prefix) {
+  check_depth(patch);
   LoopSettings s = current;
   read_object(patch, prefix, settings_setters(s, scope));
   validate_or_throw(s, prefix);
@@ -270,7 +305,8 @@ SimPlantSettings parse_plant_patch(const json& patch, const SimPlantSettings& cu
   setters["load_torque"] = number_into(p.load_torque);
   setters["initial_angle"] = number_into(p.initial_angle);
   setters["seed"] = [&p](const json& v, const std::string& f) {
-    if (!v.is_number_integer() || v.get<std::int64_t>() < 0) throw InputError(f, f + " must be an integer >= 0");
+    // nlohmann stores every non-negative integer as unsigned: anything else is negative or not an integer.
+    if (!v.is_number_unsigned()) throw InputError(f, f + " must be an integer >= 0");
     p.seed = v.get<std::uint64_t>();
   };
   read_object(patch, prefix, setters);
@@ -279,15 +315,32 @@ SimPlantSettings parse_plant_patch(const json& patch, const SimPlantSettings& cu
   return p;
 }
 
+json parse_json_text(const std::string& text, const std::string& field) {
+  constexpr int kMaxDepth = 32;
+  bool too_deep = false;
+  const json::parser_callback_t limit = [&too_deep](int depth, json::parse_event_t, json&) {
+    if (depth > kMaxDepth) too_deep = true;
+    return !too_deep;  // stop keeping values once too deep; the result is refused below
+  };
+  json value;
+  try {
+    value = json::parse(text, limit);
+  } catch (const json::exception& e) {  // syntax errors and numbers out of range (1e400)
+    throw InputError(field, std::string("malformed JSON: ") + e.what());
+  }
+  if (too_deep) throw InputError(field, "input nested deeper than " + std::to_string(kMaxDepth) + " levels");
+  return value;
+}
+
 json read_json_file(const std::string& path, const std::string& field) {
   std::ifstream in(path);
   if (!in) throw InputError(field, "cannot open " + path);
   std::stringstream buffer;
   buffer << in.rdbuf();
   try {
-    return json::parse(buffer.str());
-  } catch (const json::exception& e) {  // syntax errors and numbers out of range (1e400)
-    throw InputError(field, path + ": malformed JSON: " + e.what());
+    return parse_json_text(buffer.str(), field);
+  } catch (const InputError& e) {
+    throw InputError(field, path + ": " + e.what());
   }
 }
 

@@ -53,6 +53,10 @@ LoopSettings parse_settings_patch(const nlohmann::json& patch, const LoopSetting
 SimPlantSettings parse_plant_patch(const nlohmann::json& patch, const SimPlantSettings& current,
                                    const std::string& prefix = "plant.");
 
+/// Parses JSON text, refusing syntax errors, numbers out of range and nesting deeper than
+/// check_depth allows without building the deep value. Throws InputError on `field`.
+nlohmann::json parse_json_text(const std::string& text, const std::string& field = "");
+
 /// Reads and parses a JSON file; a missing file or malformed JSON is an InputError on `field`.
 nlohmann::json read_json_file(const std::string& path, const std::string& field);
 
@@ -68,6 +72,12 @@ bool get_bool(const nlohmann::json& value, const std::string& field);
 std::string get_string(const nlohmann::json& value, const std::string& field);
 void require_object(const nlohmann::json& value, const std::string& field);
 [[noreturn]] void unknown_key(const std::string& field);
+/// Refuses input nested deeper than `max_depth` before anything copies it: copying and dumping
+/// nlohmann values recurse, and a 64 KiB body of '[' overflowed the stack (found by fuzzing).
+/// Iterative. Throws InputError.
+void check_depth(const nlohmann::json& value, std::size_t max_depth = 32);
+/// Fails unless the simulator can discretize `plant` at Ts. Throws InputError.
+void check_plant_at(const SimPlantSettings& plant, double Ts, const std::string& prefix);
 }  // namespace json_detail
 
 }  // namespace selftune

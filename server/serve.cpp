@@ -57,7 +57,10 @@ int serve_main(ServeArgs args) {
     loop_part["sample_time"] = options.period_s;
     const LoopSettings settings = parse_settings_patch(loop_part, LoopSettings{}, SettingsScope::experiment);
     std::optional<SimPlantSettings> plant;
-    if (options.driver == "sim") plant = parse_plant_patch(plant_part, SimPlantSettings{});
+    if (options.driver == "sim") {
+      plant = parse_plant_patch(plant_part, SimPlantSettings{});
+      json_detail::check_plant_at(*plant, options.period_s, "plant.");
+    }
 
     std::unique_ptr<Driver> driver = make_driver(options.driver, driver_part, plant, options.period_s);
 

@@ -38,7 +38,12 @@ void SimMotor::set_parameters(const SimPlantSettings& settings) {
   const bool new_motor = settings.motor.La != settings_.motor.La || settings.motor.Ra != settings_.motor.Ra ||
                          settings.motor.Jm != settings_.motor.Jm || settings.motor.Bm != settings_.motor.Bm ||
                          settings.motor.Kb != settings_.motor.Kb || settings.motor.Km != settings_.motor.Km;
-  if (new_motor) plant_ = discretize_zoh(settings.motor, Ts_);
+  if (new_motor) {
+    const DiscreteStateSpace next = discretize_zoh(settings.motor, Ts_);
+    // Callers validate first (validate_discretization); this keeps a NaN plant out regardless.
+    if (!(next.Ad.allFinite() && next.Bd.allFinite() && next.Ed.allFinite())) return;
+    plant_ = next;
+  }
   if (settings.seed != settings_.seed) rng_.seed(settings.seed);
   settings_ = settings;
 }

@@ -114,3 +114,14 @@ TEST_CASE("every shipped experiment file parses") {
   }
   CHECK(count >= 4);
 }
+
+TEST_CASE("experiments the fuzzer found: refused cleanly") {
+  std::string deep = R"({"extra": )";
+  for (int i = 0; i < 50; ++i) deep += '[';
+  for (int i = 0; i < 50; ++i) deep += ']';
+  deep += "}";
+  CHECK(refused(deep) == "");  // too deep: refused before the unknown key is even looked at
+  CHECK(refused(R"({"duration": 2, "plant": {"La": 5e-324}, "events": [{"t": 1, "plant": {"Kb": 1e30}}]})") ==
+        "plant.motor.La");
+  CHECK(refused(R"({"duration": 2, "events": [{"t": 1, "plant": {"Kb": 1e30}}]})") == "events[0].plant.motor.Kb");
+}

@@ -174,3 +174,27 @@ TEST_CASE("settings round-trip through JSON") {
   p.noise_std = 0.002;
   CHECK(to_json(parse_plant_patch(to_json(p), SimPlantSettings{})) == to_json(p));
 }
+
+TEST_CASE("inputs the fuzzer found: refused cleanly") {
+  // 2^64 - 1 must not wrap to -1 and pass as a valid gain sign.
+  refused(json::parse(R"({"supervisor": {"gain_sign": 18446744073709551615}})"), "supervisor.gain_sign");
+  refused(json::parse(R"({"prbs": {"bits": 18446744073709551615}})"), "prbs.bits");
+  // theta0 sized by an order not validated yet must not write past the 6-entry array.
+  refused(json::parse(R"({"estimator": {"order": 4, "theta0": [0, 0, 0, 0, 0, 0, 0, 0]}})"), "estimator.order",
+          SettingsScope::experiment);
+  // Motors no simulator can discretize.
+  refused(json::parse(R"({"plant": {"Kb": 1e30}})"), "plant.motor.Kb");
+  refused(json::parse(R"({"plant": {"La": 5e-324}})"), "plant.motor.La");
+  // Nesting deep enough to overflow a recursive copy.
+  std::string deep = "{\"setpoint\": ";
+  for (int i = 0; i < 100000; ++i) deep += '[';
+  CHECK_THROWS_AS(parse_json_text(deep), InputError);
+  json nested = 1.0;
+  for (int i = 0; i < 40; ++i) nested = json::array({nested});
+  refused({{"setpoint", nested}}, "");
+  // A huge but valid seed is an unsigned 64-bit number, and it is kept exactly.
+  const LoopSettings current;
+  const SimPlantSettings plant;
+  const auto c = parse_command(json::parse(R"({"plant": {"seed": 18446744073709551615}})"), current, &plant);
+  CHECK(c.plant->seed == 18446744073709551615ull);
+}

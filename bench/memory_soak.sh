@@ -1,0 +1,33 @@
+#!/usr/bin/env bash
+# Memory and CPU of `selftune serve` over time: MINUTES at PERIOD with CLIENTS stream clients
+# (curl) and identification with PRBS on; prints RSS and average CPU every minute.
+# Usage: bench/memory_soak.sh [minutes, default 10] [period s, default 0.02] [clients, default 1]
+set -euo pipefail
+cd "$(dirname "$0")/.."
+minutes=${1:-10}
+period=${2:-0.02}
+clients=${3:-1}
+build=build/release
+[ -x "$build/selftune" ] || { cmake --preset release >/dev/null; cmake --build "$build" --target selftune >/dev/null; }
+work=$(mktemp -d)
+"$build/selftune" serve --port 0 --period "$period" --log-dir "$work/logs" >"$work/out" 2>"$work/err" &
+pid=$!
+trap 'kill -TERM $pid 2>/dev/null; kill $(jobs -p) 2>/dev/null; rm -rf "$work"' EXIT
+for _ in $(seq 50); do grep -q serving "$work/out" && break; sleep 0.1; done
+port=$(grep -o '127.0.0.1:[0-9]*' "$work/out" | cut -d: -f2)
+curl -s -X POST "localhost:$port/api/commands" \
+  -d '{"setpoint": 1.0, "identification": true, "prbs": {"enabled": true}, "mode": "auto"}' >/dev/null
+for _ in $(seq "$clients"); do curl -sN "localhost:$port/api/stream" >/dev/null & done
+tick=$(getconf CLK_TCK)
+start=$(date +%s)
+cpu0=$(awk '{print $14 + $15}' "/proc/$pid/stat")
+echo "| minute | RSS | CPU since start |"
+echo "|---|---|---|"
+for m in $(seq "$minutes"); do
+  sleep 60
+  cpu=$(awk '{print $14 + $15}' "/proc/$pid/stat")
+  now=$(date +%s)
+  rss=$(awk '/VmRSS/ {print $2}' "/proc/$pid/status")
+  awk -v m="$m" -v r="$rss" -v c="$cpu" -v c0="$cpu0" -v t="$tick" -v s="$((now - start))" \
+    'BEGIN { printf "| %d | %.1f MB | %.2f %% |\n", m, r / 1024, (c - c0) * 100 / t / s }'
+done
