@@ -9,6 +9,11 @@ std::optional<ValidationError> SimPlantSettings::validate(const std::string& pre
   if (auto e = motor.validate(prefix + "motor.")) return e;
   if (auto e = detail::check_range(prefix + "noise_std", noise_std, 0.0, 1e3, true, true)) return e;
   if (auto e = detail::check_range(prefix + "quantization", quantization, 0.0, 1e3, true, true)) return e;
+  // y / q overflows for a subnormal step (5e-324 gave an infinite reading when fuzzing).
+  if (quantization != 0.0 && quantization < 1e-12) {
+    return ValidationError{prefix + "quantization", prefix + "quantization " + detail::format_value(quantization) +
+                                                        " must be 0 (off) or at least 1e-12 rad"};
+  }
   if (auto e = detail::check_range(prefix + "voltage_limit", voltage_limit, 0.0, 1e3, false, true)) return e;
   if (auto e = detail::check_range(prefix + "load_torque", load_torque, -1e3, 1e3, true, true)) return e;
   if (auto e = detail::check_range(prefix + "initial_angle", initial_angle, -1e4, 1e4, true, true)) return e;

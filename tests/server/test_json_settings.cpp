@@ -185,6 +185,7 @@ TEST_CASE("inputs the fuzzer found: refused cleanly") {
   // Motors no simulator can discretize.
   refused(json::parse(R"({"plant": {"Kb": 1e30}})"), "plant.motor.Kb");
   refused(json::parse(R"({"plant": {"La": 5e-324}})"), "plant.motor.La");
+  refused(json::parse(R"({"plant": {"quantization": 5e-324, "initial_angle": 1}})"), "plant.quantization");
   // Nesting deep enough to overflow a recursive copy.
   std::string deep = "{\"setpoint\": ";
   for (int i = 0; i < 100000; ++i) deep += '[';
