@@ -1,6 +1,10 @@
 // Proves that a sample step allocates nothing: Eigen's runtime malloc check plus a counting
 // global operator new for everything else.
 #define EIGEN_RUNTIME_NO_MALLOC
+// Release builds define EIGEN_NO_DEBUG, which would turn Eigen's malloc check (an eigen_assert)
+// off: this file needs it on.
+#undef EIGEN_NO_DEBUG
+#undef NDEBUG  // eigen_assert is assert(): Release's -DNDEBUG would compile it out
 #include <doctest/doctest.h>
 
 #include <atomic>
@@ -88,6 +92,7 @@ TEST_CASE("order-2 loop and simulator steps allocate nothing") {
     sink = ::operator new(16);
     ::operator delete(sink);
     CHECK(g_allocations.load() == 1);
+    CHECK_FALSE(Eigen::internal::is_malloc_allowed());  // and Eigen would assert on a heap matrix
   }
 }
 
@@ -104,4 +109,16 @@ TEST_CASE("the run-time-order wrapper allocates nothing either") {
   AnyLoop loop(settings);
   SimMotor sim(SimPlantSettings{}, settings.sample_time);
   CHECK(run_all_modes(loop, sim, settings.sample_time) == 0);
+}
+
+TEST_CASE("a runtime plant change in the simulator allocates nothing (it runs between samples of the RT thread)") {
+  SimMotor sim(SimPlantSettings{}, 0.01);
+  SimPlantSettings heavier = sim.settings();
+  heavier.motor.Jm *= 2;
+  heavier.load_torque = 0.01;
+  NoAllocationScope scope;
+  sim.set_parameters(heavier);
+  sim.write(1.0);
+  CHECK(g_allocations.load() == 0);
+  CHECK(std::isfinite(sim.read()));
 }
