@@ -305,9 +305,15 @@ SimPlantSettings parse_plant_patch(const json& patch, const SimPlantSettings& cu
   setters["load_torque"] = number_into(p.load_torque);
   setters["initial_angle"] = number_into(p.initial_angle);
   setters["seed"] = [&p](const json& v, const std::string& f) {
-    // nlohmann stores every non-negative integer as unsigned: anything else is negative or not an integer.
-    if (!v.is_number_unsigned()) throw InputError(f, f + " must be an integer >= 0");
-    p.seed = v.get<std::uint64_t>();
+    // Up to 2^64 - 1 (parsed JSON holds those as unsigned), or a non-negative signed integer
+    // (a value built in code): get<int64_t>() alone would wrap the large ones negative.
+    if (v.is_number_unsigned()) {
+      p.seed = v.get<std::uint64_t>();
+    } else if (v.is_number_integer() && v.get<std::int64_t>() >= 0) {
+      p.seed = static_cast<std::uint64_t>(v.get<std::int64_t>());
+    } else {
+      throw InputError(f, f + " must be an integer >= 0");
+    }
   };
   read_object(patch, prefix, setters);
   // Motor keys are reported under plant.motor. whichever form was used.

@@ -199,3 +199,13 @@ TEST_CASE("inputs the fuzzer found: refused cleanly") {
   const auto c = parse_command(json::parse(R"({"plant": {"seed": 18446744073709551615}})"), current, &plant);
   CHECK(c.plant->seed == 18446744073709551615ull);
 }
+
+TEST_CASE("integers built in code (signed) read the same as parsed ones (unsigned)") {
+  const LoopSettings current;
+  const SimPlantSettings plant;
+  json built = {{"plant", {{"seed", std::int64_t{7}}}}, {"prbs", {{"bits", std::int64_t{7}}}}};
+  const auto c = parse_command(built, current, &plant);
+  CHECK(c.plant->seed == 7);
+  CHECK(c.loop.settings.prbs.config.bits == 7);
+  refused({{"plant", {{"seed", std::int64_t{-1}}}}}, "plant.seed");
+}
