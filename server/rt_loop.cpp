@@ -51,6 +51,17 @@ RealtimeStatus RealtimeLoop::start() {
   driver_.activate();
   running_ = true;
 
+  // Lock before the loop thread exists: locking later walks every mapping under the mmap lock
+  // while the running loop's first page faults wait for it (tens of milliseconds of stall at
+  // start-up). MCL_FUTURE for as long as it takes to create the thread, so that its stack
+  // arrives locked and populated; the HTTP threads' stacks created later stay unlocked.
+  bool locked = false;
+  int lock_errno = 0;
+  if (options_.try_realtime) {
+    locked = mlockall(MCL_CURRENT | MCL_FUTURE) == 0;
+    lock_errno = errno;
+  }
+
   pthread_attr_t attr;
   pthread_attr_init(&attr);
   pthread_attr_setstacksize(&attr, 1 << 20);  // small and locked: no page faults in the loop
@@ -87,15 +98,12 @@ RealtimeStatus RealtimeLoop::start() {
   thread_started_ = true;
   pthread_setname_np(thread_, "selftune-rt");
 
-  if (options_.try_realtime) {
-    // MCL_CURRENT only: the loop's stack, the ring and the code are mapped now. MCL_FUTURE
-    // would also pin every HTTP thread's 8 MB stack.
-    if (mlockall(MCL_CURRENT) == 0) {
-      status.memory_locked = true;
-    } else {
-      status.warnings.push_back(std::string("warning: mlockall not permitted (") + std::strerror(errno) +
-                                "): page faults may delay the loop");
-    }
+  if (locked) {
+    mlockall(MCL_CURRENT);  // ends MCL_FUTURE; the pages locked so far stay locked
+    status.memory_locked = true;
+  } else if (options_.try_realtime) {
+    status.warnings.push_back(std::string("warning: mlockall not permitted (") + std::strerror(lock_errno) +
+                              "): page faults may delay the loop");
   }
   return status;
 }
