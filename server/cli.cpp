@@ -3,6 +3,7 @@
 #include <CLI/CLI.hpp>
 #include <nlohmann/json.hpp>
 
+#include <sched.h>
 #include <cmath>
 #include <iostream>
 #include <memory>
@@ -198,6 +199,10 @@ int cli_main(int argc, char** argv) {
   serve->add_option("--web-dir", serve_args.options.web_dir, "Dashboard files to serve");
   serve->add_option("--max-stream-clients", serve_args.options.max_stream_clients, "Concurrent /api/stream clients");
   serve->add_flag("--no-realtime", no_realtime, "Do not ask for SCHED_FIFO and mlockall");
+  serve->add_option("--rt-cpu", serve_args.rt_cpu,
+                    "CPU for the loop thread, kept free of the others; -1: not pinned "
+                    "(default: the highest CPU this process may use, given two or more)")
+      ->check(CLI::Range(-1, CPU_SETSIZE - 1));
   serve->add_option("--max-overruns", serve_args.options.max_overruns,
                     "Overrunning samples in a row that put the loop in fault (default 3)")
       ->check(CLI::Range(1, 1000000));

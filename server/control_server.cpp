@@ -131,6 +131,7 @@ RealtimeStatus ControlServer::start() {
   RealtimeStatus status = rt_->start();
   sched_fifo_ = status.sched_fifo;
   memory_locked_ = status.memory_locked;
+  rt_cpu_ = status.cpu;
   realtime_warnings_ = status.warnings;
   publishing_ = true;
   publisher_ = std::thread([this] { publisher_main(); });
@@ -283,6 +284,7 @@ void ControlServer::publish(const std::vector<LoopRecord>& records) {
       jitter_.add(r.wake_latency_ns);
       compute_.add(r.compute_ns);
       overruns_total_ += r.missed_deadlines;
+      if (r.missed_deadlines > 0) ++late_samples_total_;
     }
     records_total_ += static_cast<std::int64_t>(records.size());
     latest_ = records.back();
@@ -598,6 +600,7 @@ json ControlServer::state() {
   out["loop"] = {{"period_s", options_.period_s},
                  {"samples", records_total_},
                  {"overruns", overruns_total_},
+                 {"late_samples", late_samples_total_},
                  {"dropped_records", rt_->dropped_records()},
                  {"jitter_p50_s", jitter_.quantile_s(0.5)},
                  {"jitter_p99_s", jitter_.quantile_s(0.99)},
@@ -606,6 +609,7 @@ json ControlServer::state() {
                  {"compute_max_s", compute_.max_s()},
                  {"sched_fifo", sched_fifo_},
                  {"memory_locked", memory_locked_},
+                 {"cpu", rt_cpu_ >= 0 ? json(rt_cpu_) : json(nullptr)},
                  {"running", rt_->running()}};
   out["stream_clients"] = hub_.clients();
   if (plant) out["true_parameters"] = true_parameters(*plant, options_.period_s, settings.estimator.order);
@@ -673,6 +677,9 @@ std::string ControlServer::metrics() {
       << "# HELP selftune_loop_overruns_total Deadlines missed.\n"
       << "# TYPE selftune_loop_overruns_total counter\n"
       << "selftune_loop_overruns_total " << overruns_total_ << "\n"
+      << "# HELP selftune_loop_late_samples_total Samples that missed one deadline or more (one stall, however long).\n"
+      << "# TYPE selftune_loop_late_samples_total counter\n"
+      << "selftune_loop_late_samples_total " << late_samples_total_ << "\n"
       << "# HELP selftune_loop_compute_seconds Time from wake-up to the output written.\n"
       << "# TYPE selftune_loop_compute_seconds summary\n"
       << "selftune_loop_compute_seconds{quantile=\"0.5\"} " << compute_.quantile_s(0.5) << "\n"

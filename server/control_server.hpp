@@ -130,12 +130,14 @@ class ControlServer {
   std::uint64_t applied_seq_ = 0;
   std::int64_t records_total_ = 0;
   std::uint64_t overruns_total_ = 0;
+  std::uint64_t late_samples_total_ = 0;  ///< samples that missed one deadline or more
   LatencyHistogram jitter_;
   LatencyHistogram compute_;
   std::int64_t monotonic_to_wall_ns_ = 0;
   std::vector<std::string> realtime_warnings_;
   bool sched_fifo_ = false;
   bool memory_locked_ = false;
+  int rt_cpu_ = -1;
 
   std::mutex runs_mutex_;
   std::vector<RunRecord> runs_;

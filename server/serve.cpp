@@ -27,6 +27,50 @@ bool is_loopback(const std::string& address) {
   return false;
 }
 
+std::string describe(const cpu_set_t& set) {
+  std::string out;
+  for (int cpu = 0; cpu < CPU_SETSIZE; ++cpu) {
+    if (!CPU_ISSET(cpu, &set)) continue;
+    if (!out.empty()) out += ",";
+    out += std::to_string(cpu);
+  }
+  return out;
+}
+
+/// The CPU the loop thread is pinned to (-1: none). Automatic: the highest CPU this process may
+/// use, when it may use two or more (taskset and cgroups are respected). Every other thread of
+/// the process, all created after this, is kept off that CPU.
+int choose_rt_cpu(int requested, bool try_realtime) {
+  cpu_set_t allowed;
+  CPU_ZERO(&allowed);
+  if (sched_getaffinity(0, sizeof allowed, &allowed) != 0) return -1;
+  int cpu = -1;
+  if (requested == ServeArgs::kRtCpuAuto) {
+    if (!try_realtime || CPU_COUNT(&allowed) < 2) return -1;
+    for (int i = 0; i < CPU_SETSIZE; ++i) {
+      if (CPU_ISSET(i, &allowed)) cpu = i;
+    }
+  } else if (requested < 0) {
+    return -1;
+  } else {
+    if (requested >= CPU_SETSIZE || !CPU_ISSET(requested, &allowed)) {
+      std::string message = "--rt-cpu ";
+      message += std::to_string(requested);
+      message += " is not a CPU this process may use (";
+      message += describe(allowed);
+      message += ")";
+      throw InputError("--rt-cpu", message);
+    }
+    cpu = requested;
+  }
+  if (CPU_COUNT(&allowed) >= 2) {
+    cpu_set_t others = allowed;
+    CPU_CLR(cpu, &others);
+    sched_setaffinity(0, sizeof others, &others);
+  }
+  return cpu;
+}
+
 }  // namespace
 
 int serve_main(ServeArgs args) {
@@ -43,6 +87,7 @@ int serve_main(ServeArgs args) {
     if (options.driver != "sim" && options.driver != "comedi") {
       throw InputError("--driver", "--driver \"" + options.driver + "\" must be sim or comedi");
     }
+    options.rt_cpu = choose_rt_cpu(args.rt_cpu, options.try_realtime);
 
     // Settings: defaults, then the config file, then the command line's period.
     json config = args.config_path.empty() ? json::object() : read_json_file(args.config_path, "--config");
@@ -71,16 +116,6 @@ int serve_main(ServeArgs args) {
     sigaddset(&signals, SIGTERM);
     pthread_sigmask(SIG_BLOCK, &signals, nullptr);
     signal(SIGPIPE, SIG_IGN);
-
-    // With two or more CPUs the loop gets the last one to itself: every other thread of the
-    // process (created after this) stays on the others.
-    const long cpus = sysconf(_SC_NPROCESSORS_ONLN);
-    if (options.try_realtime && cpus >= 2) {
-      cpu_set_t others;
-      CPU_ZERO(&others);
-      for (long i = 0; i + 1 < cpus; ++i) CPU_SET(static_cast<int>(i), &others);
-      if (sched_setaffinity(0, sizeof others, &others) == 0) options.rt_cpu = static_cast<int>(cpus - 1);
-    }
 
     ControlServer server(options, settings, plant, std::move(driver));
     const RealtimeStatus status = server.start();

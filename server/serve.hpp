@@ -11,6 +11,8 @@ struct ServeArgs {
   ServeOptions options;
   std::string config_path;  ///< optional JSON: loop settings, "plant", "comedi"
   bool period_given = false;
+  static constexpr int kRtCpuAuto = -2;
+  int rt_cpu = kRtCpuAuto;  ///< CPU for the loop thread; -1: not pinned
 };
 
 /// Runs until SIGINT or SIGTERM. Returns the exit status (0, or 2 for bad input or a device

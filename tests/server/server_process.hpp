@@ -138,9 +138,10 @@ nlohmann::json wait_for_state(httplib::Client& c, P predicate, double seconds) {
   return state;
 }
 
-/// Runs `selftune ARGS` to completion (for start-up failures); returns {status, stderr+stdout}.
-inline std::pair<int, std::string> run_selftune(const std::string& args) {
-  const std::string command = std::string(SELFTUNE_BINARY) + " " + args + " 2>&1";
+/// Runs `PREFIX selftune ARGS` to completion (PREFIX: a wrapper such as timeout); returns
+/// {status, stderr+stdout}.
+inline std::pair<int, std::string> run_selftune_under(const std::string& prefix, const std::string& args) {
+  const std::string command = prefix + " " + SELFTUNE_BINARY + " " + args + " 2>&1";
   FILE* pipe = popen(command.c_str(), "r");
   std::string out;
   char buffer[4096];
@@ -148,5 +149,8 @@ inline std::pair<int, std::string> run_selftune(const std::string& args) {
   const int raw = pclose(pipe);
   return {WIFEXITED(raw) ? WEXITSTATUS(raw) : -1, out};
 }
+
+/// Runs `selftune ARGS` to completion (for start-up failures); returns {status, stderr+stdout}.
+inline std::pair<int, std::string> run_selftune(const std::string& args) { return run_selftune_under("", args); }
 
 }  // namespace selftune::testing

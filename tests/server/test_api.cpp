@@ -1,7 +1,10 @@
 // Headless API tests: a real `selftune serve` process on a real port, driven over HTTP.
 #include <doctest/doctest.h>
 
+#include <sched.h>
+
 #include <fstream>
+#include <set>
 #include <sstream>
 
 #include "server_process.hpp"
@@ -73,6 +76,8 @@ TEST_CASE("health, state, config, metrics and the dashboard are served") {
     CHECK_MESSAGE(state.contains(key), key);
   }
   CHECK(state["loop"]["period_s"] == 0.01);
+  CHECK(state["loop"]["late_samples"].get<std::uint64_t>() <= state["loop"]["overruns"].get<std::uint64_t>());
+  CHECK(state["loop"]["cpu"].is_null());  // --no-realtime and no --rt-cpu: not pinned
   CHECK(state["status"]["mode"] == "pd");
   CHECK(state["status"]["health"] == "running");
   CHECK(state["true_parameters"]["b1"].get<double>() > 0);
@@ -88,8 +93,8 @@ TEST_CASE("health, state, config, metrics and the dashboard are served") {
   CHECK(metrics->status == 200);
   for (const char* name : {"selftune_loop_period_seconds 0.01", "selftune_loop_jitter_seconds{quantile=\"0.5\"}",
                            "selftune_loop_jitter_seconds{quantile=\"0.99\"}", "selftune_loop_jitter_seconds{quantile=\"1\"}",
-                           "selftune_loop_overruns_total", "selftune_loop_compute_seconds", "selftune_stream_clients",
-                           "selftune_samples_total"}) {
+                           "selftune_loop_overruns_total", "selftune_loop_late_samples_total",
+                           "selftune_loop_compute_seconds", "selftune_stream_clients", "selftune_samples_total"}) {
     CHECK_MESSAGE(metrics->body.find(name) != std::string::npos, name);
   }
 
@@ -402,6 +407,145 @@ TEST_CASE("start-up refusals: beyond loopback without a token, bad options, exit
   std::tie(status, out) = run_selftune("serve --driver comedi --config " + dir + "/typo.json --port 0 --no-realtime");
   CHECK(status == 2);
   CHECK(out.find("unknown field comedi.sensor_gian") != std::string::npos);
+}
+
+namespace {
+
+/// A kernel CPU list such as "0-2,5" as a set.
+std::set<int> parse_cpu_list(const std::string& list) {
+  std::set<int> cpus;
+  std::stringstream in(list);
+  for (std::string range; std::getline(in, range, ',');) {
+    const auto dash = range.find('-');
+    const int low = std::stoi(range.substr(0, dash));
+    const int high = dash == std::string::npos ? low : std::stoi(range.substr(dash + 1));
+    for (int cpu = low; cpu <= high; ++cpu) cpus.insert(cpu);
+  }
+  return cpus;
+}
+
+/// The CPUs each thread of `pid` may run on, by thread name.
+std::vector<std::pair<std::string, std::set<int>>> thread_cpus(pid_t pid) {
+  std::vector<std::pair<std::string, std::set<int>>> out;
+  const std::string task_dir = "/proc/" + std::to_string(pid) + "/task";
+  for (const auto& task : std::filesystem::directory_iterator(task_dir)) {
+    std::string name;
+    std::ifstream(task.path() / "comm") >> name;
+    std::ifstream status(task.path() / "status");
+    for (std::string line; std::getline(status, line);) {
+      if (line.rfind("Cpus_allowed_list:", 0) != 0) continue;
+      out.emplace_back(name, parse_cpu_list(line.substr(line.find_last_of("\t ") + 1)));
+    }
+  }
+  return out;
+}
+
+}  // namespace
+
+TEST_CASE("--rt-cpu pins the loop thread to one CPU and keeps every other thread off it") {
+  cpu_set_t allowed;
+  CPU_ZERO(&allowed);
+  REQUIRE(sched_getaffinity(0, sizeof allowed, &allowed) == 0);
+  int first = -1;
+  int last = -1;
+  for (int cpu = 0; cpu < CPU_SETSIZE; ++cpu) {
+    if (!CPU_ISSET(cpu, &allowed)) continue;
+    if (first < 0) first = cpu;
+    last = cpu;
+  }
+
+  // A CPU outside the affinity mask: refused at start-up, naming the CPUs it may use.
+  auto [status, out] = run_selftune("serve --rt-cpu " + std::to_string(CPU_SETSIZE - 1) + " --port 0 --no-realtime");
+  CHECK(status == 2);
+  CHECK(out.find("is not a CPU this process may use (" + std::to_string(first)) != std::string::npos);
+  std::tie(status, out) = run_selftune("serve --rt-cpu -3 --port 0 --no-realtime");
+  CHECK(status == 2);
+  CHECK(out.find("--rt-cpu") != std::string::npos);
+
+  {
+    ServerProcess server({"--period", "0.01", "--no-realtime", "--rt-cpu", std::to_string(first)});
+    auto c = server.client();
+    CHECK(get_json(*c, "/api/state")["loop"]["cpu"] == first);
+    int loop_threads = 0;
+    for (const auto& [name, cpus] : thread_cpus(server.pid())) {
+      if (name == "selftune-rt") {
+        ++loop_threads;
+        CHECK(cpus == std::set<int>{first});
+      } else if (first != last) {
+        // Every other thread (HTTP workers, publisher, log writer) may use any CPU but that one.
+        CHECK_MESSAGE(cpus.count(first) == 0, name << " may run on CPU " << first);
+        CHECK_MESSAGE(cpus.count(last) == 1, name << " may not run on CPU " << last);
+      }
+    }
+    CHECK(loop_threads == 1);
+  }
+  {
+    ServerProcess server({"--period", "0.01", "--no-realtime", "--rt-cpu", "-1"});
+    auto c = server.client();
+    CHECK(get_json(*c, "/api/state")["loop"]["cpu"].is_null());
+  }
+}
+
+TEST_CASE("realtime: SCHED_FIFO, locked memory and the last CPU when permitted, one warning line each when not") {
+  if (geteuid() != 0) {
+    MESSAGE("not root: SCHED_FIFO and mlockall may be refused here, nothing to compare against");
+    return;
+  }
+  {
+    ServerProcess server({"--period", "0.01"});
+    auto c = server.client();
+    const json loop = get_json(*c, "/api/state")["loop"];
+    CHECK(loop["sched_fifo"] == true);
+    CHECK(loop["memory_locked"] == true);
+    cpu_set_t allowed;
+    CPU_ZERO(&allowed);
+    REQUIRE(sched_getaffinity(0, sizeof allowed, &allowed) == 0);
+    int last = -1;
+    for (int cpu = 0; cpu < CPU_SETSIZE; ++cpu) {
+      if (CPU_ISSET(cpu, &allowed)) last = cpu;
+    }
+    if (CPU_COUNT(&allowed) >= 2) CHECK(loop["cpu"] == last);
+    else CHECK(loop["cpu"].is_null());
+
+    // The kernel's view: the loop thread's policy (field 41 of stat, 1 = SCHED_FIFO) and locked pages.
+    int fifo_threads = 0;
+    const std::string proc = "/proc/" + std::to_string(server.pid());
+    for (const auto& task : std::filesystem::directory_iterator(proc + "/task")) {
+      std::string name;
+      std::ifstream(task.path() / "comm") >> name;
+      std::string stat;
+      std::getline(std::ifstream(task.path() / "stat"), stat);
+      std::istringstream fields(stat.substr(stat.rfind(')') + 2));  // after "pid (comm) "
+      std::string field;
+      for (int i = 3; i <= 41; ++i) fields >> field;
+      if (field == "1") {
+        ++fifo_threads;
+        CHECK(name == "selftune-rt");
+      }
+    }
+    CHECK(fifo_threads == 1);
+    long locked_kb = 0;
+    std::ifstream status(proc + "/status");
+    for (std::string line; std::getline(status, line);) {
+      if (line.rfind("VmLck:", 0) == 0) locked_kb = std::stol(line.substr(6));
+    }
+    CHECK(locked_kb > 1024);  // at least the loop thread's 1 MB stack
+  }
+  // Without CAP_SYS_NICE and CAP_IPC_LOCK (and RLIMIT_MEMLOCK too small for the process): it
+  // still runs, after one warning line for each.
+  if (std::system("setpriv --version >/dev/null 2>&1") != 0) {
+    MESSAGE("no setpriv: the refused case is not tested");
+    return;
+  }
+  const std::string dir = make_temp_dir("selftune-nocaps");
+  auto [status, out] = run_selftune_under(
+      "timeout -s TERM 2 setpriv --bounding-set=-sys_nice,-ipc_lock --inh-caps=-sys_nice,-ipc_lock",
+      "serve --port 0 --period 0.01 --log-dir " + dir);
+  CHECK(status == 124);  // timeout's status: it ran until the SIGTERM
+  CHECK(out.find("selftune: serving http://127.0.0.1:") != std::string::npos);
+  CHECK(out.find("selftune: warning: SCHED_FIFO not permitted (Operation not permitted)") != std::string::npos);
+  CHECK(out.find("selftune: warning: mlockall not permitted (") != std::string::npos);
+  CHECK(out.find("SIGTERM: output to 0 V") != std::string::npos);
 }
 
 TEST_CASE("too many stream clients get 503, not a starved API") {
