@@ -23,7 +23,9 @@ run_case() {  # period load
   local period=$1 load=$2 logs out pid port stats metrics
   logs=$(mktemp -d)
   out=$(mktemp)
-  "$build/selftune" serve --port 0 --period "$period" --log-dir "$logs" >"$out" 2>"$out.err" &
+  # --max-overruns: a VM stall must not fault the loop and change its work halfway; the stalls
+  # are counted in the missed-deadline and late-sample columns.
+  "$build/selftune" serve --port 0 --period "$period" --max-overruns 1000000 --log-dir "$logs" >"$out" 2>"$out.err" &
   pid=$!
   for _ in $(seq 50); do grep -q serving "$out" && break; sleep 0.1; done
   port=$(grep -o '127.0.0.1:[0-9]*' "$out" | cut -d: -f2)
