@@ -299,7 +299,9 @@ TEST_CASE("injected faults: 0 V within one sample, reported, logged, recovered o
 
 TEST_CASE("load: 1 kHz for 60 s, 50 stream clients, a request loop and a client that never reads") {
   const double seconds = 60.0;
-  ServerProcess server({"--period", "0.001"});
+  // A VM stall of 3 ms must not fault the loop halfway and change its work: the fault policy
+  // has its own tests; this one counts the stalls.
+  ServerProcess server({"--period", "0.001", "--max-overruns", "1000000"});
   auto c = server.client();
   REQUIRE(post_status(*c, "/api/commands", R"({"setpoint": 1.0, "identification": true, "prbs": {"enabled": true},
                                              "mode": "auto"})") == 200);
@@ -377,8 +379,9 @@ TEST_CASE("load: 1 kHz for 60 s, 50 stream clients, a request loop and a client 
   const double dropped_records = metric(metrics, "selftune_records_dropped_total");
   const double p99 = metric(metrics, "selftune_loop_jitter_seconds{quantile=\"0.99\"}");
   const double worst = metric(metrics, "selftune_loop_jitter_seconds{quantile=\"1\"}");
+  const double late = metric(metrics, "selftune_loop_late_samples_total");
   MESSAGE("load test: rows " << rows.size() << " of " << wanted << ", stream gaps " << gaps.load() << ", overruns "
-                             << overruns << ", jitter p99 " << p99 * 1e6 << " us, max " << worst * 1e6
+                             << overruns << " in " << late << " late samples, jitter p99 " << p99 * 1e6 << " us, max " << worst * 1e6
                              << " us, slow clients dropped " << metric(metrics, "selftune_stream_clients_dropped_total"));
   CHECK(rows.size() == wanted);  // every sample of the run is in its log
   for (std::size_t i = 1; i < rows.size(); ++i) {
@@ -393,7 +396,9 @@ TEST_CASE("load: 1 kHz for 60 s, 50 stream clients, a request loop and a client 
   // milliseconds now and then, so the test bounds what a real regression (a loop that blocks
   // on a client, a lock or the disk) would break by far: under 1 % missed, p99 under 1 ms.
   CHECK(overruns < 0.01 * static_cast<double>(wanted));
+  CHECK(late <= overruns);
   CHECK(p99 < 1e-3);
+  CHECK(metric(metrics, "selftune_loop_fault") == 0);
 }
 
 TEST_CASE("SIGKILL during a run: the log is valid CSV to the last flush, a new server starts cleanly") {
