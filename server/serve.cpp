@@ -27,7 +27,7 @@ bool is_loopback(const std::string& address) {
   return false;
 }
 
-std::string describe(const cpu_set_t& set) {
+std::string cpu_list(const cpu_set_t& set) {
   std::string out;
   for (int cpu = 0; cpu < CPU_SETSIZE; ++cpu) {
     if (!CPU_ISSET(cpu, &set)) continue;
@@ -57,7 +57,7 @@ int choose_rt_cpu(int requested, bool try_realtime) {
       std::string message = "--rt-cpu ";
       message += std::to_string(requested);
       message += " is not a CPU this process may use (";
-      message += describe(allowed);
+      message += cpu_list(allowed);
       message += ")";
       throw InputError("--rt-cpu", message);
     }

@@ -2,6 +2,7 @@
 #include <doctest/doctest.h>
 
 #include <sched.h>
+#include <sys/resource.h>
 
 #include <fstream>
 #include <set>
@@ -486,17 +487,40 @@ TEST_CASE("--rt-cpu pins the loop thread to one CPU and keeps every other thread
   }
 }
 
-TEST_CASE("realtime: SCHED_FIFO, locked memory and the last CPU when permitted, one warning line each when not") {
-  if (geteuid() != 0) {
-    MESSAGE("not root: SCHED_FIFO and mlockall may be refused here, nothing to compare against");
-    return;
+namespace {
+
+/// Whether this process's effective capability set has capability number `bit`.
+bool has_capability(int bit) {
+  std::ifstream status("/proc/self/status");
+  for (std::string line; std::getline(status, line);) {
+    if (line.rfind("CapEff:", 0) == 0) return ((std::stoull(line.substr(7), nullptr, 16) >> bit) & 1) != 0;
   }
+  return false;
+}
+
+constexpr int kCapSetpcap = 8;
+constexpr int kCapIpcLock = 14;
+constexpr int kCapSysNice = 23;
+
+}  // namespace
+
+TEST_CASE("realtime: SCHED_FIFO, locked memory and the last CPU when permitted, one warning line each when not") {
+  // What the kernel will grant the server, a child with this process's capabilities and limits.
+  rlimit rtprio{};
+  rlimit memlock{};
+  REQUIRE(getrlimit(RLIMIT_RTPRIO, &rtprio) == 0);
+  REQUIRE(getrlimit(RLIMIT_MEMLOCK, &memlock) == 0);
+  const bool may_fifo = has_capability(kCapSysNice) || rtprio.rlim_cur >= 80;
+  const bool may_lock = has_capability(kCapIpcLock) || memlock.rlim_cur == RLIM_INFINITY;
+  // A finite memlock limit of 16 MB or more may or may not cover the process: no expectation.
+  const bool lock_refused = !may_lock && memlock.rlim_cur < (16u << 20);
   {
     ServerProcess server({"--period", "0.01"});
     auto c = server.client();
     const json loop = get_json(*c, "/api/state")["loop"];
-    CHECK(loop["sched_fifo"] == true);
-    CHECK(loop["memory_locked"] == true);
+    CHECK(loop["sched_fifo"] == may_fifo);
+    if (may_lock) CHECK(loop["memory_locked"] == true);
+    if (lock_refused) CHECK(loop["memory_locked"] == false);
     cpu_set_t allowed;
     CPU_ZERO(&allowed);
     REQUIRE(sched_getaffinity(0, sizeof allowed, &allowed) == 0);
@@ -523,18 +547,21 @@ TEST_CASE("realtime: SCHED_FIFO, locked memory and the last CPU when permitted, 
         CHECK(name == "selftune-rt");
       }
     }
-    CHECK(fifo_threads == 1);
+    CHECK(fifo_threads == (may_fifo ? 1 : 0));
     long locked_kb = 0;
     std::ifstream status(proc + "/status");
     for (std::string line; std::getline(status, line);) {
       if (line.rfind("VmLck:", 0) == 0) locked_kb = std::stol(line.substr(6));
     }
-    CHECK(locked_kb > 1024);  // at least the loop thread's 1 MB stack
+    if (loop["memory_locked"] == true) CHECK(locked_kb > 1024);  // at least the loop thread's 1 MB stack
+    else CHECK(locked_kb == 0);
   }
-  // Without CAP_SYS_NICE and CAP_IPC_LOCK (and RLIMIT_MEMLOCK too small for the process): it
-  // still runs, after one warning line for each.
-  if (std::system("setpriv --version >/dev/null 2>&1") != 0) {
-    MESSAGE("no setpriv: the refused case is not tested");
+
+  // Refused: without CAP_SYS_NICE and CAP_IPC_LOCK (setpriv drops them; needs CAP_SETPCAP) and
+  // with limits too small, it still runs, after one warning line for each.
+  if (!has_capability(kCapSetpcap) || rtprio.rlim_cur >= 80 || memlock.rlim_cur >= (16u << 20) ||
+      std::system("setpriv --version >/dev/null 2>&1") != 0) {
+    MESSAGE("cannot drop capabilities here (or the limits grant them): the refused case is not tested");
     return;
   }
   const std::string dir = make_temp_dir("selftune-nocaps");
