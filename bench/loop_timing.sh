@@ -66,16 +66,15 @@ run_case() {  # period load
   floor=$($py bench/cyclictest_summary.py "$hist" "$interval_us")
   kill -TERM $pid
   wait $pid || true
-  local p50 p99 max over rt
+  local p50 p99 max rt
   p50=$(metric 'selftune_loop_jitter_seconds\{quantile="0.5"\}' "$metrics")
   p99=$(metric 'selftune_loop_jitter_seconds\{quantile="0.99"\}' "$metrics")
   max=$(metric 'selftune_loop_jitter_seconds\{quantile="1"\}' "$metrics")
-  over=$(metric selftune_loop_overruns_total "$metrics")
   rt=$(grep -q 'SCHED_FIFO not permitted' "$out.err" && echo "normal" || echo "SCHED_FIFO")
-  $py - "$period" "$load" "$p50" "$p99" "$max" "$over" "$cpu0" "$cpu1" "$tick" "$seconds" "$rss" "$rt" "$latency" \
+  $py - "$period" "$load" "$p50" "$p99" "$max" "$cpu0" "$cpu1" "$tick" "$seconds" "$rss" "$rt" "$latency" \
     "$state0" "$state1" "$loop_cpu" "$floor_cpu" "$floor" <<'PY'
 import json, sys
-period, load, p50, p99, mx, over, c0, c1, tick, secs, rss, rt, lat, s0, s1, loop_cpu, floor_cpu, floor = sys.argv[1:]
+period, load, p50, p99, mx, c0, c1, tick, secs, rss, rt, lat, s0, s1, loop_cpu, floor_cpu, floor = sys.argv[1:]
 cpu = (float(c1) - float(c0)) / float(tick) / float(secs) * 100
 us = lambda s: f"{float(s) * 1e6:.0f} us"
 # Deadlines and late samples within the measured window (the first second, start-up, is not).
