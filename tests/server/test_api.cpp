@@ -481,9 +481,13 @@ TEST_CASE("--rt-cpu pins the loop thread to one CPU and keeps every other thread
     CHECK(loop_threads == 1);
   }
   {
-    ServerProcess server({"--period", "0.01", "--no-realtime", "--rt-cpu", "-1"});
+    // Realtime, where the default would pin: -1 leaves every thread where the kernel puts it.
+    ServerProcess server({"--period", "0.01", "--rt-cpu", "-1"});
     auto c = server.client();
     CHECK(get_json(*c, "/api/state")["loop"]["cpu"].is_null());
+    for (const auto& [name, cpus] : thread_cpus(server.pid())) {
+      CHECK_MESSAGE(static_cast<int>(cpus.size()) == CPU_COUNT(&allowed), name << " is pinned");
+    }
   }
 }
 
