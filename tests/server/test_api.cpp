@@ -665,11 +665,17 @@ TEST_CASE("a failing sensor or a stalled loop: 0 V, fault reported, cleared by a
   CHECK(state["sample"]["u"] == 0.0);
   REQUIRE(post(*c, "/api/commands", R"([{"inject": {"sensor": "none"}}, {"clear_fault": true}])")->status == 200);
 
-  // A loop stalled for 30 periods: counted as missed deadlines and a fault.
+  // A loop stalled for 30 periods: counted as missed deadlines and a fault, and as one late
+  // sample (the stall, not its deadlines).
+  const json before = get_json(*c, "/api/state")["loop"];
   REQUIRE(post(*c, "/api/commands", R"({"inject": {"stall": 0.3}})")->status == 200);
   state = wait_for_state(*c, [](const json& s) { return s["status"]["health"] == "fault"; }, 2.0);
   CHECK(state["status"]["fault"]["reason"] == "overrun");
-  CHECK(state["loop"]["overruns"].get<int>() >= 29);
+  const int missed = state["loop"]["overruns"].get<int>() - before["overruns"].get<int>();
+  const int late = state["loop"]["late_samples"].get<int>() - before["late_samples"].get<int>();
+  CHECK(missed >= 29);
+  CHECK(late >= 1);
+  CHECK(late <= 3);  // a scheduling hiccup besides the stall may add one or two, never 29
   CHECK(state["sample"]["u"] == 0.0);
   REQUIRE(post(*c, "/api/commands", R"({"clear_fault": true})")->status == 200);
   state = wait_for_state(*c, [](const json& s) { return s["status"]["health"] == "running"; }, 2.0);

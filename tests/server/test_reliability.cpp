@@ -381,8 +381,9 @@ TEST_CASE("load: 1 kHz for 60 s, 50 stream clients, a request loop and a client 
   const double worst = metric(metrics, "selftune_loop_jitter_seconds{quantile=\"1\"}");
   const double late = metric(metrics, "selftune_loop_late_samples_total");
   MESSAGE("load test: rows " << rows.size() << " of " << wanted << ", stream gaps " << gaps.load() << ", overruns "
-                             << overruns << " in " << late << " late samples, jitter p99 " << p99 * 1e6 << " us, max " << worst * 1e6
-                             << " us, slow clients dropped " << metric(metrics, "selftune_stream_clients_dropped_total"));
+                             << overruns << " in " << late << " late samples, jitter p99 " << p99 * 1e6
+                             << " us, max " << worst * 1e6 << " us, slow clients dropped "
+                             << metric(metrics, "selftune_stream_clients_dropped_total"));
   CHECK(rows.size() == wanted);  // every sample of the run is in its log
   for (std::size_t i = 1; i < rows.size(); ++i) {
     REQUIRE(std::stod(rows[i][0]) - std::stod(rows[i - 1][0]) == doctest::Approx(0.001).epsilon(1e-6));
