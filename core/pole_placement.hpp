@@ -25,16 +25,20 @@ enum class ControllerForm {
 };
 
 struct PolePlacementConfig {
-  double zeta = 1.0;  ///< damping of the desired closed-loop pair, (0, 10]
-  double wn = 2.0;    ///< natural frequency, rad/s, > 0 and below the Nyquist rate
+  static constexpr double kMinZeta = 0.1;
+  static constexpr double kMinWn = 0.1;  ///< rad/s
+  double zeta = 1.0;  ///< damping of the desired closed-loop pair, [0.1, 10]
+  double wn = 2.0;    ///< natural frequency, rad/s, from 0.1 to below the Nyquist rate pi/Ts
   ControllerForm form = ControllerForm::paper;
   /// Reciprocal condition number (1-norm) of the Sylvester matrix below which a design is
   /// refused and the last good controller kept: it vanishes on a pole-zero cancellation.
   double min_rcond = 1e-9;
 
   [[nodiscard]] std::optional<ValidationError> validate(double Ts, const std::string& prefix = "pole_placement.") const {
-    if (auto e = detail::check_range(prefix + "zeta", zeta, 0.0, 10.0, false, true)) return e;
-    if (auto e = detail::check_range(prefix + "wn", wn, 0.0, M_PI / Ts, false, false)) {
+    // Lower bounds: zeta 0.1 already overshoots 73 %, and wn 0.1 rad/s settles in a minute;
+    // below them (5e-324 was accepted) a design never settles and looks like a fault.
+    if (auto e = detail::check_range(prefix + "zeta", zeta, kMinZeta, 10.0, true, true)) return e;
+    if (auto e = detail::check_range(prefix + "wn", wn, kMinWn, M_PI / Ts, true, false)) {
       e->message += " (the Nyquist rate pi/Ts)";
       return e;
     }

@@ -8,16 +8,12 @@
 //   deactivate() output at 0 V, stop                               (not real-time; never throws)
 // Destruction deactivates, so the output is left at 0 V whatever happens.
 
-#include <stdexcept>
 #include <string>
+
+#include "core/error.hpp"
 
 namespace selftune {
 
-/// Errors while opening or configuring a driver. Thrown only outside the loop.
-class DriverError : public std::runtime_error {
- public:
-  using std::runtime_error::runtime_error;
-};
 
 /// Outcome of a real-time read or write.
 enum class IoStatus {

@@ -10,21 +10,12 @@
 #include <string>
 #include <vector>
 
+#include "core/error.hpp"
 #include "core/settings.hpp"
 #include "drivers/sim/sim_motor.hpp"
 
 namespace selftune {
 
-/// The one exception type of the application layer: bad input, with the offending field's
-/// dotted path ("events[2].prbs.amplitude").
-class InputError : public std::runtime_error {
- public:
-  InputError(std::string field, const std::string& message) : std::runtime_error(message), field_(std::move(field)) {}
-  [[nodiscard]] const std::string& field() const { return field_; }
-
- private:
-  std::string field_;
-};
 
 /// What may change: the live loop refuses settings that need a restart.
 enum class SettingsScope {

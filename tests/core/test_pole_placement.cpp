@@ -205,9 +205,19 @@ TEST_CASE("pole-placement validation") {
   PolePlacementConfig c;
   c.zeta = 0.0;
   CHECK(c.validate(0.05)->field == "pole_placement.zeta");
+  c.zeta = 5e-324;  // once accepted: a loop that never settles
+  CHECK(c.validate(0.05)->field == "pole_placement.zeta");
+  c.zeta = 0.099;
+  CHECK(c.validate(0.05)->field == "pole_placement.zeta");
+  c.zeta = 0.1;
+  CHECK_FALSE(c.validate(0.05));
   c = PolePlacementConfig{};
   c.wn = 0.0;
   CHECK(c.validate(0.05)->field == "pole_placement.wn");
+  c.wn = 5e-324;
+  CHECK(c.validate(0.05)->field == "pole_placement.wn");
+  c.wn = 0.1;
+  CHECK_FALSE(c.validate(0.05));
   c.wn = 70.0;  // above pi / 0.05 = 62.8
   CHECK(c.validate(0.05)->field == "pole_placement.wn");
   CHECK_FALSE(c.validate(0.01));
