@@ -6,6 +6,8 @@
 #include <sstream>
 #include <limits>
 #include <map>
+#include <optional>
+#include <set>
 
 namespace selftune {
 
@@ -321,20 +323,95 @@ SimPlantSettings parse_plant_patch(const json& patch, const SimPlantSettings& cu
   return p;
 }
 
+namespace {
+
+/// The dotted path of the value being parsed, for the duplicate-key error.
+struct ParsePath {
+  struct Frame {
+    bool array = false;
+    std::size_t index = 0;
+    std::string key;
+    std::set<std::string> keys;
+  };
+  std::vector<Frame> frames;
+
+  [[nodiscard]] std::string field(const std::string& last_key) const {
+    std::string out;
+    for (std::size_t i = 0; i + 1 < frames.size(); ++i) {
+      const Frame& f = frames[i];
+      if (f.array) {
+        out += '[';
+        out += std::to_string(f.index);
+        out += ']';
+      } else {
+        if (!out.empty()) out += '.';
+        out += f.key;
+      }
+    }
+    if (!out.empty()) out += '.';
+    out += last_key;
+    return out;
+  }
+  /// A value inside the innermost container is complete.
+  void value_done() {
+    if (!frames.empty() && frames.back().array) ++frames.back().index;
+  }
+};
+
+}  // namespace
+
 json parse_json_text(const std::string& text, const std::string& field) {
   constexpr int kMaxDepth = 32;
   bool too_deep = false;
-  const json::parser_callback_t limit = [&too_deep](int depth, json::parse_event_t, json&) {
+  std::optional<std::string> duplicate;  // the first repeated key's path
+  ParsePath path;
+  const json::parser_callback_t check = [&](int depth, json::parse_event_t event, json& parsed) {
     if (depth > kMaxDepth) too_deep = true;
-    return !too_deep;  // stop keeping values once too deep; the result is refused below
+    if (too_deep || duplicate) return false;  // stop keeping values; the result is refused below
+    switch (event) {
+      case json::parse_event_t::object_start:
+      case json::parse_event_t::array_start:
+        path.frames.push_back({event == json::parse_event_t::array_start, 0, {}, {}});
+        break;
+      case json::parse_event_t::key: {
+        // A repeated key would silently keep the last value: a form field could then override
+        // a checked one. Refused, naming the key.
+        const std::string key = parsed.get<std::string>();
+        if (!path.frames.back().keys.insert(key).second) duplicate = path.field(key);
+        path.frames.back().key = key;
+        break;
+      }
+      case json::parse_event_t::object_end:
+      case json::parse_event_t::array_end:
+        path.frames.pop_back();
+        path.value_done();
+        break;
+      case json::parse_event_t::value:
+        path.value_done();
+        break;
+    }
+    return !duplicate;
   };
   json value;
   try {
-    value = json::parse(text, limit);
-  } catch (const json::exception& e) {  // syntax errors and numbers out of range (1e400)
-    throw InputError(field, std::string("malformed JSON: ") + e.what());
+    value = json::parse(text, check);
+  } catch (const json::parse_error& e) {
+    // "[json.exception.parse_error.101] parse error at line 1, column 2: ..." without the
+    // library's tag, with the byte offset a client can point at.
+    std::string message = e.what();
+    if (const auto tag = message.find("] "); message.rfind("[json.exception", 0) == 0 && tag != std::string::npos) {
+      message.erase(0, tag + 2);
+    }
+    throw InputError(field, "malformed JSON at byte " + std::to_string(e.byte) + ": " + message);
+  } catch (const json::exception& e) {  // numbers out of range (1e400)
+    std::string message = e.what();
+    if (const auto tag = message.find("] "); message.rfind("[json.exception", 0) == 0 && tag != std::string::npos) {
+      message.erase(0, tag + 2);
+    }
+    throw InputError(field, "malformed JSON: " + message);
   }
   if (too_deep) throw InputError(field, "input nested deeper than " + std::to_string(kMaxDepth) + " levels");
+  if (duplicate) throw InputError(*duplicate, "duplicate key " + *duplicate + ": each key may appear once");
   return value;
 }
 
