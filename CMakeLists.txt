@@ -17,6 +17,9 @@ find_package(Eigen3 3.4 REQUIRED NO_MODULE)
 find_package(nlohmann_json 3.10 REQUIRED)
 find_package(CLI11 2.1 REQUIRED)
 find_package(PkgConfig REQUIRED)
+# The server's HTTP layer: Boost.Beast and Asio, header-only (Debian libboost-dev). The API
+# tests use cpp-httplib as an independent client.
+find_package(Boost 1.74 REQUIRED)
 pkg_check_modules(HTTPLIB REQUIRED IMPORTED_TARGET cpp-httplib)
 find_package(Threads REQUIRED)
 
@@ -39,10 +42,14 @@ add_subdirectory(drivers/comedi)
 
 # The application layer: JSON settings and experiments, the headless runner, the CLI.
 add_library(selftune_app STATIC server/json_settings.cpp server/experiment.cpp server/runner.cpp
-                                server/csv_log.cpp server/cli.cpp server/rt_loop.cpp server/control_server.cpp
+                                server/csv_log.cpp server/cli.cpp server/rt_loop.cpp server/settings_store.cpp
+                                server/status_view.cpp server/stream_hub.cpp server/run_recorder.cpp
+                                server/publisher.cpp server/control_server.cpp server/http_server.cpp
                                 server/http_api.cpp server/serve.cpp server/driver_factory.cpp)
 target_link_libraries(selftune_app PUBLIC selftune_core selftune_sim nlohmann_json::nlohmann_json CLI11::CLI11
-                      selftune_comedi PkgConfig::HTTPLIB Threads::Threads PRIVATE selftune_warnings)
+                      selftune_comedi Boost::headers Threads::Threads PRIVATE selftune_warnings)
+# Asio without its deprecated names; Beast's sources stay in the headers (one translation unit uses them).
+target_compile_definitions(selftune_app PRIVATE BOOST_ASIO_NO_DEPRECATED BOOST_BEAST_USE_STD_STRING_VIEW)
 target_compile_definitions(selftune_app PUBLIC SELFTUNE_VERSION="${PROJECT_VERSION}"
                            SELFTUNE_WEB_DIR="${PROJECT_SOURCE_DIR}/web")
 

@@ -4,9 +4,18 @@
 #include <nlohmann/json.hpp>
 
 #include <sched.h>
+#include <signal.h>
+#include <unistd.h>
+
+#include <cerrno>
+#include <chrono>
 #include <cmath>
+#include <cstring>
+#include <filesystem>
+#include <fstream>
 #include <iostream>
 #include <memory>
+#include <random>
 #include <sstream>
 
 #include "core/motor.hpp"
@@ -140,14 +149,93 @@ int run_run(const std::string& path, const std::string& csv_path) {
                                          "settings: " + to_json(ex.settings).dump(),
                                          "plant: " + to_json(ex.plant).dump(),
                                          "units: t s, r y rad, u prbs V, e rad; ident 0 off 1 updating 2 frozen 3 rejected"};
-    log = std::make_unique<CsvLog>(csv_path, ex.settings.estimator.order, comments);
+    log = std::make_unique<CsvLog>(csv_path, ex.settings.estimator.order, comments, CsvLog::Open::replace);
   }
   std::function<void(const Sample&)> on_sample;
   if (log) on_sample = [&log](const Sample& s) { log->write(s); };
   const RunSummary summary = run_experiment(ex, on_sample);
-  if (log) log->flush();
+  if (log && log->close() != 0) {
+    std::cerr << "selftune run: " << csv_path << ": " << log->error_text() << " (" << log->rows_on_disk()
+              << " rows written)\n";
+    return kExitFailure;
+  }
   std::cout << to_json(summary).dump(2) << "\n";
   return kExitOk;
+}
+
+/// The command line of process `pid`, NUL-separated arguments, or empty.
+std::vector<std::string> process_arguments(pid_t pid) {
+  std::ifstream in("/proc/" + std::to_string(pid) + "/cmdline", std::ios::binary);
+  std::vector<std::string> args;
+  for (std::string arg; std::getline(in, arg, '\0');) args.push_back(arg);
+  return args;
+}
+
+bool is_selftune_serve(pid_t pid) {
+  const auto args = process_arguments(pid);
+  if (args.size() < 2 || args[1] != "serve") return false;
+  const auto slash = args[0].rfind('/');
+  return args[0].substr(slash == std::string::npos ? 0 : slash + 1) == "selftune";
+}
+
+/// `selftune stop`: mode off at 0 V in every `selftune serve` this user may signal (or in
+/// `pid`), without HTTP. Each server answers SIGUSR1 sent with sigqueue once its loop has
+/// applied the stop, with SIGURG carrying the same value back.
+int run_stop(int pid_option) {
+  std::vector<pid_t> targets;
+  if (pid_option > 0) {
+    if (!is_selftune_serve(pid_option)) {
+      std::cerr << "selftune stop: process " << pid_option << " is not a selftune serve\n";
+      return kExitBadInput;
+    }
+    targets.push_back(pid_option);
+  } else {
+    for (const auto& entry : std::filesystem::directory_iterator("/proc")) {
+      const std::string name = entry.path().filename().string();
+      if (name.find_first_not_of("0123456789") != std::string::npos) continue;
+      const pid_t pid = std::stoi(name);
+      if (pid != getpid() && is_selftune_serve(pid)) targets.push_back(pid);
+    }
+  }
+  if (targets.empty()) {
+    std::cerr << "selftune stop: no selftune serve process found\n";
+    return kExitBadInput;
+  }
+  sigset_t reply;
+  sigemptyset(&reply);
+  sigaddset(&reply, SIGURG);
+  pthread_sigmask(SIG_BLOCK, &reply, nullptr);
+  std::random_device random;
+  int failures = 0;
+  for (const pid_t pid : targets) {
+    const int nonce = static_cast<int>(random() % (1u << 30)) + 1;
+    sigval value{};
+    value.sival_int = nonce;
+    if (sigqueue(pid, SIGUSR1, value) != 0) {
+      std::cerr << "selftune stop: pid " << pid << ": " << std::strerror(errno) << "\n";
+      ++failures;
+      continue;
+    }
+    const auto deadline = std::chrono::steady_clock::now() + std::chrono::seconds(2);
+    int answer = 0;
+    while (answer == 0) {
+      const auto left = deadline - std::chrono::steady_clock::now();
+      if (left <= std::chrono::nanoseconds::zero()) break;
+      const auto ns = std::chrono::duration_cast<std::chrono::nanoseconds>(left).count();
+      const timespec timeout{static_cast<time_t>(ns / 1'000'000'000), static_cast<long>(ns % 1'000'000'000)};
+      siginfo_t info{};
+      if (sigtimedwait(&reply, &info, &timeout) != SIGURG) continue;
+      if (info.si_pid == pid && std::abs(info.si_value.sival_int) == nonce) answer = info.si_value.sival_int;
+    }
+    if (answer > 0) {
+      std::cout << "selftune stop: pid " << pid << ": mode off, output 0 V\n";
+    } else {
+      std::cout << "selftune stop: pid " << pid << ": stop sent, but "
+                << (answer < 0 ? "the loop did not acknowledge it within 1 s" : "no answer within 2 s") << "\n";
+      ++failures;
+    }
+  }
+  return failures == 0 ? kExitOk : kExitFailure;
 }
 
 }  // namespace
@@ -207,6 +295,13 @@ int cli_main(int argc, char** argv) {
                     "Overrunning samples in a row that put the loop in fault (default 3)")
       ->check(CLI::Range(1, 1000000));
 
+  serve->add_option("--allowed-host", serve_args.options.allowed_hosts,
+                    "Another Host name clients use (a reverse proxy: lab.example.org or name:port); repeatable");
+
+  int stop_pid = 0;
+  auto* stop = app.add_subcommand("stop", "Put every running selftune serve (or --pid) in mode off at 0 V, without HTTP");
+  stop->add_option("--pid", stop_pid, "Only this server process");
+
   try {
     app.parse(argc, argv);
   } catch (const CLI::CallForHelp& e) {
@@ -227,6 +322,7 @@ int cli_main(int argc, char** argv) {
       serve_args.options.try_realtime = !no_realtime;
       return serve_main(serve_args);
     }
+    if (*stop) return run_stop(stop_pid);
     if (*model) return run_model(motor, model_Ts, model_json);
     if (*design) return run_design(design_model, zeta, wn, design_Ts, design_json_flag);
   } catch (const InputError& e) {

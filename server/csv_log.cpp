@@ -1,8 +1,15 @@
 #include "server/csv_log.hpp"
 
+#include <fcntl.h>
+#include <unistd.h>
+
+#include <algorithm>
+#include <cerrno>
 #include <charconv>
 #include <cstring>
-#include <stdexcept>
+#include <filesystem>
+
+#include "core/error.hpp"
 
 namespace selftune {
 
@@ -76,27 +83,105 @@ std::size_t format_csv_row(const Sample& s, char* out, std::size_t capacity) {
   return static_cast<std::size_t>(w.p - out);
 }
 
-CsvLog::CsvLog(const std::string& path, int order, const std::vector<std::string>& comment_lines) {
-  file_ = std::fopen(path.c_str(), "w");
-  if (file_ == nullptr) throw std::runtime_error("cannot open " + path + " for writing: " + std::strerror(errno));
-  for (const auto& line : comment_lines) std::fprintf(file_, "# %s\n", line.c_str());
-  const auto columns = csv_columns(order);
-  for (std::size_t i = 0; i < columns.size(); ++i) std::fprintf(file_, i ? ",%s" : "%s", columns[i].c_str());
-  std::fputc('\n', file_);
+std::int64_t count_csv_rows(const std::string& path) {
+  const int fd = ::open(path.c_str(), O_RDONLY | O_CLOEXEC);
+  if (fd < 0) return -1;
+  std::int64_t lines = 0;       // complete lines that are not comments
+  bool line_start = true, comment = false;
+  char buffer[1 << 16];
+  for (;;) {
+    const ssize_t n = ::read(fd, buffer, sizeof buffer);
+    if (n < 0 && errno == EINTR) continue;
+    if (n <= 0) break;
+    for (ssize_t i = 0; i < n; ++i) {
+      if (line_start) comment = buffer[i] == '#';
+      line_start = buffer[i] == '\n';
+      if (line_start && !comment) ++lines;
+    }
+  }
+  ::close(fd);
+  return std::max<std::int64_t>(0, lines - 1);  // the header line
 }
 
-CsvLog::~CsvLog() {
-  if (file_ != nullptr) std::fclose(file_);
+CsvLog::CsvLog(const std::string& path, int order, const std::vector<std::string>& comment_lines, Open open)
+    : path_(path) {
+  const int flags = O_WRONLY | O_CREAT | O_CLOEXEC | (open == Open::create_new ? O_EXCL : O_TRUNC);
+  fd_ = ::open(path.c_str(), flags, 0644);
+  const std::string name = std::filesystem::path(path).filename().string();
+  if (fd_ < 0) throw StorageError("cannot create " + name + ": " + std::strerror(errno));
+  for (const auto& line : comment_lines) buffer_ += "# " + line + "\n";
+  const auto columns = csv_columns(order);
+  for (std::size_t i = 0; i < columns.size(); ++i) buffer_ += (i ? "," : "") + columns[i];
+  buffer_ += '\n';
+  if (const int error = flush(); error != 0) {
+    ::close(fd_);
+    fd_ = -1;
+    if (open == Open::create_new) ::unlink(path.c_str());
+    throw StorageError("cannot write " + name + ": " + std::strerror(error));
+  }
+  buffer_.reserve(1 << 16);
 }
+
+CsvLog::~CsvLog() { close(); }
 
 void CsvLog::write(const Sample& s) {
+  if (error_ != 0 || fd_ < 0) return;
   char row[1024];
   const std::size_t n = format_csv_row(s, row, sizeof row - 1);
   row[n] = '\n';
-  std::fwrite(row, 1, n + 1, file_);
-  ++rows_;
+  buffer_.append(row, n + 1);
+  ++rows_buffered_;
+  if (buffer_.size() >= (1u << 18)) flush();  // a batch run writes millions of rows
 }
 
-void CsvLog::flush() { std::fflush(file_); }
+int CsvLog::write_all(const char* data, std::size_t size) {
+  while (size > 0) {
+    const ssize_t n = ::write(fd_, data, size);
+    if (n < 0 && errno == EINTR) continue;
+    if (n < 0) return errno;
+    if (n == 0) return EIO;
+    data += n;
+    size -= static_cast<std::size_t>(n);
+  }
+  return 0;
+}
+
+int CsvLog::flush() {
+  if (error_ != 0 || fd_ < 0 || buffer_.empty()) return error_;
+  if (const int error = write_all(buffer_.data(), buffer_.size()); error != 0) {
+    error_ = error;
+    error_op_ = "log write";
+    // A partial write leaves half a row: cut back to the last complete one. Should even that
+    // fail, readers still stop at the last newline (count_csv_rows).
+    const int truncated = ::ftruncate(fd_, bytes_on_disk_);
+    static_cast<void>(truncated);
+  } else {
+    bytes_on_disk_ += static_cast<std::int64_t>(buffer_.size());
+    rows_on_disk_ += rows_buffered_;
+  }
+  buffer_.clear();
+  rows_buffered_ = 0;
+  return error_;
+}
+
+int CsvLog::close() {
+  if (fd_ < 0) return error_;
+  flush();
+  if (error_ == 0 && ::fsync(fd_) != 0 && errno != EINVAL) {
+    error_ = errno;
+    error_op_ = "log sync";
+  }
+  if (::close(fd_) != 0 && error_ == 0 && errno != EINTR) {
+    error_ = errno;
+    error_op_ = "log close";
+  }
+  fd_ = -1;
+  return error_;
+}
+
+std::string CsvLog::error_text() const {
+  if (error_ == 0) return "";
+  return std::string(error_op_) + ": " + std::strerror(error_);
+}
 
 }  // namespace selftune

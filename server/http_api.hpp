@@ -1,17 +1,13 @@
 #pragma once
-// The HTTP API of ARCHITECTURE.md on cpp-httplib: routes, auth, limits, static dashboard.
+// The HTTP API of ARCHITECTURE.md as routes on the HTTP layer: each route parses its input,
+// calls the control server and maps errors to a status by their type (core/error.hpp).
 
 #include "server/control_server.hpp"
-
-#include <httplib.h>
-// <resolv.h>, which httplib includes, defines _res as a macro; Eigen uses _res as a name.
-#undef _res
+#include "server/http_server.hpp"
 
 namespace selftune {
 
-inline constexpr std::size_t kMaxBodyBytes = 64 * 1024;
-
-/// Registers every route of the API and the static files on `http`.
-void install_http_api(httplib::Server& http, ControlServer& server);
+/// Registers every route of the API and the dashboard's files.
+void install_http_api(http::Server& http, ControlServer& server);
 
 }  // namespace selftune

@@ -2,6 +2,7 @@
 
 #include <sys/mman.h>
 
+#include <algorithm>
 #include <cerrno>
 #include <cmath>
 #include <cstring>
@@ -124,6 +125,17 @@ bool RealtimeLoop::submit(const RtCommand& command) {
   return true;
 }
 
+void RealtimeLoop::force_off(std::uint64_t seq) {
+  std::lock_guard lock(queue_mutex_);
+  force_off_seq_ = std::max(force_off_seq_, seq);
+}
+
+void RealtimeLoop::emergency_stop() noexcept {
+  running_ = false;
+  driver_.write(0.0);
+  driver_.deactivate();
+}
+
 void* RealtimeLoop::thread_main(void* self) {
   static_cast<RealtimeLoop*>(self)->run();
   return nullptr;
@@ -149,6 +161,15 @@ void RealtimeLoop::drain_commands() {
     applied_seq_ = c.seq;
   }
   queue_size_ = 0;
+  // Inside the same critical section as the queue: nothing queued after the STOP can be
+  // applied before it.
+  if (force_off_seq_ != 0) {
+    LoopCommand off{loop_.settings(), false};
+    off.settings.mode = Mode::off;
+    loop_.apply(off);
+    applied_seq_ = std::max(applied_seq_, force_off_seq_);
+    force_off_seq_ = 0;
+  }
 }
 
 void RealtimeLoop::enter_fault(FaultReason reason, IoStatus io) {

@@ -96,6 +96,12 @@ class RealtimeLoop {
 
   /// From any thread. False when the queue is full (the command is not taken).
   bool submit(const RtCommand& command);
+  /// From any thread, for a STOP that found the queue full: mode off is applied right after
+  /// every command queued so far, in the same sample, and reported as command `seq`.
+  void force_off(std::uint64_t seq);
+  /// Last resort (std::terminate, a fatal signal): stops the loop and writes 0 V from the
+  /// calling thread. Never throws; the thread is not joined.
+  void emergency_stop() noexcept;
   /// The consumer side of the records (one consumer: the publisher).
   SpscRing<LoopRecord>& records() { return ring_; }
 
@@ -119,6 +125,7 @@ class RealtimeLoop {
   std::mutex queue_mutex_;  ///< producers lock it; the real-time side only try_locks
   std::array<RtCommand, kQueueCapacity> queue_{};
   std::size_t queue_size_ = 0;
+  std::uint64_t force_off_seq_ = 0;  ///< under queue_mutex_; 0: none pending
 
   pthread_t thread_{};
   bool thread_started_ = false;

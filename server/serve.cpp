@@ -3,9 +3,12 @@
 #include <arpa/inet.h>
 #include <sched.h>
 #include <signal.h>
+#include <sys/resource.h>
 #include <unistd.h>
 
+#include <atomic>
 #include <cmath>
+#include <exception>
 #include <iostream>
 #include <thread>
 
@@ -13,6 +16,7 @@
 #include "server/cli.hpp"
 #include "server/driver_factory.hpp"
 #include "server/http_api.hpp"
+#include "server/http_server.hpp"
 
 namespace selftune {
 
@@ -20,11 +24,70 @@ using nlohmann::json;
 
 namespace {
 
+/// The server whose output a fatal error must put at 0 V before the process ends.
+std::atomic<ControlServer*> g_server{nullptr};
+
+[[noreturn]] void on_terminate() {
+  if (ControlServer* server = g_server.load()) server->emergency_stop();
+  std::string what = "unknown";
+  if (const auto current = std::current_exception()) {
+    try {
+      std::rethrow_exception(current);
+    } catch (const std::exception& e) {
+      what = e.what();
+    } catch (...) {
+    }
+  }
+  std::cerr << "selftune: fatal: " << what << ": output at 0 V, aborting\n";
+  std::abort();
+}
+
+void on_fatal_signal(int signal_number) {
+  // Not async-signal-safe in general, but the process is lost anyway and a driver write is a
+  // single ioctl (Comedi) or a store (simulator): worth trying before the motor is left on.
+  if (ControlServer* server = g_server.load()) server->emergency_stop();
+  static const char message[] = "selftune: fatal signal: output at 0 V\n";
+  const ssize_t written = write(STDERR_FILENO, message, sizeof message - 1);
+  static_cast<void>(written);
+  signal(signal_number, SIG_DFL);
+  raise(signal_number);
+}
+
+void install_last_resort_handlers() {
+  std::set_terminate(on_terminate);
+  struct sigaction action{};
+  action.sa_handler = on_fatal_signal;
+  sigemptyset(&action.sa_mask);
+  action.sa_flags = SA_RESETHAND;
+  for (int s : {SIGSEGV, SIGBUS, SIGFPE, SIGILL, SIGABRT}) sigaction(s, &action, nullptr);
+}
+
 bool is_loopback(const std::string& address) {
   if (address == "localhost" || address == "::1") return true;
   in_addr v4{};
   if (inet_pton(AF_INET, address.c_str(), &v4) == 1) return (ntohl(v4.s_addr) >> 24) == 127;
   return false;
+}
+
+bool is_ip_address(const std::string& address) {
+  in_addr v4{};
+  in6_addr v6{};
+  return address == "localhost" || inet_pton(AF_INET, address.c_str(), &v4) == 1 ||
+         inet_pton(AF_INET6, address.c_str(), &v6) == 1;
+}
+
+/// RFC 6750's b64token: what a Bearer header can carry. A token of spaces (once accepted)
+/// made every write impossible, since the header value is trimmed.
+void check_token(const std::string& token) {
+  if (token.empty()) return;
+  if (token.size() > 256) throw InputError("--token", "--token is longer than 256 characters");
+  for (char c : token) {
+    const bool ok = std::isalnum(static_cast<unsigned char>(c)) || c == '-' || c == '.' || c == '_' || c == '~' ||
+                    c == '+' || c == '/' || c == '=';
+    if (!ok) {
+      throw InputError("--token", "--token may hold only letters, digits and - . _ ~ + / = (no spaces or quotes)");
+    }
+  }
 }
 
 std::string cpu_list(const cpu_set_t& set) {
@@ -71,6 +134,22 @@ int choose_rt_cpu(int requested, bool try_realtime) {
   return cpu;
 }
 
+/// Descriptors for `connections` sockets plus logs and the driver: raises the soft limit to
+/// what is needed (up to the hard one); returns how many connections fit.
+std::size_t fit_descriptors(std::size_t connections) {
+  constexpr rlim_t kReserve = 64;
+  rlimit limit{};
+  if (getrlimit(RLIMIT_NOFILE, &limit) != 0) return connections;
+  const rlim_t wanted = static_cast<rlim_t>(connections) + kReserve;
+  if (limit.rlim_cur < wanted) {
+    limit.rlim_cur = std::min(wanted, limit.rlim_max);
+    setrlimit(RLIMIT_NOFILE, &limit);
+    getrlimit(RLIMIT_NOFILE, &limit);
+  }
+  if (limit.rlim_cur <= kReserve + 8) return 8;
+  return std::min<std::size_t>(connections, static_cast<std::size_t>(limit.rlim_cur - kReserve));
+}
+
 }  // namespace
 
 int serve_main(ServeArgs args) {
@@ -80,13 +159,27 @@ int serve_main(ServeArgs args) {
       throw InputError("--period", "--period " + detail::format_value(options.period_s) + " must be in [0.0005, 1] s");
     }
     if (options.port < 0 || options.port > 65535) throw InputError("--port", "--port must be in [0, 65535]");
+    if (!is_ip_address(options.bind)) {
+      throw InputError("--bind", "--bind \"" + options.bind + "\" must be an IP address (127.0.0.1, 0.0.0.0, ::)");
+    }
+    check_token(options.token);
     if (!is_loopback(options.bind) && options.token.empty()) {
       throw InputError("--token", "binding " + options.bind +
                                       " reaches beyond this machine: give --token so that writes need it");
     }
+    if (options.max_stream_clients < 1 || options.max_stream_clients > 1000) {
+      throw InputError("--max-stream-clients", "--max-stream-clients must be in [1, 1000]");
+    }
     if (options.driver != "sim" && options.driver != "comedi") {
       throw InputError("--driver", "--driver \"" + options.driver + "\" must be sim or comedi");
     }
+    http::Limits limits;
+    limits.max_connections = fit_descriptors(std::max<std::size_t>(256, options.max_stream_clients + 64));
+    if (limits.max_connections < options.max_stream_clients + 8) {
+      throw InputError("--max-stream-clients", "--max-stream-clients " + std::to_string(options.max_stream_clients) +
+                                                   " needs more file descriptors than ulimit -n allows");
+    }
+    http::Access access{options.token, options.allowed_hosts};
     options.rt_cpu = choose_rt_cpu(args.rt_cpu, options.try_realtime);
 
     // Settings: defaults, then the config file, then the command line's period.
@@ -112,40 +205,62 @@ int serve_main(ServeArgs args) {
     // Signals go to the thread that waits for them, not to the loop or the HTTP threads.
     sigset_t signals;
     sigemptyset(&signals);
-    sigaddset(&signals, SIGINT);
-    sigaddset(&signals, SIGTERM);
+    for (int s : {SIGINT, SIGTERM, SIGUSR1}) sigaddset(&signals, s);
     pthread_sigmask(SIG_BLOCK, &signals, nullptr);
     signal(SIGPIPE, SIG_IGN);
 
     ControlServer server(options, settings, plant, std::move(driver));
+    g_server = &server;
+    struct Forget {
+      ~Forget() { g_server = nullptr; }
+    } forget;  // whatever way this scope ends, before `server` goes
+    install_last_resort_handlers();
     const RealtimeStatus status = server.start();
     for (const auto& warning : status.warnings) std::cerr << "selftune: " << warning << "\n";
-
-    httplib::Server http;
-    const std::size_t threads = options.max_stream_clients + 8;  // streams hold a thread each
-    http.new_task_queue = [threads] { return new httplib::ThreadPool(threads); };
-    install_http_api(http, server);
-    int port = options.port;
-    if (port == 0) {
-      port = http.bind_to_any_port(options.bind);
-    } else if (!http.bind_to_port(options.bind, port)) {
-      port = -1;
+    if (const json storage = server.runs().storage(); !storage["ok"].get<bool>()) {
+      std::cerr << "selftune: warning: " << storage["error"].get<std::string>()
+                << ": recorded runs are refused until the folder can be written\n";
     }
-    if (port < 0) {
+
+    http::Server http(limits, access);
+    install_http_api(http, server);
+    int port = -1;
+    try {
+      port = http.listen(options.bind, options.port);
+    } catch (const std::exception& e) {
       server.stop();
-      std::cerr << "selftune: cannot listen on " << options.bind << ":" << options.port << "\n";
+      std::cerr << "selftune: cannot listen on " << options.bind << ":" << options.port << ": " << e.what() << "\n";
       return kExitBadInput;
     }
+    http.start(2);  // two I/O threads: one handler's file read never holds up a STOP
     std::cout << "selftune: serving http://" << options.bind << ":" << port << "/ (driver " << options.driver
               << ", period " << options.period_s << " s, logs in " << options.log_dir << ")" << std::endl;
-    std::thread http_thread([&http] { http.listen_after_bind(); });
 
-    int received = 0;
-    sigwait(&signals, &received);
-    std::cerr << "selftune: " << (received == SIGINT ? "SIGINT" : "SIGTERM") << ": output to 0 V, closing logs\n";
+    for (;;) {
+      siginfo_t info{};
+      const int received = sigwaitinfo(&signals, &info);
+      if (received == SIGUSR1) {
+        // STOP without HTTP (`selftune stop`, kill -USR1): mode off, never refused.
+        const std::uint64_t seq = server.stop_motor();
+        const bool applied = server.settings().wait_applied(seq, std::chrono::seconds(1));
+        std::cerr << "selftune: SIGUSR1 from pid " << info.si_pid << ": mode off, output 0 V"
+                  << (applied ? "" : " (not yet acknowledged by the loop)") << "\n";
+        if (info.si_code == SI_QUEUE) {
+          // The reply of `selftune stop`. SIGURG, whose default action is to do nothing, so a
+          // forged sender pid cannot make this process kill anything.
+          sigval reply{};
+          reply.sival_int = applied ? info.si_value.sival_int : -info.si_value.sival_int;
+          sigqueue(info.si_pid, SIGURG, reply);
+        }
+        continue;
+      }
+      if (received == SIGINT || received == SIGTERM) {
+        std::cerr << "selftune: " << (received == SIGINT ? "SIGINT" : "SIGTERM") << ": output to 0 V, closing logs\n";
+        break;
+      }
+    }
     server.stop();  // the motor first
-    http.stop();
-    http_thread.join();
+    http.stop();    // at once: no waiting for slow clients
     return kExitOk;
   } catch (const InputError& e) {
     std::cerr << "selftune serve: " << e.what() << "\n";

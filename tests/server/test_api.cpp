@@ -187,7 +187,7 @@ TEST_CASE("bad input gets a clear 4xx naming the field and changes nothing") {
       {"POST", "/api/runs", R"({"kind": "step"})", 400, "to"},
       {"POST", "/api/runs", R"({"kind": "step", "to": 1, "duration": -3})", 400, "duration"},
       {"POST", "/api/runs", R"({"kind": "step", "to": 1, "color": "red"})", 400, "color"},
-      {"POST", "/api/runs", R"({"kind": "prbs", "amplitude": -1})", 400, "commands[0].prbs.amplitude"},
+      {"POST", "/api/runs", R"({"kind": "prbs", "amplitude": -1})", 400, "amplitude"},
   };
   for (const auto& t : cases) {
     httplib::Result res = t.method == "POST" ? post(*c, t.path, t.body) : c->Patch(t.path, t.body, "application/json");

@@ -1,0 +1,65 @@
+#include "server/publisher.hpp"
+
+#include <chrono>
+#include <iostream>
+#include <memory>
+
+namespace selftune {
+
+void Publisher::start() {
+  running_ = true;
+  thread_ = std::thread([this] { main(); });
+}
+
+void Publisher::stop() {
+  running_ = false;
+  if (thread_.joinable()) thread_.join();
+}
+
+void Publisher::main() {
+  std::vector<LoopRecord> batch;
+  batch.reserve(parts_.loop.records().capacity());
+  const auto interval = std::chrono::duration_cast<std::chrono::steady_clock::duration>(
+      std::chrono::duration<double>(1.0 / parts_.publish_hz));
+  auto next = std::chrono::steady_clock::now();
+  for (;;) {
+    const bool last_round = !running_.load();
+    try {
+      round(batch);
+    } catch (const std::exception& e) {
+      // A bug in a part, or memory exhausted: this batch is lost to the stream and the log,
+      // never the loop (which does not depend on this thread).
+      if (errors_.fetch_add(1) < 10) std::cerr << "selftune: publisher: " << e.what() << "\n";
+    } catch (...) {
+      if (errors_.fetch_add(1) < 10) std::cerr << "selftune: publisher: unknown error\n";
+    }
+    batch.clear();
+    if (last_round) break;
+    next += interval;
+    const auto now = std::chrono::steady_clock::now();
+    if (next < now) next = now;  // after a stall, no burst of catch-up rounds
+    std::this_thread::sleep_until(next);
+  }
+}
+
+void Publisher::round(std::vector<LoopRecord>& batch) {
+  LoopRecord record;
+  while (parts_.loop.records().pop(record)) batch.push_back(record);
+  if (batch.empty()) {
+    parts_.settings.applied(last_applied_);  // expires acknowledgements that waited too long
+    return;
+  }
+  parts_.status.update(batch);
+  parts_.runs.observe(batch, parts_.settings.snapshot());
+  parts_.hub.broadcast(std::make_shared<const std::string>(samples_event(batch, parts_.monotonic_to_wall_ns)));
+  last_applied_ = batch.back().applied_seq;
+  parts_.settings.applied(last_applied_);
+  // A status event whenever something a user watches changes state.
+  std::string signature = status_signature(batch.back());
+  if (signature != last_status_) {
+    last_status_ = std::move(signature);
+    parts_.hub.broadcast(std::make_shared<const std::string>(parts_.status_event()));
+  }
+}
+
+}  // namespace selftune

@@ -1,0 +1,530 @@
+#include "server/run_recorder.hpp"
+
+#include <fcntl.h>
+#include <unistd.h>
+
+#include <algorithm>
+#include <cerrno>
+#include <cmath>
+#include <cstring>
+#include <ctime>
+#include <fstream>
+#include <sstream>
+
+#include "server/status_view.hpp"
+
+namespace selftune {
+
+using nlohmann::json;
+namespace fs = std::filesystem;
+
+const char* to_string(RunState state) {
+  switch (state) {
+    case RunState::pending: return "pending";
+    case RunState::recording: return "recording";
+    case RunState::done: return "done";
+    case RunState::failed: return "failed";
+    case RunState::interrupted: return "interrupted";
+  }
+  return "?";
+}
+
+std::optional<RunState> run_state_from_string(const std::string& text) {
+  for (RunState s : {RunState::pending, RunState::recording, RunState::done, RunState::failed, RunState::interrupted}) {
+    if (text == to_string(s)) return s;
+  }
+  return std::nullopt;
+}
+
+namespace {
+
+std::string iso_now() {
+  const std::time_t now = std::time(nullptr);
+  std::tm tm{};
+  gmtime_r(&now, &tm);
+  char buffer[32];
+  std::strftime(buffer, sizeof buffer, "%Y-%m-%dT%H:%M:%SZ", &tm);
+  return buffer;
+}
+
+/// The id of "run-<id>.json" or "run-<id>-<kind>.csv", or 0.
+int id_of(const std::string& name) {
+  if (name.rfind("run-", 0) != 0) return 0;
+  std::size_t i = 4, digits = 0;
+  long id = 0;
+  while (i < name.size() && name[i] >= '0' && name[i] <= '9' && digits < 9) {
+    id = id * 10 + (name[i] - '0');
+    ++i;
+    ++digits;
+  }
+  if (digits == 0 || i == name.size() || (name[i] != '.' && name[i] != '-')) return 0;
+  return static_cast<int>(id);
+}
+
+/// The error of a start-command element, named as the client sent it: the run's own keys are
+/// "to" and "amplitude", and its `commands` object is "commands".
+InputError renamed(const InputError& e, bool has_extra) {
+  std::string field = e.field(), message = e.what();
+  auto replace_prefix = [&](const std::string& from, const std::string& to) {
+    if (field.rfind(from, 0) != 0) return false;
+    field = to + field.substr(from.size());
+    if (message.rfind(from, 0) == 0) message = to + message.substr(from.size());
+    return true;
+  };
+  const std::string start = has_extra ? "[1]." : "[0].";
+  if (has_extra && replace_prefix("[0].", "commands.")) return {field, message};
+  if (replace_prefix(start + "setpoint", "to")) return {field, message};
+  if (replace_prefix(start + "prbs.amplitude", "amplitude")) return {field, message};
+  replace_prefix(start, "");
+  return {field, message};
+}
+
+/// Writes `text` to `path` so that the file is either its old content or all of `text`:
+/// a temporary file, checked writes, fsync, rename. Throws StorageError.
+void write_file_atomically(const fs::path& path, const std::string& text) {
+  const fs::path tmp = path.string() + ".tmp";
+  const std::string name = path.filename().string();
+  const int fd = ::open(tmp.c_str(), O_WRONLY | O_CREAT | O_TRUNC | O_CLOEXEC, 0644);
+  if (fd < 0) throw StorageError("metadata write " + name + ": " + std::strerror(errno));
+  const char* data = text.data();
+  std::size_t left = text.size();
+  int error = 0;
+  while (left > 0 && error == 0) {
+    const ssize_t n = ::write(fd, data, left);
+    if (n < 0 && errno == EINTR) continue;
+    if (n <= 0) {
+      error = n < 0 ? errno : EIO;
+    } else {
+      data += n;
+      left -= static_cast<std::size_t>(n);
+    }
+  }
+  if (error == 0 && ::fsync(fd) != 0 && errno != EINVAL) error = errno;
+  if (::close(fd) != 0 && error == 0 && errno != EINTR) error = errno;
+  if (error == 0 && ::rename(tmp.c_str(), path.c_str()) != 0) error = errno;
+  if (error != 0) {
+    ::unlink(tmp.c_str());
+    throw StorageError("metadata write " + name + ": " + std::strerror(error));
+  }
+}
+
+}  // namespace
+
+struct RunRecorder::Plan {
+  std::string kind;
+  double duration = 10.0;
+  json body = json::array();  ///< the commands that start the run, in order
+  bool has_extra = false;     ///< body[0] is the request's own `commands`
+  json end = nullptr;
+};
+
+RunRecorder::RunRecorder(fs::path log_dir, double period_s, std::string driver_description, SettingsStore& settings)
+    : log_dir_(std::move(log_dir)),
+      period_s_(period_s),
+      driver_description_(std::move(driver_description)),
+      settings_(settings) {
+  std::lock_guard lock(mutex_);
+  load_previous_locked();
+}
+
+RunRecorder::~RunRecorder() { interrupt_active(); }
+
+void RunRecorder::set_listener(StateListener listener) {
+  std::lock_guard lock(mutex_);
+  listener_ = std::move(listener);
+}
+
+void RunRecorder::load_previous_locked() {
+  std::error_code ec;
+  fs::create_directories(log_dir_, ec);
+  if (ec) {
+    storage_error_ = "log folder " + log_dir_.string() + ": " + ec.message();
+    return;
+  }
+  std::vector<fs::path> metas;
+  std::vector<std::pair<int, fs::path>> logs;
+  int max_id = 0;
+  for (const auto& entry : fs::directory_iterator(log_dir_, ec)) {
+    const std::string name = entry.path().filename().string();
+    const int id = id_of(name);
+    if (id == 0) continue;
+    max_id = std::max(max_id, id);  // every file of a run counts: an id is never reused
+    if (entry.path().extension() == ".json" && name == "run-" + std::to_string(id) + ".json") metas.push_back(entry.path());
+    if (entry.path().extension() == ".csv") logs.emplace_back(id, entry.path());
+  }
+  if (ec) storage_error_ = "log folder " + log_dir_.string() + ": " + ec.message();
+  next_id_ = max_id + 1;
+
+  for (const auto& path : metas) {
+    try {
+      std::ifstream in(path);
+      const json meta = json::parse(in);
+      RunRecord run;
+      run.id = meta.at("id").get<int>();
+      run.kind = meta.at("kind").get<std::string>();
+      run.request = meta.value("request", json::object());
+      run.state = run_state_from_string(meta.value("state", "done")).value_or(RunState::done);
+      run.failure = meta.value("failure", json(nullptr)).is_string() ? meta["failure"].get<std::string>() : "";
+      run.samples_written = meta.value("samples", std::int64_t{0});
+      run.samples_wanted = meta.value("samples_wanted", std::int64_t{0});
+      run.first_sample = meta.value("first_sample", std::int64_t{-1});
+      run.created = meta.value("created", "");
+      run.log_file = meta.value("log_file", "");
+      run.summary = meta.value("summary", json::object());
+      if (run.active()) {
+        // The previous server died during it: report what its log really holds.
+        run.state = RunState::interrupted;
+        const std::int64_t rows = run.log_file.empty() ? 0 : count_csv_rows((log_dir_ / run.log_file).string());
+        run.samples_written = std::max<std::int64_t>(rows, 0);
+        try {
+          save_meta_locked(run);
+        } catch (const StorageError&) {
+          // Read-only folder: listed as interrupted anyway; the file says so on the next write.
+        }
+      }
+      runs_.push_back(run);
+    } catch (const std::exception&) {
+      // A damaged metadata file is not fatal; its run is listed below from its log.
+    }
+  }
+  // A log with no readable metadata is still a run: list it rather than lose it.
+  for (const auto& [id, path] : logs) {
+    if (std::any_of(runs_.begin(), runs_.end(), [id](const RunRecord& r) { return r.id == id; })) continue;
+    RunRecord run;
+    run.id = id;
+    const std::string name = path.filename().string();
+    const auto dash = name.find('-', 4);
+    run.kind = dash == std::string::npos ? "record" : name.substr(dash + 1, name.size() - dash - 5);
+    run.state = RunState::interrupted;
+    run.failure = "metadata missing or damaged; listed from its log";
+    run.log_file = name;
+    run.samples_written = std::max<std::int64_t>(count_csv_rows(path.string()), 0);
+    runs_.push_back(run);
+  }
+  std::sort(runs_.begin(), runs_.end(), [](const auto& a, const auto& b) { return a.id < b.id; });
+}
+
+json RunRecorder::run_json(const RunRecord& run) const {
+  return {{"id", run.id},
+          {"kind", run.kind},
+          {"request", run.request},
+          {"state", to_string(run.state)},
+          {"failure", run.failure.empty() ? json(nullptr) : json(run.failure)},
+          {"samples", run.samples_written},
+          {"samples_wanted", run.samples_wanted},
+          {"first_sample", run.first_sample},
+          {"created", run.created},
+          {"log", "/api/runs/" + std::to_string(run.id) + "/log.csv"},
+          {"summary", run.summary}};
+}
+
+void RunRecorder::save_meta_locked(const RunRecord& run) const {
+  json meta = run_json(run);
+  meta["log_file"] = run.log_file;
+  meta["start_seq"] = run.start_seq;
+  meta["end_command"] = run.end_command;
+  write_file_atomically(log_dir_ / ("run-" + std::to_string(run.id) + ".json"), meta.dump(2) + "\n");
+}
+
+void RunRecorder::try_save_meta_locked(RunRecord& run) {
+  try {
+    save_meta_locked(run);
+  } catch (const StorageError& e) {
+    // The run goes on in memory and in its log; the API reports the folder's state.
+    storage_error_ = e.what();
+  }
+}
+
+RunRecorder::Plan RunRecorder::plan_run(const json& request) const {
+  using namespace json_detail;
+  require_object(request, "");
+  if (!request.contains("kind")) throw InputError("kind", "kind is missing: \"step\", \"prbs\" or \"record\"");
+  Plan plan;
+  plan.kind = get_string(request["kind"], "kind");
+  if (plan.kind != "step" && plan.kind != "prbs" && plan.kind != "record") {
+    throw InputError("kind", "kind \"" + plan.kind + "\" must be \"step\", \"prbs\" or \"record\"");
+  }
+  plan.duration = plan.kind == "prbs" ? 20.0 : 10.0;
+  json start = json::object(), extra;
+  std::optional<double> to, amplitude;
+  for (const auto& [key, value] : request.items()) {
+    if (key == "kind") continue;
+    if (key == "duration") plan.duration = get_number(value, key);
+    else if (key == "to" && plan.kind == "step") to = get_number(value, key);
+    else if (key == "amplitude" && plan.kind == "prbs") amplitude = get_number(value, key);
+    else if (key == "commands") extra = value;
+    else unknown_key(key);
+  }
+  if (plan.kind == "step") {
+    if (!to) throw InputError("to", "to is missing: the step's target setpoint, rad");
+    start["setpoint"] = *to;
+  } else if (plan.kind == "prbs") {
+    start["identification"] = true;
+    start["prbs"] = {{"enabled", true}};
+    if (amplitude) start["prbs"]["amplitude"] = *amplitude;
+    plan.end = {{"prbs", {{"enabled", false}}}};
+  }  // record: log whatever happens, changing nothing
+  if (!(plan.duration > 0 && plan.duration <= 3600)) {
+    throw InputError("duration", "duration " + detail::format_value(plan.duration) + " must be in (0, 3600] s");
+  }
+  if (!extra.is_null()) {
+    require_object(extra, "commands");
+    plan.body.push_back(extra);  // first, so the run's own keys win
+    plan.has_extra = true;
+  }
+  if (!start.empty()) plan.body.push_back(start);
+  return plan;
+}
+
+json RunRecorder::start(const json& request) {
+  const Plan plan = plan_run(request);
+  SettingsStore::Parsed preview;
+  try {
+    preview = settings_.validate(plan.body, SettingsStore::Scope::run);
+  } catch (const InputError& e) {
+    throw renamed(e, plan.has_extra);
+  }
+
+  json started;
+  int id = 0;
+  {
+    std::lock_guard lock(mutex_);
+    if (const RunRecord* active = active_locked()) {
+      throw BusyError("busy: run " + std::to_string(active->id) + " is still " + to_string(active->state));
+    }
+    RunRecord run;
+    run.id = id = next_id_;
+    run.kind = plan.kind;
+    run.request = request;
+    run.created = iso_now();
+    run.samples_wanted = static_cast<std::int64_t>(std::llround(plan.duration / period_s_));
+    run.log_file = "run-" + std::to_string(run.id) + "-" + plan.kind + ".csv";
+    run.end_command = plan.end;
+    // All or nothing: the log and the metadata exist before the loop is told anything.
+    std::vector<std::string> comments = {std::string("selftune ") + SELFTUNE_VERSION + " run " + std::to_string(run.id),
+                                         "run: " + request.dump(), "driver: " + driver_description_,
+                                         "settings: " + to_json(preview.result.settings).dump()};
+    if (preview.result.plant) comments.push_back("plant: " + to_json(*preview.result.plant).dump());
+    comments.push_back("units: t s, r y rad, u prbs V, e rad; ident 0 off 1 updating 2 frozen 3 rejected");
+    const fs::path log_path = log_dir_ / run.log_file;
+    std::unique_ptr<CsvLog> log;
+    try {
+      std::error_code ec;
+      fs::create_directories(log_dir_, ec);  // a folder deleted under us is made again
+      log = std::make_unique<CsvLog>(log_path.string(), preview.result.settings.estimator.order, comments,
+                                     CsvLog::Open::create_new);
+      save_meta_locked(run);
+    } catch (const StorageError& e) {
+      log.reset();
+      ::unlink(log_path.c_str());
+      storage_error_ = e.what();
+      throw;
+    }
+    storage_error_.clear();
+    ++next_id_;
+    runs_.push_back(run);
+    log_ = std::move(log);
+    steps_.reset();
+  }
+
+  std::uint64_t seq = 0;
+  try {
+    seq = settings_.submit(plan.body, SettingsStore::Scope::run).seq;
+  } catch (const std::exception& e) {
+    // The settings changed since the check, or the queue is full: undo, keeping the id used.
+    std::lock_guard lock(mutex_);
+    log_.reset();
+    ::unlink((log_dir_ / ("run-" + std::to_string(id) + "-" + plan.kind + ".csv")).c_str());
+    ::unlink((log_dir_ / ("run-" + std::to_string(id) + ".json")).c_str());
+    std::erase_if(runs_, [id](const RunRecord& r) { return r.id == id; });
+    if (const auto* input = dynamic_cast<const InputError*>(&e)) throw renamed(*input, plan.has_extra);
+    throw;
+  }
+  {
+    std::lock_guard lock(mutex_);
+    for (auto& run : runs_) {
+      if (run.id == id) {
+        run.start_seq = seq;
+        started = run_json(run);
+      }
+    }
+  }
+  notify({started});
+  return started;
+}
+
+RunRecord* RunRecorder::active_locked() {
+  for (auto& run : runs_) {
+    if (run.active()) return &run;
+  }
+  return nullptr;
+}
+
+void RunRecorder::fail_locked(RunRecord& run, const std::string& reason, const SettingsStore::Snapshot* settings,
+                              json& end_command) {
+  run.failure = reason;
+  end_command = finish_locked(run, RunState::failed, settings);
+}
+
+json RunRecorder::finish_locked(RunRecord& run, RunState state, const SettingsStore::Snapshot* settings) {
+  run.state = state;
+  if (log_) {
+    if (log_->close() != 0 && state != RunState::failed) {
+      run.state = RunState::failed;
+      run.failure = log_->error_text();
+    }
+    run.samples_written = log_->rows_on_disk();
+    log_.reset();
+  }
+  if (steps_) {
+    steps_->finish();
+    if (run.kind == "step" && !steps_->steps().empty()) {
+      const StepFigures& f = steps_->steps().back();
+      run.summary["step"] = {{"from", f.from},
+                             {"to", f.to},
+                             {"overshoot_pct", f.overshoot_pct},
+                             {"settling_time", f.settling_time ? json(*f.settling_time) : json(nullptr)},
+                             {"steady_state_error", f.steady_state_error}};
+    }
+    steps_.reset();
+  }
+  if (run.kind == "prbs" && settings != nullptr && settings->plant) {
+    run.summary["true_parameters"] = true_parameters(*settings->plant, period_s_, settings->settings.estimator.order);
+  }
+  try_save_meta_locked(run);
+  return run.end_command;
+}
+
+void RunRecorder::observe(const std::vector<LoopRecord>& records, const SettingsStore::Snapshot& settings) {
+  json end_command;
+  std::vector<json> changed;
+  {
+    std::lock_guard lock(mutex_);
+    RunRecord* active = active_locked();
+    if (active == nullptr || active->start_seq == 0) return;
+    RunRecord& run = *active;
+    for (const auto& r : records) {
+      if (run.state == RunState::pending) {
+        if (r.applied_seq < run.start_seq) continue;
+        run.state = RunState::recording;
+        run.first_sample = r.sample.n;
+        // The step starts from where the motor is, so the figures measure this step alone.
+        steps_.emplace(run.kind == "step" ? r.sample.y : r.sample.r, period_s_);
+        in_fault_ = false;
+        try_save_meta_locked(run);
+        changed.push_back(run_json(run));
+      }
+      log_->write(r.sample);
+      steps_->observe(r.sample);
+      // Faults are part of the run's record: where they began and why.
+      const bool faulted = r.health == LoopHealth::fault;
+      if (faulted && !in_fault_) {
+        if (!run.summary.contains("faults")) run.summary["faults"] = json::array();
+        run.summary["faults"].push_back(
+            {{"t", r.sample.t}, {"n", r.sample.n}, {"reason", to_string(r.fault)}, {"io", to_string(r.io)}});
+        try_save_meta_locked(run);
+      }
+      in_fault_ = faulted;
+      if (run.samples_written + 1 >= run.samples_wanted) {
+        run.summary["final_sample"] = sample_json(r.sample);
+        end_command = finish_locked(run, RunState::done, &settings);
+        changed.push_back(run_json(run));
+        break;
+      }
+      ++run.samples_written;
+    }
+    if (log_) {
+      // At every publish: at most one interval of samples only in memory.
+      if (log_->flush() != 0) {
+        fail_locked(run, log_->error_text(), &settings, end_command);
+        changed.push_back(run_json(run));
+      } else {
+        run.samples_written = log_->rows_on_disk();
+      }
+    }
+  }
+  submit_end(end_command);
+  notify(changed);
+}
+
+void RunRecorder::submit_end(const json& end_command) {
+  if (end_command.is_null()) return;
+  try {
+    settings_.submit(end_command, SettingsStore::Scope::run);
+  } catch (const std::exception& e) {
+    // The end command repeats a validated one; a full queue is the only likely cause.
+    std::lock_guard lock(mutex_);
+    for (auto it = runs_.rbegin(); it != runs_.rend(); ++it) {
+      if (!it->end_command.is_null() && !it->active()) {
+        it->summary["end_command_failed"] = e.what();
+        try_save_meta_locked(*it);
+        break;
+      }
+    }
+  }
+}
+
+void RunRecorder::interrupt_active() {
+  std::vector<json> changed;
+  {
+    std::lock_guard lock(mutex_);
+    RunRecord* run = active_locked();
+    if (run == nullptr) return;
+    finish_locked(*run, RunState::interrupted, nullptr);
+    changed.push_back(run_json(*run));
+  }
+  notify(changed);
+}
+
+void RunRecorder::notify(const std::vector<json>& changed) {
+  StateListener listener;
+  {
+    std::lock_guard lock(mutex_);
+    listener = listener_;
+  }
+  if (!listener) return;
+  for (const auto& run : changed) listener(run);
+}
+
+json RunRecorder::list() const {
+  std::lock_guard lock(mutex_);
+  json out = json::array();
+  for (const auto& run : runs_) out.push_back(run_json(run));
+  return out;
+}
+
+std::optional<json> RunRecorder::get(int id) const {
+  std::lock_guard lock(mutex_);
+  for (const auto& run : runs_) {
+    if (run.id == id) return run_json(run);
+  }
+  return std::nullopt;
+}
+
+std::optional<fs::path> RunRecorder::log_path(int id) const {
+  std::lock_guard lock(mutex_);
+  for (const auto& run : runs_) {
+    if (run.id != id || run.log_file.empty()) continue;
+    const fs::path path = log_dir_ / run.log_file;
+    std::error_code ec;
+    if (fs::is_regular_file(path, ec)) return path;
+  }
+  return std::nullopt;
+}
+
+json RunRecorder::active() const {
+  std::lock_guard lock(mutex_);
+  for (const auto& run : runs_) {
+    if (run.active()) return run_json(run);
+  }
+  return nullptr;
+}
+
+json RunRecorder::storage() const {
+  std::lock_guard lock(mutex_);
+  return {{"ok", storage_error_.empty()},
+          {"error", storage_error_.empty() ? json(nullptr) : json(storage_error_)},
+          {"log_dir", log_dir_.string()}};
+}
+
+}  // namespace selftune

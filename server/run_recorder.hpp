@@ -1,0 +1,116 @@
+#pragma once
+// Recorded runs: a step, a PRBS identification or a plain recording, each logged to its own
+// CSV file with a JSON metadata file beside it in the log folder. Owns the runs and the open
+// log under its one mutex, and calls the settings store (to start and end a run) only with
+// that mutex released. Storage never fails silently: a run that cannot start changes nothing,
+// a run whose log cannot be written ends as `failed` with the reason, metadata is replaced
+// only by a complete file, and ids are never reused.
+
+#include <nlohmann/json.hpp>
+
+#include <cstdint>
+#include <filesystem>
+#include <functional>
+#include <memory>
+#include <mutex>
+#include <optional>
+#include <string>
+#include <vector>
+
+#include "server/csv_log.hpp"
+#include "server/rt_loop.hpp"
+#include "server/settings_store.hpp"
+#include "server/step_metrics.hpp"
+
+namespace selftune {
+
+enum class RunState : std::uint8_t {
+  pending,      ///< started; waiting for the loop to apply its commands
+  recording,
+  done,
+  failed,       ///< the log could not be written: `failure` says why
+  interrupted,  ///< the server stopped (or died) during it
+};
+const char* to_string(RunState state);
+std::optional<RunState> run_state_from_string(const std::string& text);
+
+struct RunRecord {
+  int id = 0;
+  std::string kind;  ///< "step", "prbs" or "record"
+  nlohmann::json request;
+  RunState state = RunState::pending;
+  std::string failure;            ///< why a failed run failed
+  std::uint64_t start_seq = 0;    ///< the command that starts it; 0 until queued
+  std::int64_t samples_wanted = 0;
+  std::int64_t samples_written = 0;  ///< rows on disk
+  std::int64_t first_sample = -1;
+  std::string log_file;  ///< file name inside the log folder
+  std::string created;   ///< ISO 8601 UTC
+  nlohmann::json summary = nlohmann::json::object();
+  nlohmann::json end_command;  ///< applied when the run ends (may be null)
+
+  [[nodiscard]] bool active() const { return state == RunState::pending || state == RunState::recording; }
+};
+
+class RunRecorder {
+ public:
+  /// Called with no lock held whenever a run changes state (for the stream).
+  using StateListener = std::function<void(const nlohmann::json& run)>;
+
+  /// Lists the runs already in `log_dir` (an unfinished one becomes `interrupted`, with the
+  /// rows its log really holds). A folder that cannot be created or read is reported by
+  /// storage(), not fatal: the loop runs without recorded runs until it can.
+  RunRecorder(std::filesystem::path log_dir, double period_s, std::string driver_description, SettingsStore& settings);
+  ~RunRecorder();
+
+  void set_listener(StateListener listener);
+
+  /// POST /api/runs. Throws InputError (bad request), BusyError (a run is active) or
+  /// StorageError (its files cannot be created); in each case nothing has changed.
+  nlohmann::json start(const nlohmann::json& request);
+  /// From the publisher: log the batch, advance the active run.
+  void observe(const std::vector<LoopRecord>& records, const SettingsStore::Snapshot& settings);
+  /// At shutdown: the active run, if any, ends as interrupted with its log complete.
+  void interrupt_active();
+
+  [[nodiscard]] nlohmann::json list() const;
+  [[nodiscard]] std::optional<nlohmann::json> get(int id) const;
+  [[nodiscard]] std::optional<std::filesystem::path> log_path(int id) const;
+  /// The active run's JSON, or null.
+  [[nodiscard]] nlohmann::json active() const;
+  /// {"ok": bool, "error": string or null, "log_dir": path}: the log folder as last seen.
+  [[nodiscard]] nlohmann::json storage() const;
+
+ private:
+  struct Plan;
+  Plan plan_run(const nlohmann::json& request) const;
+  void load_previous_locked();
+  /// Writes run-<id>.json atomically. Throws StorageError; the old file is then untouched.
+  void save_meta_locked(const RunRecord& run) const;
+  /// save_meta_locked, recording a failure instead of throwing.
+  void try_save_meta_locked(RunRecord& run);
+  /// Ends the active run; returns its end command (null if none) for the caller to submit.
+  nlohmann::json finish_locked(RunRecord& run, RunState state, const SettingsStore::Snapshot* settings);
+  void fail_locked(RunRecord& run, const std::string& reason, const SettingsStore::Snapshot* settings,
+                   nlohmann::json& end_command);
+  RunRecord* active_locked();
+  [[nodiscard]] nlohmann::json run_json(const RunRecord& run) const;
+  void notify(const std::vector<nlohmann::json>& changed);
+  void submit_end(const nlohmann::json& end_command);
+
+  const std::filesystem::path log_dir_;
+  const double period_s_;
+  const std::string driver_description_;
+  SettingsStore& settings_;
+
+  mutable std::mutex mutex_;
+  std::vector<RunRecord> runs_;
+  int next_id_ = 1;
+  std::unique_ptr<CsvLog> log_;
+  std::optional<StepTracker> steps_;
+  bool in_fault_ = false;
+  std::string storage_error_;
+  StateListener listener_;
+};
+
+}  // namespace selftune

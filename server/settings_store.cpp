@@ -1,0 +1,202 @@
+#include "server/settings_store.hpp"
+
+#include <algorithm>
+#include <cmath>
+#include <condition_variable>
+#include <memory>
+
+namespace selftune {
+
+using nlohmann::json;
+using namespace json_detail;
+
+namespace {
+
+/// The server's own keys of one command object, taken out before the loop's parser sees the
+/// rest: clear_fault, and with the simulator the fault injection {"inject": {...}}.
+void take_actions(json& element, RtCommand& rt, bool simulator, const std::string& prefix) {
+  if (element.contains("clear_fault")) {
+    if (get_bool(element["clear_fault"], prefix + "clear_fault")) rt.clear_fault = true;
+    element.erase("clear_fault");
+  }
+  if (!element.contains("inject")) return;
+  const std::string f = prefix + "inject";
+  if (!simulator) throw InputError(f, f + " is available only with the simulator driver");
+  const json& inject = element["inject"];
+  require_object(inject, f);
+  for (const auto& [key, value] : inject.items()) {
+    if (key == "sensor") {
+      const std::string text = get_string(value, f + ".sensor");
+      const auto fault = sensor_fault_from_string(text);
+      if (!fault) {
+        throw InputError(f + ".sensor", f + ".sensor \"" + text + "\" must be none, read_error, nan, stuck or out_of_range");
+      }
+      rt.has_sensor_fault = true;
+      rt.sensor_fault = *fault;
+    } else if (key == "stall") {
+      const double stall = get_number(value, f + ".stall");
+      if (!(stall > 0 && stall <= 10)) throw InputError(f + ".stall", f + ".stall must be in (0, 10] s");
+      rt.stall_ns = static_cast<std::int64_t>(std::llround(stall * 1e9));
+    } else {
+      unknown_key(f + "." + key);
+    }
+  }
+  element.erase("inject");
+}
+
+bool is_only_mode_off(const json& body) {
+  const json* one = &body;
+  if (body.is_array()) {
+    if (body.size() != 1) return false;
+    one = &body[0];
+  }
+  return one->is_object() && one->size() == 1 && one->contains("mode") && (*one)["mode"] == "off";
+}
+
+}  // namespace
+
+SettingsStore::SettingsStore(const LoopSettings& settings, std::optional<SimPlantSettings> plant, RealtimeLoop& loop)
+    : loop_(loop), current_{settings, std::move(plant)} {}
+
+SettingsStore::Parsed SettingsStore::parse_locked(const json& body, Scope scope, const std::string& prefix) const {
+  check_depth(body);
+  Parsed out;
+  out.result = current_;
+  out.only_mode_off = is_only_mode_off(body);
+  const bool simulator = current_.plant.has_value();
+  if (scope == Scope::config) {
+    require_object(body, prefix);
+    for (const char* key : {"reset_estimator", "clear_fault", "inject"}) {
+      if (body.contains(key)) throw InputError(key, std::string(key) + " is a command: POST it to /api/commands");
+    }
+  }
+  if (!body.is_object() && !body.is_array()) require_object(body, prefix);
+  if (body.is_array() && body.empty() && scope != Scope::run) throw InputError(prefix, "empty command list");
+
+  // Each element is parsed on its own, against the settings the elements before it produced,
+  // so an error names the element as sent ("[1].setpoint"), whatever its neighbours hold.
+  const std::size_t count = body.is_array() ? body.size() : 1;  // an empty run body marks a start only
+  for (std::size_t i = 0; i < count; ++i) {
+    const std::string element_prefix = body.is_array() ? prefix + "[" + std::to_string(i) + "]." : prefix;
+    json element = body.is_array() ? body[i] : body;
+    require_object(element, element_prefix.empty() ? "" : element_prefix.substr(0, element_prefix.size() - 1));
+    const bool had_keys = !element.empty();
+    if (scope == Scope::command) take_actions(element, out.rt, simulator, element_prefix);
+    if (had_keys && element.empty()) continue;  // actions only
+    const ParsedCommand parsed = parse_command(element, out.result.settings,
+                                               out.result.plant ? &*out.result.plant : nullptr, SettingsScope::live,
+                                               element_prefix);
+    out.result.settings = parsed.loop.settings;
+    out.rt.loop.reset_estimator = out.rt.loop.reset_estimator || parsed.loop.reset_estimator;
+    if (parsed.plant) {
+      out.result.plant = parsed.plant;
+      out.rt.has_plant = true;
+      out.rt.plant = *parsed.plant;
+    }
+  }
+  out.rt.loop.settings = out.result.settings;
+  return out;
+}
+
+SettingsStore::Parsed SettingsStore::validate(const json& body, Scope scope, const std::string& prefix) const {
+  std::lock_guard lock(mutex_);
+  return parse_locked(body, scope, prefix);
+}
+
+std::uint64_t SettingsStore::queue_locked(Parsed& parsed) {
+  parsed.rt.seq = next_seq_;
+  if (!loop_.submit(parsed.rt)) {
+    if (!parsed.only_mode_off) throw BusyError("the loop's command queue is full; try again");
+    loop_.force_off(parsed.rt.seq);  // STOP is never refused
+  }
+  ++next_seq_;
+  current_ = parsed.result;
+  return parsed.rt.seq;
+}
+
+SettingsStore::Submitted SettingsStore::submit(const json& body, Scope scope, const std::string& prefix) {
+  std::lock_guard lock(mutex_);
+  Parsed parsed = parse_locked(body, scope, prefix);
+  const std::uint64_t seq = queue_locked(parsed);
+  return {seq, current_};
+}
+
+std::uint64_t SettingsStore::stop_motor() {
+  std::lock_guard lock(mutex_);
+  Parsed parsed;
+  parsed.result = current_;
+  parsed.result.settings.mode = Mode::off;
+  parsed.rt.loop.settings = parsed.result.settings;
+  parsed.only_mode_off = true;
+  return queue_locked(parsed);
+}
+
+SettingsStore::Snapshot SettingsStore::snapshot() const {
+  std::lock_guard lock(mutex_);
+  return current_;
+}
+
+std::uint64_t SettingsStore::last_submitted() const {
+  std::lock_guard lock(mutex_);
+  return next_seq_ - 1;
+}
+
+void SettingsStore::when_applied(std::uint64_t seq, Clock::duration timeout, AppliedCallback done) {
+  bool now = false, ok = false;
+  {
+    std::lock_guard lock(mutex_);
+    if (applied_seq_ >= seq) {
+      now = ok = true;
+    } else if (shut_down_) {
+      now = true;
+    } else {
+      waiters_.push_back({seq, Clock::now() + timeout, std::move(done)});
+    }
+  }
+  if (now) done(ok);
+}
+
+bool SettingsStore::wait_applied(std::uint64_t seq, Clock::duration timeout) {
+  struct Shared {
+    std::mutex mutex;
+    std::condition_variable cv;
+    std::optional<bool> result;
+  };
+  auto shared = std::make_shared<Shared>();
+  when_applied(seq, timeout, [shared](bool applied) {
+    {
+      std::lock_guard lock(shared->mutex);
+      shared->result = applied;
+    }
+    shared->cv.notify_all();
+  });
+  std::unique_lock lock(shared->mutex);
+  shared->cv.wait(lock, [&] { return shared->result.has_value(); });
+  return *shared->result;
+}
+
+void SettingsStore::applied(std::uint64_t seq, Clock::time_point now) {
+  std::vector<std::pair<AppliedCallback, bool>> finished;
+  {
+    std::lock_guard lock(mutex_);
+    applied_seq_ = std::max(applied_seq_, seq);
+    auto keep = std::partition(waiters_.begin(), waiters_.end(), [&](const Waiter& w) {
+      return w.seq > applied_seq_ && w.deadline > now;
+    });
+    for (auto it = keep; it != waiters_.end(); ++it) finished.emplace_back(std::move(it->done), it->seq <= applied_seq_);
+    waiters_.erase(keep, waiters_.end());
+  }
+  for (auto& [done, ok] : finished) done(ok);
+}
+
+void SettingsStore::shutdown() {
+  std::vector<Waiter> waiting;
+  {
+    std::lock_guard lock(mutex_);
+    shut_down_ = true;
+    waiting.swap(waiters_);
+  }
+  for (auto& w : waiting) w.done(false);
+}
+
+}  // namespace selftune

@@ -1,0 +1,96 @@
+#pragma once
+// The authoritative settings of the running loop: what it has, or is about to have once the
+// queued commands are applied, and the sequence number of each command. Commands are parsed
+// against the current settings, queued for the real-time thread and recorded as the newest
+// settings in one step under this class's one mutex. While holding it, submit() calls only
+// RealtimeLoop::submit/force_off, which take the loop's queue lock and nothing else (a leaf),
+// so no other lock order exists. Completion callbacks are always called with no lock held.
+
+#include <nlohmann/json.hpp>
+
+#include <chrono>
+#include <cstdint>
+#include <functional>
+#include <mutex>
+#include <optional>
+#include <string>
+#include <vector>
+
+#include "server/json_settings.hpp"
+#include "server/rt_loop.hpp"
+
+namespace selftune {
+
+class SettingsStore {
+ public:
+  using Clock = std::chrono::steady_clock;
+  /// Called once: true when the loop has applied the command, false on timeout or shutdown.
+  using AppliedCallback = std::function<void(bool applied)>;
+
+  struct Snapshot {
+    LoopSettings settings;
+    std::optional<SimPlantSettings> plant;  ///< set with the simulator only
+  };
+
+  /// Which keys a body may hold besides settings.
+  enum class Scope {
+    config,   ///< PATCH /api/config: settings only
+    command,  ///< POST /api/commands: settings and actions (reset_estimator, clear_fault, inject)
+    run,      ///< a recorded run's own commands: an array of settings objects, possibly empty
+  };
+
+  /// The settings a command produces, validated; `rt` is what the loop will be sent.
+  struct Parsed {
+    RtCommand rt;
+    Snapshot result;
+    bool only_mode_off = false;  ///< nothing but {"mode": "off"}: may bypass a full queue
+  };
+
+  SettingsStore(const LoopSettings& settings, std::optional<SimPlantSettings> plant, RealtimeLoop& loop);
+
+  /// Parses `body` against the current settings without changing anything. Throws InputError.
+  Parsed validate(const nlohmann::json& body, Scope scope, const std::string& prefix = "") const;
+  struct Submitted {
+    std::uint64_t seq = 0;
+    Snapshot settings;  ///< the settings this command produced
+  };
+  /// Parses, queues and records `body`. Throws InputError (and nothing changes) or BusyError
+  /// when the loop's queue is full.
+  Submitted submit(const nlohmann::json& body, Scope scope, const std::string& prefix = "");
+  /// Mode off, for the emergency paths (HTTP STOP, SIGUSR1): never refused, even with the
+  /// queue full; applied after every command queued before it.
+  std::uint64_t stop_motor();
+
+  [[nodiscard]] Snapshot snapshot() const;
+  [[nodiscard]] std::uint64_t last_submitted() const;
+
+  /// Calls `done` once command `seq` is applied, or with false after `timeout` (checked at
+  /// every publish, so within one publish interval) or at shutdown. May call it at once.
+  void when_applied(std::uint64_t seq, Clock::duration timeout, AppliedCallback done);
+  /// The same, blocking; for threads that may wait (the signal thread).
+  bool wait_applied(std::uint64_t seq, Clock::duration timeout);
+
+  /// From the publisher: the loop has applied every command up to `seq`.
+  void applied(std::uint64_t seq, Clock::time_point now = Clock::now());
+  /// Fails every waiter; later waits fail at once.
+  void shutdown();
+
+ private:
+  struct Waiter {
+    std::uint64_t seq;
+    Clock::time_point deadline;
+    AppliedCallback done;
+  };
+  Parsed parse_locked(const nlohmann::json& body, Scope scope, const std::string& prefix) const;
+  std::uint64_t queue_locked(Parsed& parsed);
+
+  RealtimeLoop& loop_;
+  mutable std::mutex mutex_;
+  Snapshot current_;
+  std::uint64_t next_seq_ = 1;
+  std::uint64_t applied_seq_ = 0;
+  bool shut_down_ = false;
+  std::vector<Waiter> waiters_;
+};
+
+}  // namespace selftune

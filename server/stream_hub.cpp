@@ -1,0 +1,137 @@
+#include "server/stream_hub.hpp"
+
+#include <algorithm>
+
+namespace selftune {
+
+class StreamHub::Client final : public EventSource, public std::enable_shared_from_this<Client> {
+ public:
+  Client(std::weak_ptr<List> list, std::size_t max_queued) : list_(std::move(list)), max_queued_(max_queued) {}
+
+  bool take(std::string& out) override {
+    std::lock_guard lock(mutex_);
+    if (dropped_ || closed_) return false;
+    for (const auto& event : queue_) out += *event;
+    queue_.clear();
+    return true;
+  }
+
+  void set_wake(std::function<void()> wake) override {
+    bool pending = false;
+    {
+      std::lock_guard lock(mutex_);
+      wake_ = std::move(wake);
+      pending = !queue_.empty();
+    }
+    if (pending) notify();
+  }
+
+  void closed(bool write_failed) override {
+    {
+      std::lock_guard lock(mutex_);
+      wake_ = nullptr;
+      if (dropped_) write_failed = false;  // already counted when dropped
+      closed_ = true;
+    }
+    if (auto list = list_.lock()) {
+      std::lock_guard lock(list->mutex);
+      std::erase_if(list->clients, [this](const auto& c) { return c.get() == this; });
+      if (write_failed) ++list->dropped_total;
+    }
+  }
+
+  /// True when this push dropped the client: it had fallen too far behind.
+  bool push(const Event& event) {
+    bool dropped_now = false;
+    {
+      std::lock_guard lock(mutex_);
+      if (dropped_ || closed_) return false;
+      if (queue_.size() >= max_queued_) {
+        dropped_ = dropped_now = true;
+        queue_.clear();
+      } else {
+        queue_.push_back(event);
+      }
+    }
+    notify();
+    return dropped_now;
+  }
+
+  void end() {
+    {
+      std::lock_guard lock(mutex_);
+      closed_ = true;
+    }
+    notify();
+  }
+
+  void prime(Event hello) { queue_.push_back(std::move(hello)); }  // before it is shared
+
+ private:
+  void notify() {
+    std::function<void()> wake;
+    {
+      std::lock_guard lock(mutex_);
+      wake = wake_;
+    }
+    if (wake) wake();
+  }
+
+  std::weak_ptr<List> list_;
+  std::size_t max_queued_;
+  std::mutex mutex_;
+  std::deque<Event> queue_;
+  std::function<void()> wake_;
+  bool dropped_ = false;
+  bool closed_ = false;
+};
+
+StreamHub::StreamHub(std::size_t max_clients, std::size_t max_queued_events)
+    : max_clients_(max_clients), max_queued_(max_queued_events) {}
+
+std::shared_ptr<EventSource> StreamHub::connect(Event hello) {
+  auto client = std::make_shared<Client>(list_, max_queued_);
+  client->prime(std::move(hello));
+  std::lock_guard lock(list_->mutex);
+  if (list_->shut_down || list_->clients.size() >= max_clients_) return nullptr;
+  list_->clients.push_back(client);
+  return client;
+}
+
+void StreamHub::broadcast(const Event& event) {
+  std::vector<std::shared_ptr<Client>> clients;
+  {
+    std::lock_guard lock(list_->mutex);
+    clients = list_->clients;
+  }
+  std::size_t dropped = 0;
+  for (const auto& client : clients) {
+    if (client->push(event)) ++dropped;
+  }
+  if (dropped > 0) {
+    std::lock_guard lock(list_->mutex);
+    list_->dropped_total += dropped;
+  }
+}
+
+void StreamHub::shutdown() {
+  std::vector<std::shared_ptr<Client>> clients;
+  {
+    std::lock_guard lock(list_->mutex);
+    list_->shut_down = true;
+    clients = list_->clients;
+  }
+  for (const auto& client : clients) client->end();
+}
+
+std::size_t StreamHub::clients() const {
+  std::lock_guard lock(list_->mutex);
+  return list_->clients.size();
+}
+
+std::size_t StreamHub::dropped_total() const {
+  std::lock_guard lock(list_->mutex);
+  return list_->dropped_total;
+}
+
+}  // namespace selftune
