@@ -40,7 +40,7 @@ ControlServer::ControlServer(const ServeOptions& options, const LoopSettings& se
   facts_.driver_description = driver_->description();
   runs_ = std::make_unique<RunRecorder>(options_.log_dir, options_.period_s, facts_.driver_description, settings_);
   runs_->set_listener([this](const json& run) {
-    hub_.broadcast(std::make_shared<const std::string>("event: run\ndata: " + run.dump() + "\n\n"));
+    hub_.broadcast(StreamEvent::make("run", run.dump()));
   });
 }
 
@@ -55,7 +55,7 @@ RealtimeStatus ControlServer::start() {
   facts_.memory_locked = status.memory_locked;
   facts_.rt_cpu = status.cpu;
   publisher_ = std::make_unique<Publisher>(Publisher::Parts{*rt_, settings_, status_, *runs_, hub_,
-                                                            [this] { return status_event(); },
+                                                            [this] { return state().dump(); },
                                                             facts_.monotonic_to_wall_ns, options_.publish_hz});
   publisher_->start();
   started_ = true;
@@ -97,11 +97,9 @@ json ControlServer::state() const {
   return state_json(in);
 }
 
-std::string ControlServer::status_event() const { return "event: status\ndata: " + state().dump() + "\n\n"; }
-
 std::shared_ptr<EventSource> ControlServer::connect_stream() {
-  auto hello = std::make_shared<const std::string>("retry: 1000\n" + status_event());
-  return hub_.connect(std::move(hello));
+  // The browser's EventSource retries after a second, not its default three.
+  return hub_.connect(StreamEvent::make("status", state().dump(), "retry: 1000\n"));
 }
 
 json ControlServer::config() const {

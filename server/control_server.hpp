@@ -74,8 +74,6 @@ class ControlServer {
   [[nodiscard]] std::chrono::milliseconds apply_timeout() const;
 
  private:
-  [[nodiscard]] std::string status_event() const;
-
   ServeOptions options_;
   std::unique_ptr<Driver> driver_;
   std::unique_ptr<RealtimeLoop> rt_;

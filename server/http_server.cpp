@@ -11,6 +11,7 @@
 #include <boost/asio/strand.hpp>
 #include <boost/beast/core.hpp>
 #include <boost/beast/http.hpp>
+#include <boost/beast/websocket.hpp>
 
 #include <algorithm>
 #include <atomic>
@@ -27,6 +28,7 @@ namespace selftune::http {
 
 namespace beast = boost::beast;
 namespace bhttp = boost::beast::http;
+namespace websocket = boost::beast::websocket;
 namespace net = boost::asio;
 using tcp = net::ip::tcp;
 using nlohmann::json;
@@ -318,10 +320,14 @@ namespace detail {
 class Session : public std::enable_shared_from_this<Session> {
  public:
   Session(tcp::socket socket, Server::Impl& server)
-      : stream_(std::move(socket)), server_(server), waiting_since_(now_ns()), timer_(stream_.get_executor()) {}
+      : stream_(std::move(socket)),
+        server_(server),
+        waiting_since_(now_ns()),
+        timer_(stream_.get_executor()),
+        write_timer_(stream_.get_executor()) {}
 
   ~Session() {
-    if (source_) source_->closed(stream_failed_);
+    if (source_) source_->closed(stream_stalled_);
     std::lock_guard lock(server_.sessions_mutex);
     server_.sessions.erase(registered_);
     --server_.open;
@@ -337,16 +343,16 @@ class Session : public std::enable_shared_from_this<Session> {
 
   /// Posts a close onto this connection's strand.
   void close_soon() {
-    net::post(stream_.get_executor(), [self = shared_from_this()] { self->close(); });
+    net::post(timer_.get_executor(), [self = shared_from_this()] { self->close(); });
   }
 
   // From Responder, on any thread.
   void post_response(Response response) {
-    net::post(stream_.get_executor(),
+    net::post(timer_.get_executor(),
               [self = shared_from_this(), r = std::move(response)]() mutable { self->write_response(std::move(r)); });
   }
   void post_stream(std::shared_ptr<EventSource> source) {
-    net::post(stream_.get_executor(), [self = shared_from_this(), s = std::move(source)]() mutable {
+    net::post(timer_.get_executor(), [self = shared_from_this(), s = std::move(source)]() mutable {
       self->start_stream(std::move(s));
     });
   }
@@ -358,6 +364,7 @@ class Session : public std::enable_shared_from_this<Session> {
   }
 
   void read_request() {
+    upgrade_.reset();
     parser_.emplace();
     parser_->header_limit(static_cast<std::uint32_t>(server_.limits.max_header_bytes));
     parser_->body_limit(server_.limits.max_body_bytes);
@@ -418,6 +425,7 @@ class Session : public std::enable_shared_from_this<Session> {
     waiting_since_ = std::numeric_limits<std::int64_t>::max();  // busy: not evictable
     auto message = parser_->release();
     keep_alive_ = message.keep_alive();
+    if (websocket::is_upgrade(message)) upgrade_ = message;  // used only if the route streams
     Request request;
     request.method = std::string(message.method_string());
     const std::string target(message.target());
@@ -531,14 +539,21 @@ class Session : public std::enable_shared_from_this<Session> {
   void close() {
     beast::error_code ec;
     timer_.cancel();
-    stream_.socket().shutdown(tcp::socket::shutdown_both, ec);
-    stream_.close();
+    write_timer_.cancel();
+    auto& socket = ws_ ? beast::get_lowest_layer(*ws_).socket() : stream_.socket();
+    socket.shutdown(tcp::socket::shutdown_both, ec);
+    socket.close(ec);
   }
 
-  // ---- Server-Sent Events ----
+  // ---- The live stream: Server-Sent Events, or a WebSocket when the request asks to upgrade ----
+  //
+  // A browser allows six HTTP/1.1 connections per host, shared by its tabs: six dashboards on
+  // EventSource would leave none for a STOP. WebSockets are not counted in that pool, so the
+  // dashboard streams over one; curl and scripts keep the plain SSE of the same URL.
 
   void start_stream(std::shared_ptr<EventSource> source) {
     source_ = std::move(source);
+    if (upgrade_) return accept_websocket();
     chunked_ = version_ >= 11;
     auto header = std::make_shared<bhttp::response<bhttp::empty_body>>(bhttp::status::ok, version_);
     header->set(bhttp::field::server, "selftune");
@@ -552,35 +567,67 @@ class Session : public std::enable_shared_from_this<Session> {
       header->keep_alive(false);  // HTTP/1.0: the body ends with the connection
     }
     auto serializer = std::make_shared<bhttp::response_serializer<bhttp::empty_body>>(*header);
-    stream_.expires_after(server_.limits.stream_write_timeout);
+    arm_write_timer();
     bhttp::async_write_header(stream_, *serializer,
                               [self = shared_from_this(), header, serializer](beast::error_code ec, std::size_t) {
-                                self->stream_.expires_never();
-                                if (ec) return self->end_stream(true);
+                                self->write_timer_.cancel();
+                                if (ec) return self->end_stream(false);
                                 self->watch_peer();
-                                std::weak_ptr<Session> weak = self;
-                                self->source_->set_wake([weak] {
-                                  if (auto s = weak.lock()) s->wake();
-                                });
-                                self->pump();
+                                self->begin_events();
                               });
   }
 
-  /// A read that completes only when the client closes (or sends something it should not):
-  /// a vanished client is noticed at once, not at the next failed write.
+  void accept_websocket() {
+    stream_.expires_never();  // the WebSocket's own timeouts apply from here
+    ws_.emplace(std::move(stream_));
+    auto timeouts = websocket::stream_base::timeout::suggested(beast::role_type::server);
+    timeouts.handshake_timeout = std::chrono::seconds(5);
+    timeouts.idle_timeout = std::chrono::seconds(10);  // then a ping; no pong for as long: closed
+    ws_->set_option(timeouts);
+    ws_->read_message_max(4096);  // the client has nothing to say
+    ws_->set_option(websocket::stream_base::decorator([](websocket::response_type& res) {
+      res.set(bhttp::field::server, "selftune");
+      common_headers(res.base());
+    }));
+    ws_->async_accept(*upgrade_, [self = shared_from_this()](beast::error_code ec) {
+      self->upgrade_.reset();
+      if (ec) return self->end_stream(false);
+      self->ws_->text(true);
+      self->watch_peer();
+      self->begin_events();
+    });
+  }
+
+  void begin_events() {
+    std::weak_ptr<Session> weak = shared_from_this();
+    source_->set_wake([weak] {
+      if (auto s = weak.lock()) s->wake();
+    });
+    pump();
+  }
+
+  /// A read that completes only when the client closes (or misbehaves): a vanished client is
+  /// noticed at once, not at the next failed write. On a WebSocket it also answers pings and
+  /// the closing handshake.
   void watch_peer() {
-    discard_.resize(512);
-    stream_.socket().async_read_some(net::buffer(discard_), [self = shared_from_this()](beast::error_code ec, std::size_t) {
+    auto on_read = [self = shared_from_this()](beast::error_code ec, std::size_t) {
       // Aborted: this side closed it (a write timed out, or shutdown), and said why already.
       if (ec == net::error::operation_aborted) return;
-      if (ec) return self->end_stream(true);
+      if (ec) return self->end_stream(false);  // the client left: not a slow client
+      self->read_buffer_.clear();
       self->watch_peer();
-    });
+    };
+    if (ws_) {
+      ws_->async_read(read_buffer_, std::move(on_read));
+    } else {
+      discard_.resize(512);
+      stream_.socket().async_read_some(net::buffer(discard_), std::move(on_read));
+    }
   }
 
   void wake() {
     if (wake_pending_.exchange(true)) return;
-    net::post(stream_.get_executor(), [self = shared_from_this()] {
+    net::post(timer_.get_executor(), [self = shared_from_this()] {
       self->wake_pending_ = false;
       if (!self->writing_ && !self->stream_ended_) {
         self->timer_.cancel();
@@ -591,29 +638,37 @@ class Session : public std::enable_shared_from_this<Session> {
 
   void pump() {
     if (stream_ended_ || writing_) return;
-    pending_.clear();
-    if (!source_->take(pending_)) return end_stream(false);
-    if (pending_.empty()) {
+    events_.clear();
+    if (!source_->take(events_)) return end_stream(false);
+    if (events_.empty()) {
+      if (ws_) return;  // the WebSocket pings by itself
       timer_.expires_after(server_.limits.stream_keepalive);
       timer_.async_wait([self = shared_from_this()](beast::error_code ec) {
         if (ec || self->stream_ended_ || self->writing_) return;
         self->pending_ = ": keepalive\n\n";
-        self->write_events();
+        self->write_pending();
       });
       return;
     }
-    write_events();
+    next_event_ = 0;
+    if (ws_) return write_next_message();
+    pending_.clear();
+    for (const auto& e : events_) pending_ += e->sse;
+    write_pending();
   }
 
-  void write_events() {
+  /// A client that takes longer than this to accept one write has stopped reading: dropped.
+  void arm_write_timer() {
+    write_timer_.expires_after(server_.limits.stream_write_timeout);
+    write_timer_.async_wait([self = shared_from_this()](beast::error_code ec) {
+      if (!ec) self->end_stream(true);
+    });
+  }
+
+  void write_pending() {
     writing_ = true;
-    stream_.expires_after(server_.limits.stream_write_timeout);
-    auto done = [self = shared_from_this()](beast::error_code ec, std::size_t) {
-      self->writing_ = false;
-      self->stream_.expires_never();
-      if (ec) return self->end_stream(true);
-      self->pump();
-    };
+    arm_write_timer();
+    auto done = [self = shared_from_this()](beast::error_code ec, std::size_t) { self->written(ec); };
     if (chunked_) {
       net::async_write(stream_, bhttp::make_chunk(net::buffer(pending_)), std::move(done));
     } else {
@@ -621,10 +676,28 @@ class Session : public std::enable_shared_from_this<Session> {
     }
   }
 
+  void write_next_message() {
+    if (next_event_ == events_.size()) return pump();
+    writing_ = true;
+    arm_write_timer();
+    const std::string& text = events_[next_event_++]->json;
+    ws_->async_write(net::buffer(text), [self = shared_from_this()](beast::error_code ec, std::size_t) {
+      self->written(ec);
+    });
+  }
+
+  void written(beast::error_code ec) {
+    writing_ = false;
+    write_timer_.cancel();
+    if (ec) return end_stream(false);  // reset by the peer: it left (a timeout ended it already)
+    if (ws_ && next_event_ < events_.size()) return write_next_message();
+    pump();
+  }
+
   void end_stream(bool failed) {
     if (stream_ended_) return;
     stream_ended_ = true;
-    stream_failed_ = failed;
+    stream_stalled_ = failed;
     close();
   }
 
@@ -639,14 +712,20 @@ class Session : public std::enable_shared_from_this<Session> {
   bool head_ = false;
   std::string discard_;
 
+  std::optional<bhttp::request<bhttp::string_body>> upgrade_;  ///< a WebSocket handshake to answer
+  std::optional<websocket::stream<beast::tcp_stream>> ws_;
+  beast::flat_buffer read_buffer_;
   std::shared_ptr<EventSource> source_;
-  net::steady_timer timer_;
+  net::steady_timer timer_;        ///< the SSE keepalive
+  net::steady_timer write_timer_;  ///< a stream write that takes too long
+  std::vector<EventSource::Event> events_;
+  std::size_t next_event_ = 0;
   std::string pending_;
   std::atomic<bool> wake_pending_{false};
   bool writing_ = false;
   bool chunked_ = true;
   bool stream_ended_ = false;
-  bool stream_failed_ = false;
+  bool stream_stalled_ = false;
 };
 
 }  // namespace detail

@@ -51,14 +51,14 @@ void Publisher::round(std::vector<LoopRecord>& batch) {
   }
   parts_.status.update(batch);
   parts_.runs.observe(batch, parts_.settings.snapshot());
-  parts_.hub.broadcast(std::make_shared<const std::string>(samples_event(batch, parts_.monotonic_to_wall_ns)));
+  parts_.hub.broadcast(StreamEvent::make("samples", samples_json(batch, parts_.monotonic_to_wall_ns)));
   last_applied_ = batch.back().applied_seq;
   parts_.settings.applied(last_applied_);
   // A status event whenever something a user watches changes state.
   std::string signature = status_signature(batch.back());
   if (signature != last_status_) {
     last_status_ = std::move(signature);
-    parts_.hub.broadcast(std::make_shared<const std::string>(parts_.status_event()));
+    parts_.hub.broadcast(StreamEvent::make("status", parts_.status_json()));
   }
 }
 

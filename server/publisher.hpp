@@ -27,8 +27,9 @@ class Publisher {
     StatusView& status;
     RunRecorder& runs;
     StreamHub& hub;
-    /// The stream's status event (the whole state), built when what a user watches changed.
-    std::function<std::string()> status_event;
+    /// The stream's status event (the whole state, as JSON text), built when what a user
+    /// watches changed.
+    std::function<std::string()> status_json;
     std::int64_t monotonic_to_wall_ns = 0;
     double publish_hz = 20.0;
   };

@@ -187,7 +187,7 @@ json state_json(const StateInputs& in) {
   return out;
 }
 
-std::string samples_event(const std::vector<LoopRecord>& records, std::int64_t monotonic_to_wall_ns) {
+std::string samples_json(const std::vector<LoopRecord>& records, std::int64_t monotonic_to_wall_ns) {
   // Columns of numbers, so a browser appends them directly.
   const int N = records.front().sample.order;
   json columns;
@@ -222,7 +222,7 @@ std::string samples_event(const std::vector<LoopRecord>& records, std::int64_t m
   columns["mode"] = to_string(last.sample.mode);
   columns["active"] = to_string(last.sample.active);
   columns["health"] = to_string(last.health);
-  return "event: samples\ndata: " + columns.dump() + "\n\n";
+  return columns.dump();
 }
 
 std::string status_signature(const LoopRecord& last) {

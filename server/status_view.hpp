@@ -77,8 +77,8 @@ nlohmann::json sample_json(const Sample& s);
 nlohmann::json true_parameters(const SimPlantSettings& plant, double Ts, int order);
 
 nlohmann::json state_json(const StateInputs& in);
-/// The stream's samples event for a batch of records (not empty).
-std::string samples_event(const std::vector<LoopRecord>& records, std::int64_t monotonic_to_wall_ns);
+/// The stream's samples event data for a batch of records (not empty): columns of numbers.
+std::string samples_json(const std::vector<LoopRecord>& records, std::int64_t monotonic_to_wall_ns);
 /// What decides whether a status event is due: changes of what a user watches.
 std::string status_signature(const LoopRecord& last);
 

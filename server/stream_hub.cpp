@@ -8,10 +8,10 @@ class StreamHub::Client final : public EventSource, public std::enable_shared_fr
  public:
   Client(std::weak_ptr<List> list, std::size_t max_queued) : list_(std::move(list)), max_queued_(max_queued) {}
 
-  bool take(std::string& out) override {
+  bool take(std::vector<Event>& out) override {
     std::lock_guard lock(mutex_);
     if (dropped_ || closed_) return false;
-    for (const auto& event : queue_) out += *event;
+    out.insert(out.end(), queue_.begin(), queue_.end());
     queue_.clear();
     return true;
   }
@@ -26,17 +26,17 @@ class StreamHub::Client final : public EventSource, public std::enable_shared_fr
     if (pending) notify();
   }
 
-  void closed(bool write_failed) override {
+  void closed(bool stalled) override {
     {
       std::lock_guard lock(mutex_);
       wake_ = nullptr;
-      if (dropped_) write_failed = false;  // already counted when dropped
+      if (dropped_) stalled = false;  // already counted when dropped
       closed_ = true;
     }
     if (auto list = list_.lock()) {
       std::lock_guard lock(list->mutex);
       std::erase_if(list->clients, [this](const auto& c) { return c.get() == this; });
-      if (write_failed) ++list->dropped_total;
+      if (stalled) ++list->dropped_total;
     }
   }
 

@@ -19,7 +19,7 @@ namespace selftune {
 
 class StreamHub {
  public:
-  using Event = std::shared_ptr<const std::string>;
+  using Event = EventSource::Event;
 
   StreamHub(std::size_t max_clients, std::size_t max_queued_events);
 

@@ -146,14 +146,18 @@ export class Controls {
   async send(form, command, inputs, answerEl = form && form.querySelector('.answer'), okText = 'applied') {
     for (const i of inputs) this.clearError(i);
     this.answer(answerEl, 'sending…', 'pending');
+    // An earlier command's answer (it waits for the loop) may arrive after this one's refusal:
+    // only the newest request of an answer line may write it.
+    const ticket = answerEl ? (answerEl.ticket = (answerEl.ticket || 0) + 1) : 0;
+    const latest = () => !answerEl || answerEl.ticket === ticket;
     try {
       const res = await sendCommand(command);
       for (const i of inputs) { delete i.dataset.dirty; i.classList.remove('dirty'); }
-      this.answer(answerEl, `${okText}${res && res.seq !== undefined ? ` (#${res.seq})` : ''}`, 'ok');
+      if (latest()) this.answer(answerEl, `${okText}${res && res.seq !== undefined ? ` (#${res.seq})` : ''}`, 'ok');
       if (res && res.settings) this.sync(res.settings, res.seq);
       return res;
     } catch (err) {
-      this.showError(form, err, inputs, answerEl);
+      if (latest()) this.showError(form, err, inputs, answerEl);
       return null;
     }
   }

@@ -60,6 +60,9 @@ stream.addEventListener('samples', (e) => {
   plots.requestDraw();
 });
 
+// A run started, finished, failed or was interrupted: the table shows it at once.
+stream.addEventListener('run', () => runs.refresh());
+
 stream.addEventListener('connection', (e) => {
   status.connection(e.detail, stream.batches, state && state.stream_clients);
   if (e.detail === 'connected') {

@@ -12,6 +12,7 @@ function cell(row, text) {
 function result(run) {
   const s = run.summary || {};
   const parts = [];
+  if (run.failure) parts.push(`${run.state === 'failed' ? 'failed' : 'note'}: ${run.failure}`);
   if (s.step) {
     const st = s.step;
     parts.push(`overshoot ${fmt(st.overshoot_pct, '%', 3)}, settling ${fmt(st.settling_time, 's', 3)}, error ${fmt(st.steady_state_error, 'rad', 3)}`);

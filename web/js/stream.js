@@ -1,10 +1,21 @@
-// The live stream: one EventSource on api/stream that reconnects by itself.
+// The live stream: one WebSocket on api/stream that reconnects by itself.
+//
+// A WebSocket rather than the same URL's Server-Sent Events: a browser allows six HTTP/1.1
+// connections per server across all its tabs, and every open EventSource holds one, so six
+// dashboards would leave none for a STOP. WebSockets do not count against that limit.
 //
 // Events dispatched: "status" (detail: the state, as GET api/state), "samples" (detail: one
-// columnar batch), "connection" (detail: "connecting" | "connected" | "reconnecting").
+// columnar batch), "run" (detail: a run that changed state), "connection" (detail:
+// "connecting" | "connected" | "reconnecting").
 
 const STALL_MS = 5000;   // no event for this long while connected: the connection is dead
-const RETRY_MS = 1000;   // after the browser gave up (HTTP error, bad content type)
+const RETRY_MS = 1000;   // wait before opening again after a close
+
+function streamUrl(path) {
+  const url = new URL(path, window.location.href);
+  url.protocol = url.protocol === 'https:' ? 'wss:' : 'ws:';
+  return url.href;
+}
 
 export class Stream extends EventTarget {
   constructor(url = 'api/stream') {
@@ -13,7 +24,7 @@ export class Stream extends EventTarget {
     this.state = 'connecting';
     this.everConnected = false;
     this.batches = 0;
-    this.source = null;
+    this.socket = null;
     this.lastEvent = 0;
     this.retryTimer = 0;
     this.watchdog = 0;
@@ -36,36 +47,49 @@ export class Stream extends EventTarget {
 
   open() {
     clearTimeout(this.retryTimer);
-    const source = new EventSource(this.url);
-    this.source = source;
+    let socket;
+    try {
+      socket = new WebSocket(streamUrl(this.url));
+    } catch {
+      this.retryTimer = setTimeout(() => this.open(), RETRY_MS);
+      return;
+    }
+    this.socket = socket;
     this.lastEvent = performance.now();
-    source.onopen = () => {
+    socket.onopen = () => {
+      if (socket !== this.socket) return;
       this.everConnected = true;
       this.lastEvent = performance.now();
       this.setState('connected');
     };
-    source.onerror = () => {
-      if (source !== this.source) return;
+    socket.onclose = () => {
+      if (socket !== this.socket) return;
+      this.socket = null;
       this.setState(this.lostState());
-      // CONNECTING: the browser retries by itself (the server's "retry: 1000").
-      if (source.readyState === EventSource.CLOSED) this.retryTimer = setTimeout(() => this.open(), RETRY_MS);
+      this.retryTimer = setTimeout(() => this.open(), RETRY_MS);
     };
-    source.addEventListener('status', (e) => this.deliver('status', e.data));
-    source.addEventListener('samples', (e) => { this.batches++; this.deliver('samples', e.data); });
+    socket.onmessage = (m) => {
+      if (socket !== this.socket) return;
+      let message;
+      try { message = JSON.parse(m.data); } catch { return; }
+      if (!message || typeof message.event !== 'string') return;
+      if (message.event === 'samples') this.batches++;
+      this.deliver(message.event, message.data);
+    };
   }
 
   reopen() {
-    if (this.source) this.source.close();
-    this.source = null;
+    const socket = this.socket;
+    this.socket = null;
+    if (socket) socket.close();
     this.setState(this.lostState());
+    clearTimeout(this.retryTimer);
     this.retryTimer = setTimeout(() => this.open(), RETRY_MS);
   }
 
-  deliver(type, data) {
+  deliver(type, detail) {
     this.lastEvent = performance.now();
     if (this.state !== 'connected') { this.everConnected = true; this.setState('connected'); }
-    let detail;
-    try { detail = JSON.parse(data); } catch { return; }
     this.dispatchEvent(new CustomEvent(type, { detail }));
   }
 }
