@@ -1,6 +1,7 @@
 #include "server/csv_log.hpp"
 
 #include <fcntl.h>
+#include <sys/stat.h>
 #include <unistd.h>
 
 #include <algorithm>
@@ -158,6 +159,12 @@ int CsvLog::flush() {
   } else {
     bytes_on_disk_ += static_cast<std::int64_t>(buffer_.size());
     rows_on_disk_ += rows_buffered_;
+    // Writes into a file someone deleted succeed and are lost: say so instead.
+    struct stat st {};
+    if (::fstat(fd_, &st) == 0 && st.st_nlink == 0) {
+      error_ = ENOENT;
+      error_op_ = "log file deleted";
+    }
   }
   buffer_.clear();
   rows_buffered_ = 0;

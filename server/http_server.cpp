@@ -341,6 +341,13 @@ class Session : public std::enable_shared_from_this<Session> {
   /// Evictable: idle, or still receiving a request. Nanoseconds since it began waiting.
   [[nodiscard]] std::int64_t waiting_since() const { return waiting_since_.load(); }
 
+  /// Chooses this connection to be closed at the cap; false if another eviction chose it.
+  bool mark_evicted() {
+    if (evicted_.exchange(true)) return false;
+    waiting_since_ = std::numeric_limits<std::int64_t>::max();
+    return true;
+  }
+
   /// Posts a close onto this connection's strand.
   void close_soon() {
     net::post(timer_.get_executor(), [self = shared_from_this()] { self->close(); });
@@ -368,7 +375,7 @@ class Session : public std::enable_shared_from_this<Session> {
     parser_.emplace();
     parser_->header_limit(static_cast<std::uint32_t>(server_.limits.max_header_bytes));
     parser_->body_limit(server_.limits.max_body_bytes);
-    waiting_since_ = now_ns();
+    if (!evicted_) waiting_since_ = now_ns();
     stream_.expires_after(server_.limits.request_timeout);
     bhttp::async_read_header(stream_, buffer_, *parser_,
                              [self = shared_from_this()](beast::error_code ec, std::size_t) { self->on_header(ec); });
@@ -517,21 +524,20 @@ class Session : public std::enable_shared_from_this<Session> {
   }
 
   /// Ends a connection whose request body may still be arriving: stop sending, discard what
-  /// comes for up to a second, close. Closing at once would reset the connection and could
-  /// destroy the error response before the client reads it.
+  /// comes for up to a second or 1 MiB, close. Closing at once would reset the connection
+  /// and could destroy the error response before the client reads it.
   void linger() {
     beast::error_code ec;
     stream_.socket().shutdown(tcp::socket::shutdown_send, ec);
     stream_.expires_after(std::chrono::seconds(1));
-    discard_.resize(4096);
-    stream_.async_read_some(net::buffer(discard_), [self = shared_from_this()](beast::error_code e, std::size_t) {
-      if (e) return self->close();
-      self->linger_more();
-    });
+    discard_.resize(16384);
+    discarded_ = 0;
+    linger_more();
   }
   void linger_more() {
-    stream_.async_read_some(net::buffer(discard_), [self = shared_from_this()](beast::error_code e, std::size_t) {
-      if (e) return self->close();
+    stream_.async_read_some(net::buffer(discard_), [self = shared_from_this()](beast::error_code e, std::size_t n) {
+      self->discarded_ += n;
+      if (e || self->discarded_ > (1u << 20)) return self->close();
       self->linger_more();
     });
   }
@@ -707,10 +713,12 @@ class Session : public std::enable_shared_from_this<Session> {
   std::optional<bhttp::request_parser<bhttp::string_body>> parser_;
   std::list<std::weak_ptr<Session>>::iterator registered_;
   std::atomic<std::int64_t> waiting_since_;
+  std::atomic<bool> evicted_{false};
   unsigned version_ = 11;
   bool keep_alive_ = true;
   bool head_ = false;
   std::string discard_;
+  std::size_t discarded_ = 0;
 
   std::optional<bhttp::request<bhttp::string_body>> upgrade_;  ///< a WebSocket handshake to answer
   std::optional<websocket::stream<beast::tcp_stream>> ws_;
@@ -786,9 +794,9 @@ void Server::Impl::accept() {
 
 void Server::Impl::evict_one() {
   std::shared_ptr<detail::Session> victim;
-  std::int64_t oldest = std::numeric_limits<std::int64_t>::max();
   {
     std::lock_guard lock(sessions_mutex);
+    std::int64_t oldest = std::numeric_limits<std::int64_t>::max();
     for (const auto& weak : sessions) {
       auto s = weak.lock();
       if (s && s->waiting_since() < oldest) {
@@ -796,6 +804,8 @@ void Server::Impl::evict_one() {
         victim = std::move(s);
       }
     }
+    // Marked under the lock, so the next accept chooses another one.
+    if (victim && !victim->mark_evicted()) victim.reset();
   }
   if (victim) {
     ++evicted;

@@ -227,6 +227,8 @@ int serve_main(ServeArgs args) {
     int port = -1;
     try {
       port = http.listen(options.bind, options.port);
+    } catch (const InputError&) {
+      throw;
     } catch (const std::exception& e) {
       server.stop();
       std::cerr << "selftune: cannot listen on " << options.bind << ":" << options.port << ": " << e.what() << "\n";

@@ -43,6 +43,11 @@ selftune_test(test_reliability SERIAL server/test_reliability.cpp)
 target_link_libraries(test_reliability PRIVATE PkgConfig::HTTPLIB nlohmann_json::nlohmann_json Threads::Threads)
 add_dependencies(test_reliability selftune)
 
+# Safety: stream churn, hostile pages, slowloris and floods, storage faults, STOP without HTTP.
+selftune_test(test_safety SERIAL server/test_safety.cpp)
+target_link_libraries(test_safety PRIVATE PkgConfig::HTTPLIB nlohmann_json::nlohmann_json Threads::Threads)
+add_dependencies(test_safety selftune)
+
 add_subdirectory(drivers)
 add_subdirectory(browser)
 if(EXISTS ${CMAKE_CURRENT_SOURCE_DIR}/fuzz/CMakeLists.txt)

@@ -6,16 +6,22 @@
 #include <httplib.h>
 #undef _res
 #include <nlohmann/json.hpp>
+#include <arpa/inet.h>
+#include <netinet/in.h>
+#include <poll.h>
 #include <signal.h>
 #include <sys/prctl.h>
+#include <sys/socket.h>
 #include <sys/wait.h>
 #include <unistd.h>
 
 #include <chrono>
 #include <cstdio>
 #include <filesystem>
+#include <fstream>
 #include <memory>
 #include <random>
+#include <sstream>
 #include <string>
 #include <thread>
 #include <vector>
@@ -136,6 +142,148 @@ nlohmann::json wait_for_state(httplib::Client& c, P predicate, double seconds) {
     std::this_thread::sleep_for(std::chrono::milliseconds(20));
   }
   return state;
+}
+
+/// The data rows of a CSV log (comment lines skipped), optionally its header.
+inline std::vector<std::vector<std::string>> csv_rows(const std::string& text, std::vector<std::string>* header = nullptr) {
+  std::vector<std::vector<std::string>> rows;
+  std::istringstream in(text);
+  std::string line;
+  bool have_header = false;
+  while (std::getline(in, line)) {
+    if (line.rfind("#", 0) == 0) continue;
+    std::vector<std::string> fields;
+    std::stringstream ls(line);
+    for (std::string f; std::getline(ls, f, ',');) fields.push_back(f);
+    if (!have_header) {
+      have_header = true;
+      if (header) *header = fields;
+      continue;
+    }
+    rows.push_back(fields);
+  }
+  return rows;
+}
+
+inline std::string read_file(const std::string& path) {
+  std::ifstream in(path, std::ios::binary);
+  std::stringstream text;
+  text << in.rdbuf();
+  return text.str();
+}
+
+/// One Prometheus value of /metrics text.
+inline double metric(const std::string& text, const std::string& name) {
+  const auto at = text.find("\n" + name + " ");
+  REQUIRE_MESSAGE(at != std::string::npos, name);
+  return std::stod(text.substr(at + name.size() + 2));
+}
+
+/// Resident memory of a process, kB (-1 if it is gone).
+inline long rss_kb(pid_t pid) {
+  std::ifstream in("/proc/" + std::to_string(pid) + "/status");
+  std::string line;
+  while (std::getline(in, line)) {
+    if (line.rfind("VmRSS:", 0) == 0) return std::stol(line.substr(6));
+  }
+  return -1;
+}
+
+/// A plain TCP connection to the server, for requests no HTTP library would send: slow,
+/// malformed, oversized, abandoned.
+class RawConnection {
+ public:
+  explicit RawConnection(int port, int receive_buffer = 0) {
+    fd_ = socket(AF_INET, SOCK_STREAM | SOCK_CLOEXEC, 0);
+    if (receive_buffer > 0) setsockopt(fd_, SOL_SOCKET, SO_RCVBUF, &receive_buffer, sizeof receive_buffer);
+    sockaddr_in address{};
+    address.sin_family = AF_INET;
+    address.sin_port = htons(static_cast<std::uint16_t>(port));
+    address.sin_addr.s_addr = htonl(INADDR_LOOPBACK);
+    connected_ = connect(fd_, reinterpret_cast<sockaddr*>(&address), sizeof address) == 0;
+  }
+  ~RawConnection() {
+    if (fd_ >= 0) close(fd_);
+  }
+  RawConnection(const RawConnection&) = delete;
+  RawConnection& operator=(const RawConnection&) = delete;
+
+  [[nodiscard]] bool connected() const { return connected_; }
+  [[nodiscard]] int fd() const { return fd_; }
+
+  /// False once the server has closed or reset the connection.
+  bool send(const std::string& data) {
+    std::size_t sent = 0;
+    while (sent < data.size()) {
+      const ssize_t n = ::send(fd_, data.data() + sent, data.size() - sent, MSG_NOSIGNAL);
+      if (n <= 0) return false;
+      sent += static_cast<std::size_t>(n);
+    }
+    return true;
+  }
+
+  /// Reads until the server closes, `stop_at` appears, or `seconds` pass.
+  std::string read(double seconds, const std::string& stop_at = "") {
+    std::string out;
+    const auto deadline = std::chrono::steady_clock::now() + std::chrono::duration<double>(seconds);
+    char buffer[65536];
+    for (;;) {
+      const auto left = std::chrono::duration_cast<std::chrono::milliseconds>(deadline - std::chrono::steady_clock::now());
+      if (left.count() <= 0) break;
+      pollfd p{fd_, POLLIN, 0};
+      if (poll(&p, 1, static_cast<int>(left.count())) <= 0) break;
+      const ssize_t n = ::recv(fd_, buffer, sizeof buffer, 0);
+      if (n <= 0) {
+        closed_by_peer_ = true;
+        break;
+      }
+      out.append(buffer, static_cast<std::size_t>(n));
+      if (!stop_at.empty() && out.find(stop_at) != std::string::npos) break;
+    }
+    return out;
+  }
+
+  /// Reads one response (headers and a Content-Length body); its status, 0 if none came.
+  int response(double seconds, std::string* text = nullptr) {
+    std::string got = read(seconds, "\r\n\r\n");
+    const auto end = got.find("\r\n\r\n");
+    if (end != std::string::npos) {
+      const auto length_at = got.find("Content-Length: ");
+      if (length_at != std::string::npos && length_at < end) {
+        const std::size_t length = std::stoul(got.substr(length_at + 16));
+        while (got.size() < end + 4 + length) {
+          const std::string more = read(seconds);
+          if (more.empty()) break;
+          got += more;
+        }
+      }
+    }
+    if (text) *text = got;
+    if (got.rfind("HTTP/1.", 0) != 0 || got.size() < 12) return 0;
+    return std::stoi(got.substr(9, 3));
+  }
+
+  [[nodiscard]] bool closed_by_peer() const { return closed_by_peer_; }
+
+  /// Closes with a reset instead of the orderly close: no TIME_WAIT left behind.
+  void abort() {
+    linger l{1, 0};
+    setsockopt(fd_, SOL_SOCKET, SO_LINGER, &l, sizeof l);
+    close(fd_);
+    fd_ = -1;
+  }
+
+ private:
+  int fd_ = -1;
+  bool connected_ = false;
+  bool closed_by_peer_ = false;
+};
+
+/// Sends `request` on a fresh connection; returns the status of the answer (0 if none).
+inline int raw_status(int port, const std::string& request, std::string* text = nullptr, double seconds = 5) {
+  RawConnection c(port);
+  if (!c.connected() || !c.send(request)) return 0;
+  return c.response(seconds, text);
 }
 
 /// Runs `PREFIX selftune ARGS` to completion (PREFIX: a wrapper such as timeout); returns

@@ -22,41 +22,6 @@ int post_status(httplib::Client& c, const std::string& path, const std::string& 
   return res->status;
 }
 
-std::vector<std::vector<std::string>> csv_rows(const std::string& text, std::vector<std::string>* header = nullptr) {
-  std::vector<std::vector<std::string>> rows;
-  std::istringstream in(text);
-  std::string line;
-  bool have_header = false;
-  while (std::getline(in, line)) {
-    if (line.rfind("#", 0) == 0) continue;
-    std::vector<std::string> fields;
-    std::stringstream ls(line);
-    for (std::string f; std::getline(ls, f, ',');) fields.push_back(f);
-    if (!have_header) {
-      have_header = true;
-      if (header) *header = fields;
-      continue;
-    }
-    rows.push_back(fields);
-  }
-  return rows;
-}
-
-double metric(const std::string& text, const std::string& name) {
-  const auto at = text.find("\n" + name + " ");
-  REQUIRE_MESSAGE(at != std::string::npos, name);
-  return std::stod(text.substr(at + name.size() + 2));
-}
-
-long rss_kb(pid_t pid) {
-  std::ifstream in("/proc/" + std::to_string(pid) + "/status");
-  std::string line;
-  while (std::getline(in, line)) {
-    if (line.rfind("VmRSS:", 0) == 0) return std::stol(line.substr(6));
-  }
-  return -1;
-}
-
 }  // namespace
 
 TEST_CASE("more than 100 malformed requests: each a clear 4xx, none changes the state") {
