@@ -98,8 +98,10 @@ json ControlServer::state() const {
 }
 
 std::shared_ptr<EventSource> ControlServer::connect_stream() {
-  // The browser's EventSource retries after a second, not its default three.
-  return hub_.connect(StreamEvent::make("status", state().dump(), "retry: 1000\n"));
+  // The browser's EventSource retries after a second, not its default three. A state at most
+  // one publish interval old: the stream's next events bring it up to date anyway.
+  return hub_.connect([this] { return StreamEvent::make("status", state().dump(), "retry: 1000\n"); },
+                      std::chrono::milliseconds(50));
 }
 
 json ControlServer::config() const {

@@ -98,6 +98,23 @@ std::shared_ptr<EventSource> StreamHub::connect(Event hello) {
   return client;
 }
 
+std::shared_ptr<EventSource> StreamHub::connect(const std::function<Event()>& make_hello,
+                                              std::chrono::milliseconds max_age) {
+  const auto now = std::chrono::steady_clock::now();
+  Event hello;
+  {
+    std::lock_guard lock(list_->mutex);
+    if (list_->hello && now - list_->hello_built < max_age) hello = list_->hello;
+  }
+  if (!hello) {
+    hello = make_hello();  // with no lock held: it reads the other parts
+    std::lock_guard lock(list_->mutex);
+    list_->hello = hello;
+    list_->hello_built = now;
+  }
+  return connect(std::move(hello));
+}
+
 void StreamHub::broadcast(const Event& event) {
   std::vector<std::shared_ptr<Client>> clients;
   {

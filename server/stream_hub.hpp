@@ -5,6 +5,7 @@
 // other (broadcast copies the list first), and no callback is called with either held.
 // Nothing here is ever touched by the real-time thread.
 
+#include <chrono>
 #include <cstddef>
 #include <deque>
 #include <functional>
@@ -25,6 +26,9 @@ class StreamHub {
 
   /// A new client with `hello` as its first event, or null when the cap is reached.
   std::shared_ptr<EventSource> connect(Event hello);
+  /// The same with a hello built by `make_hello`, reused for `max_age`: a client that connects
+  /// and leaves in a loop costs one state build per interval, not one per connection.
+  std::shared_ptr<EventSource> connect(const std::function<Event()>& make_hello, std::chrono::milliseconds max_age);
   /// Queues `event` for every client; drops the clients that cannot keep up.
   void broadcast(const Event& event);
   /// Ends every stream; later connects are refused.
@@ -41,6 +45,8 @@ class StreamHub {
     std::vector<std::shared_ptr<Client>> clients;
     std::size_t dropped_total = 0;
     bool shut_down = false;
+    Event hello;  ///< the last one built, and when
+    std::chrono::steady_clock::time_point hello_built;
   };
   // Shared with the clients, which may outlive the hub inside a connection being torn down.
   std::shared_ptr<List> list_ = std::make_shared<List>();

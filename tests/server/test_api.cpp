@@ -331,7 +331,7 @@ TEST_CASE("a step run's log downloads as CSV and shows the position reaching the
   CHECK(runs[0]["id"] == id);
 }
 
-TEST_CASE("identification with PRBS converges to the simulator's true values; off freezes the estimates") {
+TEST_CASE("identification with PRBS converges to the simulator's true values, and off freezes the estimates") {
   ServerProcess server({"--period", "0.005", "--no-realtime"});
   auto c = server.client();
   REQUIRE(post(*c, "/api/commands", R"({"setpoint": 1.0})")->status == 200);

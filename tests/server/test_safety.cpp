@@ -25,6 +25,10 @@ double env_seconds(const char* name, double fallback) {
   return text ? std::atof(text) : fallback;
 }
 
+/// Under ThreadSanitizer (the tsan preset sets it) everything is several times slower and
+/// memory is shadowed: the cases look for races and deadlocks there, not for figures.
+bool under_tsan() { return std::getenv("SELFTUNE_TSAN") != nullptr; }
+
 double seconds_since(std::chrono::steady_clock::time_point t0) {
   return std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count();
 }
@@ -163,6 +167,7 @@ TEST_CASE("stream churn: 8 clients opening and dropping /api/stream, the API ans
         // Half of them leave at once, half after the first event; resets leave no TIME_WAIT.
         if (i < 4) {
           c.abort();
+          if (under_tsan()) std::this_thread::sleep_for(std::chrono::milliseconds(10));
           continue;
         }
         if (!c.read(2.0, websocket ? "status" : "event: status").empty()) ++hellos;
@@ -170,32 +175,39 @@ TEST_CASE("stream churn: 8 clients opening and dropping /api/stream, the API ans
       }
     });
   }
-  // The API is watched all the while: a state read every 20 ms and a command every 200 ms.
-  std::vector<double> latencies;
+  // The API is watched all the while, a request every 20 ms (a command every tenth), on a
+  // fresh connection each time (it waits in the kernel's accept queue behind the churn) and
+  // on a kept-alive one (as an open dashboard's are).
+  std::vector<double> fresh, kept;
   int failures = 0, commands = 0;
   const auto t0 = std::chrono::steady_clock::now();
-  auto watcher = server.client();
-  watcher->set_read_timeout(2, 0);
-  while (seconds_since(t0) < seconds) {
+  auto fresh_client = server.client();
+  fresh_client->set_read_timeout(under_tsan() ? 10 : 2, 0);
+  auto kept_client = server.client();
+  kept_client->set_keep_alive(true);
+  kept_client->set_read_timeout(under_tsan() ? 10 : 2, 0);
+  for (int i = 0; seconds_since(t0) < seconds; ++i) {
+    httplib::Client& client = i % 2 == 0 ? *fresh_client : *kept_client;
     const auto r0 = std::chrono::steady_clock::now();
-    auto res = (commands * 10 < static_cast<int>(latencies.size()))
-                   ? (++commands, watcher->Post("/api/commands",
-                                                json{{"setpoint", 0.001 * commands}}.dump(), "application/json"))
-                   : watcher->Get("/api/state");
-    latencies.push_back(seconds_since(r0));
+    auto res = i % 10 == 9 ? (++commands, client.Post("/api/commands", json{{"setpoint", 0.001 * commands}}.dump(),
+                                                       "application/json"))
+                           : client.Get("/api/state");
+    (i % 2 == 0 ? fresh : kept).push_back(seconds_since(r0));
     if (!res || res->status != 200) ++failures;
     std::this_thread::sleep_for(std::chrono::milliseconds(20));
   }
   stop = true;
   for (auto& t : threads) t.join();
-  const double p99 = quantile(latencies, 0.99), worst = quantile(latencies, 1.0);
   MESSAGE("stream churn: " << connects.load() << " stream connects (" << hellos.load() << " read their first event) in "
-                           << seconds << " s; " << latencies.size() << " API requests, " << failures
-                           << " failed, latency p99 " << p99 * 1e3 << " ms, max " << worst * 1e3 << " ms");
-  CHECK(connects.load() > 2000);
-  CHECK(hellos.load() > 100);
+                           << seconds << " s; " << fresh.size() + kept.size() << " API requests, " << failures
+                           << " failed; latency on a fresh connection p99 " << quantile(fresh, 0.99) * 1e3
+                           << " ms, max " << quantile(fresh, 1.0) * 1e3 << " ms; kept alive p99 "
+                           << quantile(kept, 0.99) * 1e3 << " ms, max " << quantile(kept, 1.0) * 1e3 << " ms");
+  CHECK(connects.load() > (under_tsan() ? 500 : 2000));
+  CHECK(hellos.load() > (under_tsan() ? 10 : 100));
   CHECK(failures == 0);
-  CHECK(worst < 2.0);
+  CHECK(quantile(fresh, 1.0) < (under_tsan() ? 10.0 : 2.0));
+  CHECK(quantile(kept, 1.0) < (under_tsan() ? 10.0 : 1.0));
   // Every dropped stream is gone from the hub.
   auto c = server.client();
   const json state = wait_for_state(*c, [](const json& s) { return s["stream_clients"] == 0; }, 5);
@@ -436,8 +448,10 @@ TEST_CASE("floods: bodies over 64 KiB get 413 however framed, headers are bounde
   auto mb = [](long kb) { return static_cast<double>(kb) / 1024.0; };
   MESSAGE("floods: RSS " << mb(rss_start) << " MB at start, " << mb(rss_peak) << " MB at the peak, " << mb(rss_end)
                          << " MB after");
-  CHECK(rss_peak < 100 * 1024);
-  CHECK(rss_end < 40 * 1024);
+  if (!under_tsan()) {
+    CHECK(rss_peak < 100 * 1024);
+    CHECK(rss_end < 40 * 1024);
+  }
 }
 
 TEST_CASE("storage: an unwritable log folder refuses runs with the reason and changes nothing") {
