@@ -40,14 +40,15 @@ export async function waitFor(what, fn, { timeoutMs = 10000, intervalMs = 100 } 
 
 /**
  * Starts `selftune serve` on the simulator; resolves once its banner names the address.
- * Options: port (0 = a free one), token, period (s), logDir (a new temp folder by default).
+ * Options: port (0 = a free one), token, period (s), logDir (a new temp folder by default),
+ * webDir (the dashboard's files by default).
  */
-export async function startServer({ port = 0, token = '', period = 0.01, logDir = '', extra = [] } = {}) {
+export async function startServer({ port = 0, token = '', period = 0.01, logDir = '', webDir = WEB_DIR, extra = [] } = {}) {
   if (!existsSync(BINARY)) throw new Error(`selftune binary not found: ${BINARY} (set SELFTUNE_BINARY)`);
   const ownLogDir = !logDir;
   if (ownLogDir) logDir = await mkdtemp(path.join(os.tmpdir(), 'selftune-browser-logs-'));
   const args = ['serve', '--port', String(port), '--no-realtime', '--period', String(period),
-    '--log-dir', logDir, '--web-dir', WEB_DIR, ...(token ? ['--token', token] : []), ...extra];
+    '--log-dir', logDir, '--web-dir', webDir, ...(token ? ['--token', token] : []), ...extra];
   const proc = spawn(BINARY, args, { stdio: ['ignore', 'pipe', 'pipe'] });
   let output = '';
   const url = await new Promise((resolve, reject) => {
