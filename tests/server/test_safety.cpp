@@ -673,3 +673,18 @@ TEST_CASE("small holes: array error index, static symlinks, token and option ran
     CHECK(status == 2);
   }
 }
+
+TEST_CASE("a crash in any thread writes 0 V through the driver before the process ends") {
+  const std::string dir = make_temp_dir("selftune-crash");
+  const std::string command = std::string("(") + SELFTUNE_BINARY + " serve --port 0 --no-realtime --log-dir " + dir +
+                              " & pid=$!; sleep 1; kill -SEGV $pid; wait $pid; echo exit=$?) 2>&1";
+  FILE* pipe = popen(command.c_str(), "r");
+  REQUIRE(pipe != nullptr);
+  std::string out;
+  char buffer[4096];
+  while (std::size_t n = std::fread(buffer, 1, sizeof buffer, pipe)) out.append(buffer, n);
+  pclose(pipe);
+  MESSAGE("SIGSEGV: " << out);
+  CHECK(out.find("fatal signal: output at 0 V") != std::string::npos);
+  CHECK(out.find("exit=139") != std::string::npos);  // still dies of the signal, for a core dump
+}
