@@ -29,7 +29,7 @@ run_case() {  # period load
   pid=$!
   for _ in $(seq 50); do grep -q serving "$out" && break; sleep 0.1; done
   port=$(grep -o '127.0.0.1:[0-9]*' "$out" | cut -d: -f2)
-  curl -s -X POST "localhost:$port/api/commands" -d '{"setpoint": 1.0, "identification": true, "prbs": {"enabled": true}, "mode": "auto"}' >/dev/null
+  curl -s -X POST "localhost:$port/api/commands" -H "Content-Type: application/json" -d '{"setpoint": 1.0, "identification": true, "prbs": {"enabled": true}, "mode": "auto"}' >/dev/null
   sleep 1
   # The floor runs on the first CPU that is not the loop's.
   local loop_cpu floor_cpu hist

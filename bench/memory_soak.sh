@@ -19,7 +19,7 @@ pid=$!
 trap 'kill -TERM $pid 2>/dev/null; kill $(jobs -p) 2>/dev/null; rm -rf "$work"' EXIT
 for _ in $(seq 50); do grep -q serving "$work/out" && break; sleep 0.1; done
 port=$(grep -o '127.0.0.1:[0-9]*' "$work/out" | cut -d: -f2)
-curl -s -X POST "localhost:$port/api/commands" \
+curl -s -X POST "localhost:$port/api/commands" -H "Content-Type: application/json" \
   -d '{"setpoint": 1.0, "identification": true, "prbs": {"enabled": true}, "mode": "auto"}' >/dev/null
 for _ in $(seq "$clients"); do curl -sN "localhost:$port/api/stream" >/dev/null & done
 tick=$(getconf CLK_TCK)
