@@ -44,7 +44,8 @@ add_subdirectory(drivers/comedi)
 add_library(selftune_app STATIC server/json_settings.cpp server/experiment.cpp server/runner.cpp
                                 server/csv_log.cpp server/cli.cpp server/rt_loop.cpp server/settings_store.cpp
                                 server/status_view.cpp server/stream_hub.cpp server/run_recorder.cpp
-                                server/publisher.cpp server/control_server.cpp server/http_server.cpp
+                                server/publisher.cpp server/commissioning_store.cpp server/control_server.cpp
+                                server/http_server.cpp
                                 server/http_api.cpp server/serve.cpp server/driver_factory.cpp)
 target_link_libraries(selftune_app PUBLIC selftune_core selftune_sim nlohmann_json::nlohmann_json CLI11::CLI11
                       selftune_comedi Boost::headers Threads::Threads PRIVATE selftune_warnings)

@@ -86,6 +86,7 @@ inline const char* to_string(CommissioningVerdict v) {
 
 /// What a check found; plain data (copied through the loop's record ring).
 struct CommissioningResult {
+  std::uint32_t id = 0;  ///< counts the checks started, from 1: tells one result from the next
   CommissioningVerdict verdict = CommissioningVerdict::none;
   double rest_mean_rad = 0;     ///< the reading at rest
   double noise_rad = 0;         ///< its standard deviation at rest
@@ -108,6 +109,7 @@ class CommissioningCheck {
     max_v_ = std::min(config.max_v, voltage_limit);
     sign_ = expected_sign >= 0 ? 1 : -1;
     result_ = CommissioningResult{};
+    result_.id = ++checks_;
     result_.verdict = CommissioningVerdict::running;
     phase_ = Phase::rest;
     phase_samples_ = 0;
@@ -234,6 +236,7 @@ class CommissioningCheck {
   double push_start_y_ = 0, push_v_ = 0;
   double first_y_ = NAN, last_y_ = NAN;
   bool changed_ = false;
+  std::uint32_t checks_ = 0;
 };
 
 }  // namespace selftune

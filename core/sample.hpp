@@ -40,6 +40,7 @@ struct Sample {
   bool estimate_valid = false; ///< finite, right gain sign, well-conditioned design
   bool saturated = false;      ///< the output hit the voltage limit
   bool held = false;           ///< the output was held at 0 V (the server's fault state)
+  bool commissioning = false;  ///< the output came from the commissioning check, not a controller
   double p_trace = 0.0;        ///< trace of the ERLS covariance
   double excitation = 0.0;     ///< RMS of the regressor's input increment, V
   double rcond = 0.0;          ///< conditioning of the latest design

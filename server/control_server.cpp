@@ -33,12 +33,14 @@ ControlServer::ControlServer(const ServeOptions& options, const LoopSettings& se
       driver_(std::move(driver)),
       rt_(std::make_unique<RealtimeLoop>(settings, *driver_, dynamic_cast<SimDriver*>(driver_.get()),
                                          rt_options(options))),
-      settings_(settings, std::move(plant), *rt_),
+      settings_(settings, std::move(plant), *rt_, options.require_commissioning),
       hub_(options.max_stream_clients, 200) {
   facts_.period_s = options.period_s;
   facts_.driver_name = driver_->name();
   facts_.driver_description = driver_->description();
   runs_ = std::make_unique<RunRecorder>(options_.log_dir, options_.period_s, facts_.driver_description, settings_);
+  commissioning_ = std::make_unique<CommissioningStore>(options_.log_dir, options_.rig_fingerprint,
+                                                        options_.require_commissioning, settings_);
   runs_->set_listener([this](const json& run) {
     hub_.broadcast(StreamEvent::make("run", run.dump()));
   });
@@ -54,7 +56,7 @@ RealtimeStatus ControlServer::start() {
   facts_.sched_fifo = status.sched_fifo;
   facts_.memory_locked = status.memory_locked;
   facts_.rt_cpu = status.cpu;
-  publisher_ = std::make_unique<Publisher>(Publisher::Parts{*rt_, settings_, status_, *runs_, hub_,
+  publisher_ = std::make_unique<Publisher>(Publisher::Parts{*rt_, settings_, status_, *runs_, *commissioning_, hub_,
                                                             [this] { return state().dump(); },
                                                             facts_.monotonic_to_wall_ns, options_.publish_hz});
   publisher_->start();
@@ -90,6 +92,7 @@ json ControlServer::state() const {
   in.settings = settings_.snapshot();
   in.active_run = runs_->active();
   in.storage = runs_->storage();
+  in.commissioning = commissioning_->state();
   in.stream_clients = hub_.clients();
   in.loop_running = rt_->running();
   in.dropped_records = rt_->dropped_records();

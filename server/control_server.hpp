@@ -13,6 +13,7 @@
 #include <optional>
 #include <string>
 
+#include "server/commissioning_store.hpp"
 #include "server/publisher.hpp"
 #include "server/rt_loop.hpp"
 #include "server/run_recorder.hpp"
@@ -36,6 +37,9 @@ struct ServeOptions {
   double publish_hz = 20.0;             ///< stream batches per second, whatever the loop rate
   int rt_cpu = -1;                      ///< pin the loop thread to this CPU (-1: no pinning)
   int max_overruns = 3;  ///< consecutive overrunning samples (or one stall of as many periods) that fault
+  /// Hardware: modes other than off wait for a passed commissioning check of this configuration.
+  bool require_commissioning = false;
+  std::string rig_fingerprint;  ///< identifies the configuration a commissioning result belongs to
 };
 
 class ControlServer {
@@ -81,6 +85,7 @@ class ControlServer {
   StatusView status_;
   StreamHub hub_;
   std::unique_ptr<RunRecorder> runs_;
+  std::unique_ptr<CommissioningStore> commissioning_;
   std::unique_ptr<Publisher> publisher_;
   ServerFacts facts_;
   bool started_ = false;

@@ -72,7 +72,7 @@ std::size_t format_csv_row(const Sample& s, char* out, std::size_t capacity) {
   w.number(s.beta[1]);
   w.number(s.beta[2]);
   w.number(s.alpha[0]);
-  w.text(s.held ? "fault" : to_string(s.active));
+  w.text(s.commissioning ? "commission" : s.held ? "fault" : to_string(s.active));
   w.integer(static_cast<long>(s.ident));
   w.number(s.p_trace);
   if (N == 3) {

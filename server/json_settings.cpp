@@ -292,6 +292,34 @@ LoopSettings parse_settings_patch(const json& patch, const LoopSettings& current
   return s;
 }
 
+CommissioningConfig parse_commissioning(const json& j, const std::string& prefix) {
+  CommissioningConfig c;
+  read_object(j, prefix,
+              {{"rest_s", number_into(c.rest_s)},
+               {"ramp_v_per_s", number_into(c.ramp_v_per_s)},
+               {"max_v", number_into(c.max_v)},
+               {"move_rad", number_into(c.move_rad)},
+               {"max_move_rad", number_into(c.max_move_rad)},
+               {"settle_s", number_into(c.settle_s)},
+               {"max_noise_rad", number_into(c.max_noise_rad)}});
+  if (auto e = c.validate(prefix)) throw InputError(e->field, e->message);
+  return c;
+}
+
+json to_json(const CommissioningResult& r) {
+  auto number = [](double v) { return std::isfinite(v) ? json(v) : json(nullptr); };
+  return {{"verdict", to_string(r.verdict)},
+          {"rest_mean_rad", number(r.rest_mean_rad)},
+          {"noise_rad", number(r.noise_rad)},
+          {"threshold_rad", number(r.threshold_rad)},
+          {"breakaway_pos_v", number(r.breakaway_pos_v)},
+          {"breakaway_neg_v", number(r.breakaway_neg_v)},
+          {"moved_pos_rad", number(r.moved_pos_rad)},
+          {"moved_neg_rad", number(r.moved_neg_rad)},
+          {"max_speed_rad_s", number(r.max_speed_rad_s)},
+          {"duration_s", number(r.duration_s)}};
+}
+
 SimPlantSettings parse_plant_patch(const json& patch, const SimPlantSettings& current, const std::string& prefix) {
   SimPlantSettings p = current;
   auto motor_setters = [&p]() {

@@ -10,6 +10,7 @@
 #include <string>
 #include <vector>
 
+#include "core/commissioning.hpp"
 #include "core/error.hpp"
 #include "core/settings.hpp"
 #include "drivers/sim/sim_motor.hpp"
@@ -43,6 +44,10 @@ LoopSettings parse_settings_patch(const nlohmann::json& patch, const LoopSetting
 /// Applies a partial plant object ({"motor": {...}} or flat motor keys, noise_std, ...).
 SimPlantSettings parse_plant_patch(const nlohmann::json& patch, const SimPlantSettings& current,
                                    const std::string& prefix = "plant.");
+
+/// The options of a commissioning check, {"commission": {...}} (every key optional).
+CommissioningConfig parse_commissioning(const nlohmann::json& j, const std::string& prefix = "commission.");
+nlohmann::json to_json(const CommissioningResult& result);
 
 /// Parses JSON text, refusing syntax errors, numbers out of range and nesting deeper than
 /// check_depth allows without building the deep value. Throws InputError on `field`.

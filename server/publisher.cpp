@@ -51,6 +51,7 @@ void Publisher::round(std::vector<LoopRecord>& batch) {
   }
   parts_.status.update(batch);
   parts_.runs.observe(batch, parts_.settings.snapshot());
+  parts_.commissioning.observe(batch);
   parts_.hub.broadcast(StreamEvent::make("samples", samples_json(batch, parts_.monotonic_to_wall_ns)));
   last_applied_ = batch.back().applied_seq;
   parts_.settings.applied(last_applied_);

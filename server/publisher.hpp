@@ -12,6 +12,7 @@
 #include <thread>
 
 #include "server/rt_loop.hpp"
+#include "server/commissioning_store.hpp"
 #include "server/run_recorder.hpp"
 #include "server/settings_store.hpp"
 #include "server/status_view.hpp"
@@ -26,6 +27,7 @@ class Publisher {
     SettingsStore& settings;
     StatusView& status;
     RunRecorder& runs;
+    CommissioningStore& commissioning;
     StreamHub& hub;
     /// The stream's status event (the whole state, as JSON text), built when what a user
     /// watches changed.

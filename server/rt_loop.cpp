@@ -146,6 +146,7 @@ void RealtimeLoop::drain_commands() {
   if (!lock.owns_lock()) return;  // a producer holds it: take the commands next sample
   for (std::size_t i = 0; i < queue_size_; ++i) {
     const RtCommand& c = queue_[i];
+    check_.abort();  // any command ends a running check at 0 V: a STOP above all
     loop_.apply(c.loop);
     if (c.has_plant && sim_ != nullptr) sim_->set_plant(c.plant);
     if (c.has_sensor_fault && sim_ != nullptr) sim_->set_sensor_fault(c.sensor_fault);
@@ -158,12 +159,17 @@ void RealtimeLoop::drain_commands() {
       stuck_samples_ = 0;
       last_y_ = NAN;  // a jump across the fault is not a new fault
     }
+    if (c.start_commissioning) {
+      const LoopSettings& settings = loop_.settings();
+      check_.start(c.commissioning, options_.period_s, settings.voltage_limit, settings.supervisor.gain_sign);
+    }
     applied_seq_ = c.seq;
   }
   queue_size_ = 0;
   // Inside the same critical section as the queue: nothing queued after the STOP can be
   // applied before it.
   if (force_off_seq_ != 0) {
+    check_.abort();
     LoopCommand off{loop_.settings(), false};
     off.settings.mode = Mode::off;
     loop_.apply(off);
@@ -208,7 +214,9 @@ void RealtimeLoop::run() {
         enter_fault(FaultReason::sensor_jump, IoStatus::ok);
       }
     }
-    record.sample = loop_.step(y, health_ == LoopHealth::fault);
+    if (health_ == LoopHealth::fault) check_.abort();
+    const bool checking = check_.running();
+    record.sample = loop_.step(y, health_ == LoopHealth::fault || checking);
     if (safety.stuck_after > 0.0 && health_ == LoopHealth::running) {
       stuck_samples_ = (record.sample.saturated && y == last_y_) ? stuck_samples_ + 1 : 0;
       if (static_cast<double>(stuck_samples_) * options_.period_s >= safety.stuck_after) {
@@ -220,7 +228,12 @@ void RealtimeLoop::run() {
       last_y_ = y;
       missed_since_last_y_ = 0;
     }
-    const double u = health_ == LoopHealth::fault ? 0.0 : record.sample.u;
+    double u = health_ == LoopHealth::fault ? 0.0 : record.sample.u;
+    if (checking && health_ != LoopHealth::fault) {
+      u = check_.step(y);  // y is finite: a bad reading is a fault, which aborted the check
+      record.sample.commissioning = true;
+      record.sample.held = false;
+    }
     record.sample.u = u;
     const IoStatus written = driver_.write(u);
     if (written != IoStatus::ok) {
@@ -252,6 +265,7 @@ void RealtimeLoop::run() {
       driver_.write(0.0);
     }
 
+    record.commissioning = check_.result();
     record.applied_seq = applied_seq_;
     record.health = health_;
     record.fault = fault_;

@@ -13,6 +13,7 @@
 #include <string>
 #include <vector>
 
+#include "core/commissioning.hpp"
 #include "core/loop.hpp"
 #include "drivers/driver.hpp"
 #include "drivers/sim/sim_driver.hpp"
@@ -27,6 +28,8 @@ struct RtCommand {
   bool has_plant = false;  ///< simulator only
   SimPlantSettings plant;
   bool clear_fault = false;
+  bool start_commissioning = false;  ///< run the commissioning check (the loop is in mode off)
+  CommissioningConfig commissioning;
   // Fault injection, simulator only.
   bool has_sensor_fault = false;
   SensorFault sensor_fault = SensorFault::none;
@@ -59,6 +62,7 @@ struct LoopRecord {
   LoopHealth health = LoopHealth::running;
   FaultReason fault = FaultReason::none;
   IoStatus io = IoStatus::ok;  ///< the driver status behind a sensor or actuator fault
+  CommissioningResult commissioning;  ///< the check's state: running, or the last verdict
 };
 
 struct RtOptions {
@@ -142,6 +146,7 @@ class RealtimeLoop {
   double last_y_ = NAN;       ///< the last good reading, for the jump and stuck checks
   std::int64_t stuck_samples_ = 0;
   std::uint32_t missed_since_last_y_ = 0;
+  CommissioningCheck check_;
 };
 
 }  // namespace selftune

@@ -14,6 +14,7 @@
 
 #include "drivers/sim/sim_driver.hpp"
 #include "server/cli.hpp"
+#include "server/commissioning_store.hpp"
 #include "server/driver_factory.hpp"
 #include "server/http_api.hpp"
 #include "server/http_server.hpp"
@@ -150,6 +151,30 @@ std::size_t fit_descriptors(std::size_t connections) {
   return std::min<std::size_t>(connections, static_cast<std::size_t>(limit.rlim_cur - kReserve));
 }
 
+/// On hardware the first run must not depend on defaults meant for the simulator (soft limits
+/// of 1e4 rad, no rate check, 10 V): the config names them, or the server does not start.
+void require_first_run_limits(const json& loop_part) {
+  std::vector<std::string> missing;
+  const json safety = loop_part.contains("safety") && loop_part["safety"].is_object() ? loop_part["safety"] : json::object();
+  for (const char* key : {"position_min", "position_max", "max_rate"}) {
+    if (!safety.contains(key)) missing.push_back(std::string("safety.") + key);
+  }
+  if (!loop_part.contains("voltage_limit")) missing.push_back("voltage_limit");
+  if (!missing.empty()) {
+    std::string list;
+    for (const auto& m : missing) list += (list.empty() ? "" : ", ") + m;
+    throw InputError(missing.front(), "--driver comedi needs " + list +
+                                          " in --config: soft limits inside the rig's usable travel (rad), the "
+                                          "fastest believable speed (rad/s) and the largest voltage the motor may "
+                                          "get (V), so that a reversed sensor or a runaway stops at 0 V "
+                                          "(docs/comedi.md, First run)");
+  }
+  const double max_rate = json_detail::get_number(safety["max_rate"], "safety.max_rate");
+  if (!(max_rate > 0)) {
+    throw InputError("safety.max_rate", "safety.max_rate must be > 0 with --driver comedi (0 turns the rate check off)");
+  }
+}
+
 }  // namespace
 
 int serve_main(ServeArgs args) {
@@ -193,7 +218,23 @@ int serve_main(ServeArgs args) {
       options.period_s = json_detail::get_number(loop_part["sample_time"], "sample_time");
     }
     loop_part["sample_time"] = options.period_s;
-    const LoopSettings settings = parse_settings_patch(loop_part, LoopSettings{}, SettingsScope::experiment);
+    const bool hardware = options.driver != "sim";
+    if (hardware) require_first_run_limits(loop_part);
+    LoopSettings settings = parse_settings_patch(loop_part, LoopSettings{}, SettingsScope::experiment);
+    if (hardware) {
+      // A rig starts at 0 V whatever the file says; the controllers wait for commissioning.
+      if (settings.mode != Mode::off) {
+        std::cerr << "selftune: mode " << to_string(settings.mode)
+                  << " from --config waits: the server starts in mode off, and modes other than off are refused "
+                     "until the commissioning check has passed\n";
+      }
+      settings.mode = Mode::off;
+      settings.prbs.enabled = false;
+      options.require_commissioning = true;
+    }
+    // What a commissioning result is valid for: the wiring settings and the expected gain sign.
+    options.rig_fingerprint = fingerprint_of(options.driver + "\n" + driver_part.dump() + "\ngain_sign " +
+                                             std::to_string(settings.supervisor.gain_sign));
     std::optional<SimPlantSettings> plant;
     if (options.driver == "sim") {
       plant = parse_plant_patch(plant_part, SimPlantSettings{});

@@ -19,6 +19,11 @@ void take_actions(json& element, RtCommand& rt, bool simulator, const std::strin
     if (get_bool(element["clear_fault"], prefix + "clear_fault")) rt.clear_fault = true;
     element.erase("clear_fault");
   }
+  if (element.contains("commission")) {
+    rt.commissioning = parse_commissioning(element["commission"], prefix + "commission.");
+    rt.start_commissioning = true;
+    element.erase("commission");
+  }
   if (!element.contains("inject")) return;
   const std::string f = prefix + "inject";
   if (!simulator) throw InputError(f, f + " is available only with the simulator driver");
@@ -55,8 +60,9 @@ bool is_only_mode_off(const json& body) {
 
 }  // namespace
 
-SettingsStore::SettingsStore(const LoopSettings& settings, std::optional<SimPlantSettings> plant, RealtimeLoop& loop)
-    : loop_(loop), current_{settings, std::move(plant)} {}
+SettingsStore::SettingsStore(const LoopSettings& settings, std::optional<SimPlantSettings> plant, RealtimeLoop& loop,
+                             bool require_commissioning)
+    : loop_(loop), require_commissioning_(require_commissioning), current_{settings, std::move(plant)} {}
 
 SettingsStore::Parsed SettingsStore::parse_locked(const json& body, Scope scope, const std::string& prefix) const {
   check_depth(body);
@@ -95,6 +101,16 @@ SettingsStore::Parsed SettingsStore::parse_locked(const json& body, Scope scope,
     }
   }
   out.rt.loop.settings = out.result.settings;
+  const Mode mode = out.result.settings.mode;
+  if (out.rt.start_commissioning && mode != Mode::off) {
+    throw InputError(prefix + "commission", "the commissioning check runs in mode off, not " + std::string(to_string(mode)) +
+                                                ": send {\"mode\": \"off\"} with it or before it");
+  }
+  if (require_commissioning_ && !commissioned_ && mode != Mode::off) {
+    throw InputError(prefix + "mode", std::string("mode ") + to_string(mode) +
+                                          " is refused until the commissioning check has passed for this rig's "
+                                          "configuration: POST {\"commission\": {}} in mode off (docs/comedi.md)");
+  }
   return out;
 }
 
@@ -129,6 +145,16 @@ std::uint64_t SettingsStore::stop_motor() {
   parsed.rt.loop.settings = parsed.result.settings;
   parsed.only_mode_off = true;
   return queue_locked(parsed);
+}
+
+void SettingsStore::set_commissioned(bool passed) {
+  std::lock_guard lock(mutex_);
+  commissioned_ = passed;
+}
+
+bool SettingsStore::commissioned() const {
+  std::lock_guard lock(mutex_);
+  return commissioned_;
 }
 
 SettingsStore::Snapshot SettingsStore::snapshot() const {

@@ -46,7 +46,10 @@ class SettingsStore {
     bool only_mode_off = false;  ///< nothing but {"mode": "off"}: may bypass a full queue
   };
 
-  SettingsStore(const LoopSettings& settings, std::optional<SimPlantSettings> plant, RealtimeLoop& loop);
+  /// `require_commissioning`: modes other than off are refused until set_commissioned(true)
+  /// (hardware: a passed commissioning check for this configuration).
+  SettingsStore(const LoopSettings& settings, std::optional<SimPlantSettings> plant, RealtimeLoop& loop,
+                bool require_commissioning = false);
 
   /// Parses `body` against the current settings without changing anything. Throws InputError.
   Parsed validate(const nlohmann::json& body, Scope scope, const std::string& prefix = "") const;
@@ -62,6 +65,9 @@ class SettingsStore {
   std::uint64_t stop_motor();
 
   [[nodiscard]] Snapshot snapshot() const;
+  void set_commissioned(bool passed);
+  [[nodiscard]] bool commissioned() const;
+  [[nodiscard]] bool requires_commissioning() const { return require_commissioning_; }
   [[nodiscard]] std::uint64_t last_submitted() const;
 
   /// Calls `done` once command `seq` is applied, or with false after `timeout` (checked at
@@ -85,7 +91,9 @@ class SettingsStore {
   std::uint64_t queue_locked(Parsed& parsed);
 
   RealtimeLoop& loop_;
+  const bool require_commissioning_;
   mutable std::mutex mutex_;
+  bool commissioned_ = false;
   Snapshot current_;
   std::uint64_t next_seq_ = 1;
   std::uint64_t applied_seq_ = 0;

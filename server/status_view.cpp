@@ -142,6 +142,7 @@ json state_json(const StateInputs& in) {
   out["run"] = in.active_run;
   out["driver"] = {{"name", facts.driver_name}, {"description", facts.driver_description}};
   out["storage"] = in.storage;
+  out["commissioning"] = in.commissioning;
   out["loop"] = {{"period_s", facts.period_s},
                  {"samples", loop.records_total},
                  {"overruns", loop.overruns_total},
@@ -229,7 +230,8 @@ std::string status_signature(const LoopRecord& last) {
   std::ostringstream status;
   status << to_string(last.sample.mode) << to_string(last.sample.active) << to_string(last.health)
          << to_string(last.fault) << last.sample.converged << last.sample.estimate_valid
-         << static_cast<int>(last.sample.ident) << ' ' << last.applied_seq;
+         << static_cast<int>(last.sample.ident) << ' ' << last.applied_seq << ' '
+         << to_string(last.commissioning.verdict);
   return status.str();
 }
 

@@ -67,6 +67,7 @@ struct StateInputs {
   bool loop_running = false;
   std::uint64_t dropped_records = 0;
   nlohmann::json storage;  ///< {"ok", "error"} of the log folder
+  nlohmann::json commissioning;  ///< the commissioning store's state
 };
 
 /// A finite number for JSON (NaN and infinities are not JSON): null otherwise.

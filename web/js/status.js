@@ -47,6 +47,8 @@ export class StatusPanel {
     set('st-samples', Number.isFinite(loop.samples)
       ? `${loop.samples}${loop.dropped_records ? `, ${loop.dropped_records} dropped` : ''}` : '–');
 
+    this.renderCommissioning(state.commissioning);
+
     const badgeMode = $('badge-mode');
     badgeMode.textContent = `mode ${st.mode ?? '–'} · active ${st.active ?? '–'}`;
     badgeMode.dataset.state = st.mode === 'off' ? 'warn' : 'ok';
@@ -54,6 +56,42 @@ export class StatusPanel {
     badgeHealth.textContent = fault ? `FAULT: ${fault.reason}` : (st.health ?? '–');
     badgeHealth.dataset.state = fault ? 'bad' : 'ok';
     document.getElementById('clear-fault').dataset.state = fault ? 'bad' : '';
+  }
+
+  /** The commissioning check: running, its last verdict with the figures, or what it unlocks. */
+  renderCommissioning(c) {
+    if (!c) return;
+    const last = c.last && c.last.result;
+    let text;
+    let state;
+    if (c.running) {
+      text = 'running… (STOP or any command ends it)';
+      state = 'warn';
+    } else if (last) {
+      const v = last.verdict;
+      const figures = [];
+      if (Number.isFinite(last.breakaway_pos_v)) figures.push(`break-away +${fmt(last.breakaway_pos_v, 'V', 2)} / ${fmt(last.breakaway_neg_v, 'V', 2)}`);
+      if (Number.isFinite(last.moved_pos_rad)) figures.push(`moved ${fmt(last.moved_pos_rad, 'rad', 3)} / ${fmt(last.moved_neg_rad, 'rad', 3)}`);
+      if (Number.isFinite(last.noise_rad)) figures.push(`noise ${fmt(last.noise_rad, 'rad', 2)}`);
+      const why = {
+        passed: 'passed',
+        reversed: 'FAILED: moved the wrong way both times: reverse sensor_gain or actuator_gain',
+        dead_sensor: 'FAILED: the reading never changed: check the sensor wiring and supply',
+        no_motion: 'FAILED: nothing moved at the largest voltage: amplifier off or disconnected, or the rig is blocked',
+        one_way: 'FAILED: moved one way only: at an end stop, or backlash',
+        implausible: 'FAILED: moved far more than a small push should: check sensor_gain',
+        noisy: 'FAILED: the reading at rest is too noisy to control',
+        aborted: 'stopped before the end',
+      }[v] || v;
+      text = `${why}${figures.length ? ` (${figures.join(', ')})` : ''}${c.last.time ? `, ${c.last.time}` : ''}`;
+      state = v === 'passed' ? 'ok' : v === 'aborted' ? 'warn' : 'bad';
+    } else {
+      text = c.required ? 'required before PD or adaptive control on this rig: not run yet' : 'not run (optional on the simulator)';
+      state = c.required ? 'warn' : '';
+    }
+    set('commission-result', text, state);
+    const run = $('commission-run');
+    if (run) run.classList.toggle('primary', Boolean(c.required && !c.passed));
   }
 
   /** Stream connection state and stream statistics. */
