@@ -79,7 +79,13 @@ std::optional<ValidationError> validate_channel(const ComediChannelConfig& c, co
   if (auto e = check_int(prefix + "channel", c.channel, 0, kMaxChannel)) return e;
   if (auto e = check_int(prefix + "range", c.range, 0, kMaxRange)) return e;
   if (!comedi_aref_from_string(to_string(c.aref))) {
-    return ValidationError{prefix + "aref", prefix + "aref must be ground, common, diff or other"};
+    return ValidationError{prefix + "aref", prefix + "aref must be ground, common or diff"};
+  }
+  if (c.aref == ComediAref::other) {
+    // On NI boards AREF_OTHER reads the internal calibration source: the loop would see a
+    // constant and drive the motor blind.
+    return ValidationError{prefix + "aref", prefix + "aref other is refused: on NI boards it selects the internal " +
+                                                "calibration source, not the input pin (use ground, common or diff)"};
   }
   return std::nullopt;
 }
@@ -240,11 +246,12 @@ ComediCommand ComediSignalPath::command(double motor_volts) const noexcept {
 
 namespace {
 
-std::string comedi_error_text() {
-  const int err = comedi_errno();
-  const char* text = comedi_strerror(err);
-  return text != nullptr ? text : std::strerror(err);
+std::string error_string(int error_number) {
+  const char* text = comedi_strerror(error_number);
+  return text != nullptr ? text : std::strerror(error_number);
 }
+
+std::string comedi_error_text() { return error_string(comedi_errno()); }
 
 std::string or_unknown(const char* text) { return text != nullptr ? text : "?"; }
 
@@ -268,65 +275,249 @@ int aref_flag(ComediAref aref) {
   return SDF_GROUND;
 }
 
+// External-reference ranges scale with a voltage the driver cannot read.
+bool fixed_volts(const comedi_range& r) { return (r.unit & RF_EXTERNAL) == 0 && (r.unit & 0xff) == UNIT_volt; }
+
+// The NI E- and M-series drivers (ni_pcimio, ni_atmio, ni_mio_cs) share the differential pairing.
+bool ni_mio_driver(const std::string& driver_name) {
+  return driver_name.rfind("ni_", 0) == 0 && driver_name.find("mio") != std::string::npos;
+}
+
 struct CalibrationFree {
   void operator()(comedi_calibration_t* c) const noexcept { comedi_cleanup_calibration(c); }
 };
 using CalibrationPtr = std::unique_ptr<comedi_calibration_t, CalibrationFree>;
 
-/// What configure() learned about one channel.
-struct ChannelInfo {
+/// Where the 0 V code goes, as far as configure() has learned.
+struct ZeroTarget {
+  bool known = false;
   unsigned subdevice = 0;
-  int flags = 0;
-  comedi_range range{};
-  lsampl_t maxdata = 0;
+  unsigned channel = 0;
+  unsigned range = 0;
+  unsigned aref = AREF_GROUND;
+  lsampl_t code = 0;
 };
 
-ChannelInfo look_up_channel(comedi_t* dev, const std::string& device, const ComediChannelConfig& c, int type,
-                            const std::string& field, const char* kind) {
-  ChannelInfo info;
+int write_code(comedi_t* dev, const ZeroTarget& t) noexcept {
+  return comedi_data_write(dev, t.subdevice, t.channel, t.range, t.aref, t.code);
+}
+
+/// Owns the handle during configure(): whichever way configure() leaves early, the 0 V code
+/// known so far goes out (best effort) before the device is closed.
+class OpenDevice {
+ public:
+  explicit OpenDevice(comedi_t* dev) : dev_(dev) {}
+  ~OpenDevice() {
+    if (dev_ == nullptr) return;
+    if (zero.known) (void)write_code(dev_, zero);
+    comedi_close(dev_);  // also releases the subdevice locks
+  }
+  OpenDevice(const OpenDevice&) = delete;
+  OpenDevice& operator=(const OpenDevice&) = delete;
+
+  comedi_t* release() noexcept { return std::exchange(dev_, nullptr); }
+
+  ZeroTarget zero;
+
+ private:
+  comedi_t* dev_;
+};
+
+std::string where(unsigned subdevice, const std::string& device) {
+  return "subdevice " + std::to_string(subdevice) + " of " + device;
+}
+
+unsigned resolve_subdevice(comedi_t* dev, const std::string& device, const ComediChannelConfig& c, int type,
+                           const std::string& field, const char* kind) {
   const int n_subdevices = comedi_get_n_subdevices(dev);
+  if (n_subdevices < 0) throw DriverError("cannot read the subdevices of " + device + ": " + comedi_error_text());
   int subdevice = c.subdevice;
   if (subdevice < 0) {
     subdevice = comedi_find_subdevice_by_type(dev, type, 0);
     if (subdevice < 0) throw DriverError(device + " has no " + kind + " subdevice (" + field + "subdevice)");
   } else if (subdevice >= n_subdevices) {
-    // comedi_get_subdevice_type does not check the index.
     throw DriverError(field + "subdevice " + std::to_string(subdevice) + " must be < " +
                       std::to_string(n_subdevices) + ", the subdevices of " + device);
-  } else if (comedi_get_subdevice_type(dev, static_cast<unsigned>(subdevice)) != type) {
-    throw DriverError(field + "subdevice " + std::to_string(subdevice) + " of " + device + " is not an " + kind +
-                      " subdevice");
+  } else {
+    const int actual = comedi_get_subdevice_type(dev, static_cast<unsigned>(subdevice));
+    if (actual < 0) {
+      throw DriverError("cannot read the type of " + where(static_cast<unsigned>(subdevice), device) + ": " +
+                        comedi_error_text());
+    }
+    if (actual != type) {
+      throw DriverError(field + "subdevice " + std::to_string(subdevice) + " of " + device + " is not an " + kind +
+                        " subdevice");
+    }
   }
-  info.subdevice = static_cast<unsigned>(subdevice);
-  const std::string where = "subdevice " + std::to_string(subdevice) + " of " + device;
+  return static_cast<unsigned>(subdevice);
+}
 
-  const int n_channels = comedi_get_n_channels(dev, info.subdevice);
+unsigned check_channel(comedi_t* dev, const std::string& device, unsigned subdevice, const ComediChannelConfig& c,
+                       const std::string& field) {
+  const int n_channels = comedi_get_n_channels(dev, subdevice);
+  if (n_channels < 0) {
+    throw DriverError("cannot read the channels of " + where(subdevice, device) + ": " + comedi_error_text());
+  }
   if (c.channel >= n_channels) {
     throw DriverError(field + "channel " + std::to_string(c.channel) + " must be < " + std::to_string(n_channels) +
-                      ", the channels of " + where);
+                      ", the channels of " + where(subdevice, device));
   }
-  const auto channel = static_cast<unsigned>(c.channel);
-  const int n_ranges = comedi_get_n_ranges(dev, info.subdevice, channel);
+  return static_cast<unsigned>(c.channel);
+}
+
+/// The nominal 0 V code of an AO channel, from its range alone: through the configured range
+/// if it is a fixed-voltage one that contains 0 V, else through the first such range, so
+/// that a range configure() goes on to refuse still leaves the DAC at 0 V. Unknown if the
+/// channel has none.
+ZeroTarget nominal_zero(comedi_t* dev, unsigned subdevice, unsigned channel, const ComediChannelConfig& c) {
+  ZeroTarget t;
+  const lsampl_t maxdata = comedi_get_maxdata(dev, subdevice, channel);
+  const int n_ranges = comedi_get_n_ranges(dev, subdevice, channel);
+  if (maxdata == 0 || n_ranges <= 0) return t;
+  auto usable = [&](int index) -> const comedi_range* {
+    const comedi_range* r = comedi_get_range(dev, subdevice, channel, static_cast<unsigned>(index));
+    if (r == nullptr || !fixed_volts(*r) || !(r->min <= 0.0 && r->max >= 0.0 && r->max > r->min)) return nullptr;
+    return r;
+  };
+  int index = c.range < n_ranges && usable(c.range) != nullptr ? c.range : -1;
+  for (int i = 0; index < 0 && i < n_ranges; ++i) {
+    if (usable(i) != nullptr) index = i;
+  }
+  if (index < 0) return t;
+  const int flags = comedi_get_subdevice_flags(dev, subdevice);
+  const bool aref_ok = c.aref != ComediAref::other && flags >= 0 && (flags & aref_flag(c.aref)) != 0;
+  t.known = true;
+  t.subdevice = subdevice;
+  t.channel = channel;
+  t.range = static_cast<unsigned>(index);
+  t.aref = aref_ok ? aref_value(c.aref) : AREF_GROUND;
+  t.code = ComediOutputConverter::linear(*usable(index), maxdata).to_code(0.0);
+  return t;
+}
+
+/// What configure() learned about one channel.
+struct ChannelInfo {
+  unsigned subdevice = 0;
+  unsigned channel = 0;
+  int flags = 0;
+  comedi_range range{};
+  lsampl_t maxdata = 0;
+};
+
+ChannelInfo look_up_channel(comedi_t* dev, const std::string& device, unsigned subdevice, unsigned channel,
+                            const ComediChannelConfig& c, const std::string& field, const std::string& driver_name) {
+  ChannelInfo info;
+  info.subdevice = subdevice;
+  info.channel = channel;
+  const std::string at = where(subdevice, device);
+  const int n_ranges = comedi_get_n_ranges(dev, subdevice, channel);
+  if (n_ranges < 0) throw DriverError("cannot read the ranges of " + at + ": " + comedi_error_text());
   if (c.range >= n_ranges) {
     throw DriverError(field + "range " + std::to_string(c.range) + " must be < " + std::to_string(n_ranges) +
-                      ", the ranges of " + where);
+                      ", the ranges of " + at);
   }
-  const comedi_range* range = comedi_get_range(dev, info.subdevice, channel, static_cast<unsigned>(c.range));
-  if (range == nullptr) throw DriverError("cannot read " + field + "range of " + where + ": " + comedi_error_text());
-  if ((range->unit & RF_EXTERNAL) != 0 || (range->unit & 0xff) != UNIT_volt) {
-    // External-reference ranges scale with a voltage the driver cannot know.
-    throw DriverError(field + "range " + std::to_string(c.range) + " of " + where +
-                      " is not a fixed voltage range");
+  const comedi_range* range = comedi_get_range(dev, subdevice, channel, static_cast<unsigned>(c.range));
+  if (range == nullptr) throw DriverError("cannot read " + field + "range of " + at + ": " + comedi_error_text());
+  if (!fixed_volts(*range)) {
+    throw DriverError(field + "range " + std::to_string(c.range) + " of " + at +
+                      " is not a fixed voltage range (an external reference scales it)");
   }
   info.range = *range;
-  info.maxdata = comedi_get_maxdata(dev, info.subdevice, channel);
-  if (info.maxdata == 0) throw DriverError("cannot read maxdata of " + where + ": " + comedi_error_text());
+  info.maxdata = comedi_get_maxdata(dev, subdevice, channel);
+  if (info.maxdata == 0) throw DriverError("cannot read maxdata of " + at + ": " + comedi_error_text());
 
-  info.flags = comedi_get_subdevice_flags(dev, info.subdevice);
+  // -1 is comedilib's error return, not "every flag set".
+  info.flags = comedi_get_subdevice_flags(dev, subdevice);
+  if (info.flags < 0) throw DriverError("cannot read the flags of " + at + ": " + comedi_error_text());
   if ((info.flags & aref_flag(c.aref)) == 0) {
-    throw DriverError(field + "aref " + to_string(c.aref) + " is not supported by " + where);
+    throw DriverError(field + "aref " + to_string(c.aref) + " is not supported by " + at);
+  }
+  // On NI boards AI n is the + input of a pair only for n % 16 < 8 (AI 0-7 with AI 8-15,
+  // AI 16-23 with AI 24-31, ...); AI 8-15 are the - inputs, not what the wiring meant.
+  if (c.aref == ComediAref::diff && ni_mio_driver(driver_name) && c.channel % 16 >= 8) {
+    throw DriverError(field + "channel " + std::to_string(c.channel) + " with " + field +
+                      "aref diff: on NI boards AI n pairs with AI n+8 only for n % 16 < 8; wire the sensor to AI " +
+                      std::to_string(c.channel - 8) + " (+) and AI " + std::to_string(c.channel) +
+                      " (-) and set channel " + std::to_string(c.channel - 8));
   }
   return info;
+}
+
+// comedi_soft_calibrate corrects offsets of millivolts and gain errors of a fraction of a
+// percent; a polynomial this far from the nominal range is another board's, or corrupt.
+constexpr double kCalibrationTolerance = 0.02;  // of full scale
+
+std::string percent(double fraction) { return detail::format_value(std::round(fraction * 1000.0) / 10.0) + " %"; }
+
+void check_plausible(const ComediInputConverter& calibrated, const ChannelInfo& info, const std::string& what) {
+  const auto nominal = ComediInputConverter::linear(info.range, info.maxdata);
+  for (double fraction : {0.25, 0.5, 0.75}) {
+    const auto code = static_cast<lsampl_t>(fraction * static_cast<double>(info.maxdata));
+    const double error =
+        std::abs(calibrated.to_volts(code) - nominal.to_volts(code)) / (info.range.max - info.range.min);
+    if (!(error <= kCalibrationTolerance)) {
+      throw DriverError(what + " is " + percent(error) + " of full scale from the nominal range at code " +
+                        std::to_string(code) + " (at most " + percent(kCalibrationTolerance) +
+                        "): the file is corrupt or for another board");
+    }
+  }
+}
+
+void check_plausible(const ComediOutputConverter& calibrated, const ChannelInfo& info, const std::string& what) {
+  const auto nominal = ComediOutputConverter::linear(info.range, info.maxdata);
+  for (double fraction : {0.25, 0.5, 0.75}) {
+    const double volts = info.range.min + fraction * (info.range.max - info.range.min);
+    const double codes = std::abs(static_cast<double>(calibrated.to_code(volts)) -
+                                  static_cast<double>(nominal.to_code(volts)));
+    const double error = codes / static_cast<double>(info.maxdata);
+    if (!(error <= kCalibrationTolerance)) {
+      throw DriverError(what + " is " + percent(error) + " of full scale from the nominal range at " +
+                        detail::format_value(volts) + " V (at most " + percent(kCalibrationTolerance) +
+                        "): the file is corrupt or for another board");
+    }
+  }
+}
+
+/// Parses the calibration file; every problem is an error that names the file and the remedy.
+CalibrationPtr load_calibration(const std::string& path, const std::string& driver_name,
+                                const std::string& board_name, const std::string& prefix, const std::string& remedy) {
+  std::error_code ec;
+  const auto status = std::filesystem::status(path, ec);
+  if (status.type() == std::filesystem::file_type::not_found) {
+    throw DriverError(prefix + "calibration file " + path + " does not exist" + remedy);
+  }
+  if (ec) throw DriverError(prefix + "cannot read calibration file " + path + ": " + ec.message() + remedy);
+  if (status.type() != std::filesystem::file_type::regular) {
+    throw DriverError(prefix + "calibration file " + path + " is not a regular file" + remedy);
+  }
+  // comedi_parse_calibration_file says only "NULL"; fopen says why.
+  if (std::FILE* f = std::fopen(path.c_str(), "r")) {
+    std::fclose(f);
+  } else {
+    const int err = errno;
+    throw DriverError(prefix + "cannot read calibration file " + path + ": " + std::strerror(err) + remedy);
+  }
+  CalibrationPtr calibration(comedi_parse_calibration_file(path.c_str()));
+  if (!calibration) {
+    throw DriverError(prefix + "calibration file " + path + " is not a comedilib calibration file" + remedy);
+  }
+  // comedi_get_softcal_converter does not check this; another board's polynomials would be
+  // silently wrong.
+  if (or_unknown(calibration->driver_name) != driver_name || or_unknown(calibration->board_name) != board_name) {
+    throw DriverError(prefix + "calibration file " + path + " is for " + or_unknown(calibration->driver_name) + " " +
+                      or_unknown(calibration->board_name) + ", not " + driver_name + " " + board_name + remedy);
+  }
+  return calibration;
+}
+
+std::string busy_message(const std::string& device, unsigned subdevice, const std::string& error) {
+  return "cannot open " + device + ": " + error + " (subdevice " + std::to_string(subdevice) +
+         " is locked or in use by another process)";
+}
+
+std::string channel_text(const ChannelInfo& info, const ComediChannelConfig& c) {
+  return "subdevice " + std::to_string(info.subdevice) + " channel " + std::to_string(info.channel) + " range " +
+         std::to_string(c.range) + " " + format_range(info.range) + " " + to_string(c.aref);
 }
 
 }  // namespace
@@ -339,6 +530,8 @@ ComediDriver::~ComediDriver() {
   close();
 }
 
+std::string ComediDriver::error_text(int error_number) { return error_string(error_number); }
+
 void ComediDriver::close() noexcept {
   if (device_ != nullptr) comedi_close(device_);  // also releases the subdevice locks
   device_ = nullptr;
@@ -347,158 +540,184 @@ void ComediDriver::close() noexcept {
 }
 
 void ComediDriver::configure() {
-  if (auto e = config_.validate()) throw DriverError(e->message);
-  deactivate();
-  close();
+  try {
+    if (auto e = config_.validate()) throw DriverError(e->message);
+    deactivate();
+    close();
+    last_errno_.store(0, std::memory_order_relaxed);
+    configure_device();
+  } catch (const DriverError& e) {
+    description_ = "comedi " + config_.device + " (not configured: " + e.what() + ")";
+    throw;
+  }
+}
 
+void ComediDriver::configure_device() {
   const std::string& dev_name = config_.device;
-  comedi_t* dev = comedi_open(dev_name.c_str());
-  if (dev == nullptr) {
+  comedi_t* handle = comedi_open(dev_name.c_str());
+  if (handle == nullptr) {
     const int err = comedi_errno();
-    std::string message = "cannot open " + dev_name + ": " + comedi_error_text();
+    std::string message = "cannot open " + dev_name + ": " + error_string(err);
     if (err == ENOTTY) message += " (not a Comedi device)";
+    if (err == EACCES) message += " (add the user to group iocard: sudo adduser $USER iocard, then log in again)";
     throw DriverError(message);
   }
-  // Owns the handle until everything is known, so a throw below closes it.
-  std::unique_ptr<comedi_t, int (*)(comedi_t*)> owner(dev, comedi_close);
+  OpenDevice dev(handle);
 
-  const std::string driver_name = or_unknown(comedi_get_driver_name(dev));
-  const std::string board_name = or_unknown(comedi_get_board_name(dev));
-  const ChannelInfo ai = look_up_channel(dev, dev_name, config_.ai, COMEDI_SUBD_AI, "comedi.ai.", "analog input");
-  const ChannelInfo ao = look_up_channel(dev, dev_name, config_.ao, COMEDI_SUBD_AO, "comedi.ao.", "analog output");
+  const std::string driver_name = or_unknown(comedi_get_driver_name(handle));
+  const std::string board_name = or_unknown(comedi_get_board_name(handle));
+
+  // Zero first. The DAC holds whatever the last process left (a crashed run, or
+  // comedi_soft_calibrate's last calibration level of about +4 V), so the nominal 0 V code
+  // goes out before anything that could fail: the calibration is not known yet.
+  const unsigned ao_subdevice = resolve_subdevice(handle, dev_name, config_.ao, COMEDI_SUBD_AO, "comedi.ao.",
+                                                  "analog output");
+  const unsigned ao_channel = check_channel(handle, dev_name, ao_subdevice, config_.ao, "comedi.ao.");
+  dev.zero = nominal_zero(handle, ao_subdevice, ao_channel, config_.ao);
+  // Another process driving the same DAC would fight the loop; EBUSY here means one does.
+  const bool ao_locked = comedi_lock(handle, ao_subdevice) == 0;
+  const std::string lock_error = ao_locked ? std::string() : comedi_error_text();
+  const bool zeroed = dev.zero.known && write_code(handle, dev.zero) >= 0;
+  const std::string zero_error = zeroed            ? std::string()
+                                 : dev.zero.known ? comedi_error_text()
+                                                  : "no range of the channel contains 0 V";
+  if (!ao_locked) throw DriverError(busy_message(dev_name, ao_subdevice, lock_error));
+  const ChannelInfo ao =
+      look_up_channel(handle, dev_name, ao_subdevice, ao_channel, config_.ao, "comedi.ao.", driver_name);
+  const std::string ao_where = dev_name + " ao subdevice " + std::to_string(ao_subdevice) + " channel " +
+                               std::to_string(ao_channel);
+  if (!zeroed) throw DriverError("cannot write 0 V to " + ao_where + ": " + zero_error);
+
+  const unsigned ai_subdevice = resolve_subdevice(handle, dev_name, config_.ai, COMEDI_SUBD_AI, "comedi.ai.",
+                                                  "analog input");
+  const unsigned ai_channel = check_channel(handle, dev_name, ai_subdevice, config_.ai, "comedi.ai.");
+  const ChannelInfo ai =
+      look_up_channel(handle, dev_name, ai_subdevice, ai_channel, config_.ai, "comedi.ai.", driver_name);
 
   // Calibration: each subdevice separately, since boards mix soft- and hardware-calibrated ones.
   const bool ai_soft_capable = (ai.flags & SDF_SOFT_CALIBRATED) != 0;
   const bool ao_soft_capable = (ao.flags & SDF_SOFT_CALIBRATED) != 0;
-  const bool explicit_file = !config_.calibration_file.empty();
-  const bool require_soft = config_.calibration == ComediCalibration::soft;
-  if (require_soft && !ai_soft_capable) {
-    throw DriverError("comedi.calibration soft: subdevice " + std::to_string(ai.subdevice) + " (ai) of " + dev_name +
-                      " is not software-calibrated; use auto or none");
-  }
-  if (require_soft && !ao_soft_capable) {
-    throw DriverError("comedi.calibration soft: subdevice " + std::to_string(ao.subdevice) + " (ao) of " + dev_name +
-                      " is not software-calibrated; use auto or none");
-  }
-  // In auto mode a missing default file falls back to the nominal range (and says so); a
-  // file the user named, or soft mode, must work.
-  const bool strict = require_soft || explicit_file;
-  std::string calibration_note;
-  std::string file_path;
-  CalibrationPtr calibration;
-  if (config_.calibration != ComediCalibration::none && (ai_soft_capable || ao_soft_capable)) {
-    if (explicit_file) {
-      file_path = config_.calibration_file;
-    } else if (char* path = comedi_get_default_calibration_path(dev)) {
-      file_path = path;
-      std::free(path);  // allocated by comedilib with malloc
-    }
-    std::string problem;
-    std::error_code ec;
-    if (file_path.empty()) {
-      problem = "no default calibration path for " + dev_name;
-    } else if (!std::filesystem::exists(file_path, ec)) {
-      problem = "calibration file " + file_path + " does not exist (run comedi_soft_calibrate)";
-    } else {
-      calibration.reset(comedi_parse_calibration_file(file_path.c_str()));
-      if (!calibration) {
-        problem = "cannot parse calibration file " + file_path;
-      } else if (or_unknown(calibration->driver_name) != driver_name ||
-                 or_unknown(calibration->board_name) != board_name) {
-        // comedi_get_softcal_converter does not check this; another board's polynomials
-        // would be silently wrong.
-        problem = "calibration file " + file_path + " is for " + or_unknown(calibration->driver_name) + " " +
-                  or_unknown(calibration->board_name) + ", not " + driver_name + " " + board_name;
-        calibration.reset();
+  const std::string mode = to_string(config_.calibration);
+  const std::string prefix = "comedi.calibration " + mode + ": ";
+  if (config_.calibration == ComediCalibration::soft) {
+    for (const ChannelInfo* info : {&ai, &ao}) {
+      if ((info->flags & SDF_SOFT_CALIBRATED) == 0) {
+        throw DriverError(prefix + where(info->subdevice, dev_name) + " (" + (info == &ai ? "ai" : "ao") +
+                          ") is not software-calibrated; use auto or none");
       }
     }
-    if (!problem.empty()) {
-      if (strict) throw DriverError("comedi.calibration: " + problem);
-      calibration_note = "; " + problem;
+  }
+  // Raw M-series codes carry offset and gain errors: the "0 V" output would creep by the DAC
+  // offset and a sensor_gain measured in one state would be wrong in the other, so a soft-
+  // calibrated board runs uncalibrated only when the config says so.
+  const bool use_file = config_.calibration != ComediCalibration::none && (ai_soft_capable || ao_soft_capable);
+  const std::string remedy = ": run `sudo comedi_soft_calibrate -f " + dev_name +
+                             "` with the amplifier off (docs/comedi.md), or set \"calibration\": \"none\" "
+                             "to run on the nominal range, uncalibrated";
+  std::string file_path;
+  CalibrationPtr calibration;
+  if (use_file) {
+    if (!config_.calibration_file.empty()) {
+      file_path = config_.calibration_file;
+    } else if (char* path = comedi_get_default_calibration_path(handle)) {
+      file_path = path;
+      std::free(path);  // allocated by comedilib with malloc
+    } else {
+      throw DriverError(prefix + "comedilib has no default calibration path for " + dev_name + " (" +
+                        comedi_error_text() + "); set comedi.calibration_file" + remedy);
     }
+    calibration = load_calibration(file_path, driver_name, board_name, prefix, remedy);
   }
 
-  const bool use_soft = config_.calibration != ComediCalibration::none;
   auto input = ComediInputConverter::linear(ai.range, ai.maxdata);
   auto output = ComediOutputConverter::linear(ao.range, ao.maxdata);
-  // A software-calibrated board read through the nominal range is off by its raw offset and
-  // gain errors; the description says so.
-  std::string ai_cal = ai_soft_capable && use_soft ? "nominal range, uncalibrated" : "nominal range";
-  std::string ao_cal = ao_soft_capable && use_soft ? "nominal range, uncalibrated" : "nominal range";
-  auto soft_polynomial = [&](const ChannelInfo& info, const ComediChannelConfig& c,
-                             comedi_conversion_direction direction, const char* kind,
-                             comedi_polynomial_t& p) -> bool {
-    if (comedi_get_softcal_converter(info.subdevice, static_cast<unsigned>(c.channel),
-                                     static_cast<unsigned>(c.range), direction, calibration.get(), &p) == 0) {
-      return true;
-    }
-    if (strict) {
-      throw DriverError("comedi.calibration: " + file_path + " has no polynomial for " + kind + " subdevice " +
-                        std::to_string(info.subdevice) + " channel " + std::to_string(c.channel) + " range " +
-                        std::to_string(c.range));
-    }
-    return false;
-  };
-  if (calibration && ai_soft_capable) {
+  auto polynomial = [&](const ChannelInfo& info, const ComediChannelConfig& c, comedi_conversion_direction direction,
+                        const char* kind) {
     comedi_polynomial_t p{};
-    if (soft_polynomial(ai, config_.ai, COMEDI_TO_PHYSICAL, "ai", p)) {
-      input = ComediInputConverter::polynomial(p, ai.range, ai.maxdata);
-      ai_cal = "soft calibration";
-    } else {
-      ai_cal += " (not in the calibration file)";
+    if (comedi_get_softcal_converter(info.subdevice, info.channel, static_cast<unsigned>(c.range), direction,
+                                     calibration.get(), &p) != 0) {
+      throw DriverError(prefix + "calibration file " + file_path + " has no polynomial for " + kind + " " +
+                        where(info.subdevice, dev_name) + " channel " + std::to_string(info.channel) + " range " +
+                        std::to_string(c.range) + remedy);
     }
+    return p;
+  };
+  const std::string in_file = prefix + "calibration file " + file_path + ": ";
+  if (calibration && ai_soft_capable) {
+    const std::string what = in_file + "the ai polynomial for range " + std::to_string(config_.ai.range);
+    const comedi_polynomial_t p = polynomial(ai, config_.ai, COMEDI_TO_PHYSICAL, "ai");
+    try {
+      input = ComediInputConverter::polynomial(p, ai.range, ai.maxdata);
+    } catch (const DriverError& e) {
+      throw DriverError(what + ": " + e.what());
+    }
+    check_plausible(input, ai, what);
   }
   if (calibration && ao_soft_capable) {
-    comedi_polynomial_t p{};
-    if (soft_polynomial(ao, config_.ao, COMEDI_FROM_PHYSICAL, "ao", p)) {
+    const std::string what = in_file + "the ao polynomial for channel " + std::to_string(ao_channel) + " range " +
+                             std::to_string(config_.ao.range);
+    const comedi_polynomial_t p = polynomial(ao, config_.ao, COMEDI_FROM_PHYSICAL, "ao");
+    try {
       output = ComediOutputConverter::polynomial(p, ao.range, ao.maxdata);
-      ao_cal = "soft calibration";
-    } else {
-      ao_cal += " (not in the calibration file)";
+    } catch (const DriverError& e) {
+      throw DriverError(what + ": " + e.what());
     }
+    check_plausible(output, ao, what);
   }
   ComediSignalPath path(config_, input, output);
 
-  // Another process driving the same DAC would fight the loop; EBUSY here means one does.
-  for (unsigned subdevice : {ai.subdevice, ao.subdevice}) {
-    if (comedi_lock(dev, subdevice) < 0) {
-      throw DriverError("cannot open " + dev_name + ": " + comedi_error_text() + " (subdevice " +
-                        std::to_string(subdevice) + " is locked or in use by another process)");
-    }
+  // The calibrated 0 V code replaces the nominal one, which is off by the DAC's offset.
+  dev.zero = ZeroTarget{true, ao_subdevice, ao_channel, static_cast<unsigned>(config_.ao.range),
+                        aref_value(config_.ao.aref), path.command(0.0).code};
+  if (write_code(handle, dev.zero) < 0) {
+    throw DriverError("cannot write 0 V to " + ao_where + ": " + comedi_error_text());
+  }
+  if (comedi_lock(handle, ai_subdevice) < 0) {
+    throw DriverError(busy_message(dev_name, ai_subdevice, comedi_error_text()));
   }
 
-  std::string text = "comedi " + dev_name + " (" + driver_name + " " + board_name + "): ai subdevice ";
-  text += std::to_string(ai.subdevice) + " channel " + std::to_string(config_.ai.channel) + " range " +
-          std::to_string(config_.ai.range) + " " + format_range(ai.range) + " " + to_string(config_.ai.aref) + ", " +
-          ai_cal;
-  text += "; ao subdevice " + std::to_string(ao.subdevice) + " channel " + std::to_string(config_.ao.channel) +
-          " range " + std::to_string(config_.ao.range) + " " + format_range(ao.range) + " " +
-          to_string(config_.ao.aref) + ", " + ao_cal + ", clamped to ";
+  auto side = [&](const ChannelInfo& info, const ComediChannelConfig& c, bool soft_capable, bool calibrated) {
+    std::string text = channel_text(info, c) + ", ";
+    if (calibrated) text += "soft-calibrated";
+    else if (soft_capable) text += "nominal range, uncalibrated";
+    else text += "nominal range (hardware calibration)";
+    return text;
+  };
+  std::string text = "comedi " + dev_name + " (" + driver_name + " " + board_name + "): ai ";
+  text += side(ai, config_.ai, ai_soft_capable, input.calibrated());
+  text += "; ao " + side(ao, config_.ao, ao_soft_capable, output.calibrated()) + ", clamped to ";
   text += format_range(comedi_range{path.dac_min(), path.dac_max(), UNIT_volt});
-  if (calibration) text += "; calibration file " + file_path;
-  text += calibration_note;
+  if (calibration) {
+    text += "; calibration file " + file_path;
+  } else if (config_.calibration == ComediCalibration::none) {
+    text += "; nominal range, uncalibrated: calibration none";
+  } else {
+    text += "; no software-calibrated subdevice, no calibration file";
+    if (!config_.calibration_file.empty()) text += " (" + config_.calibration_file + " not used)";
+  }
 
-  ai_subdevice_ = ai.subdevice;
-  ao_subdevice_ = ao.subdevice;
+  ai_subdevice_ = ai_subdevice;
+  ao_subdevice_ = ao_subdevice;
   ai_aref_ = aref_value(config_.ai.aref);
   ao_aref_ = aref_value(config_.ao.aref);
-  zero_code_ = path.command(0.0).code;
+  zero_code_ = dev.zero.code;
   path_.emplace(path);
   description_ = std::move(text);
-  device_ = owner.release();
-  // The DAC holds whatever the last process left (a crashed run may have left the motor
-  // turning), so the output goes to 0 V now rather than at activate(), which reports failures.
-  deactivate();
+  device_ = dev.release();
 }
 
 void ComediDriver::activate() {
   if (device_ == nullptr) throw DriverError("comedi: activate() before configure()");
-  if (comedi_data_write(device_, ao_subdevice_, static_cast<unsigned>(config_.ao.channel),
-                        static_cast<unsigned>(config_.ao.range), ao_aref_, zero_code_) < 0) {
+  if (write_zero() < 0) {
     throw DriverError("cannot write 0 V to " + config_.device + " ao subdevice " + std::to_string(ao_subdevice_) +
                       " channel " + std::to_string(config_.ao.channel) + ": " + comedi_error_text());
   }
   active_ = true;
+}
+
+int ComediDriver::write_zero() noexcept {
+  return comedi_data_write(device_, ao_subdevice_, static_cast<unsigned>(config_.ao.channel),
+                           static_cast<unsigned>(config_.ao.range), ao_aref_, zero_code_);
 }
 
 Reading ComediDriver::read() noexcept {
@@ -506,6 +725,9 @@ Reading ComediDriver::read() noexcept {
   lsampl_t code = 0;
   if (comedi_data_read(device_, ai_subdevice_, static_cast<unsigned>(config_.ai.channel),
                        static_cast<unsigned>(config_.ai.range), ai_aref_, &code) < 0) {
+    last_errno_.store(comedi_errno(), std::memory_order_relaxed);
+    // No measurement, no control: 0 V now rather than when the loop reacts.
+    (void)write_zero();
     return {IoStatus::io_error, 0.0};
   }
   return path_->reading(code);
@@ -516,6 +738,9 @@ IoStatus ComediDriver::write(double volts) noexcept {
   const ComediCommand c = path_->command(volts);
   if (comedi_data_write(device_, ao_subdevice_, static_cast<unsigned>(config_.ao.channel),
                         static_cast<unsigned>(config_.ao.range), ao_aref_, c.code) < 0) {
+    last_errno_.store(comedi_errno(), std::memory_order_relaxed);
+    // The DAC still holds the previous command; a transient failure may let 0 V through.
+    (void)write_zero();
     return IoStatus::io_error;
   }
   return c.status;
@@ -526,8 +751,7 @@ void ComediDriver::deactivate() noexcept {
   if (device_ == nullptr) return;
   // Best effort: there is nothing better to do on failure than to leave the rest of the
   // shutdown running.
-  (void)comedi_data_write(device_, ao_subdevice_, static_cast<unsigned>(config_.ao.channel),
-                          static_cast<unsigned>(config_.ao.range), ao_aref_, zero_code_);
+  (void)write_zero();
 }
 
 std::string ComediDriver::description() const { return description_; }

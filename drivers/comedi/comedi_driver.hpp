@@ -9,6 +9,7 @@
 
 #include <comedilib.h>
 
+#include <atomic>
 #include <optional>
 #include <string>
 
@@ -19,15 +20,19 @@ namespace selftune {
 
 /// Analog reference of a channel (Comedi AREF_*): "ground" is single-ended against the
 /// board's analog ground (NI RSE), "common" against a common sense line (NI NRSE), "diff"
-/// differential (on NI M-series AI n pairs with AI n+8).
+/// differential (on NI boards AI n pairs with AI n+8, for n % 16 < 8). "other" is parsed only
+/// to be refused by validate(): on NI boards AREF_OTHER selects the internal calibration
+/// source, not the input pin, so the loop would read a constant and drive the motor blind.
 enum class ComediAref { ground, common, diff, other };
 
 /// Where the code-to-volt conversion comes from.
 enum class ComediCalibration {
   automatic,  ///< "auto": the calibration file's polynomials for a software-calibrated subdevice
-              ///< (SDF_SOFT_CALIBRATED), the nominal range otherwise or when the file is missing
-  soft,       ///< "soft": the calibration file's polynomials, required for both subdevices
-  none,       ///< "none": the nominal range, linear, as comedi_to_phys / comedi_from_phys
+              ///< (SDF_SOFT_CALIBRATED; a missing or unreadable file is an error), the nominal
+              ///< range for a hardware-calibrated one
+  soft,       ///< "soft": as auto, and both subdevices must be software-calibrated
+  none,       ///< "none": the nominal range, linear, as comedi_to_phys / comedi_from_phys; the
+              ///< only way to run a software-calibrated board uncalibrated
 };
 
 const char* to_string(ComediAref aref);
@@ -169,34 +174,52 @@ class ComediSignalPath {
   double dac_max_;
 };
 
-/// The Driver on a Comedi board. configure() opens the device, checks the channels and
-/// ranges, loads the calibration and locks both subdevices against other processes;
-/// read() and write() are one comedi_data_read / comedi_data_write each.
+/// The Driver on a Comedi board. configure() opens the device, zeroes the output, checks the
+/// channels and ranges, loads the calibration and locks both subdevices against other
+/// processes; read() and write() are one comedi_data_read / comedi_data_write each, and one
+/// more write of the 0 V code when that call fails.
 class ComediDriver final : public Driver {
  public:
   explicit ComediDriver(ComediConfig config);
   /// Puts the output at 0 V and closes the device.
   ~ComediDriver() override;
 
-  /// Validates the config, opens the device, builds the conversions and puts the output at
-  /// 0 V. Throws DriverError: "cannot open /dev/comedi0: No such file or directory" when the
-  /// device is missing or busy, a message naming the comedi.* field when the board lacks
-  /// what it asks for. Not real-time; a second call reopens.
+  /// Validates the config and opens the device; then, in this order: locks the AO subdevice
+  /// and writes the nominal 0 V code (from the range alone: the DAC holds whatever the last
+  /// process left), checks the AI channel, loads the calibration, writes the calibrated 0 V
+  /// code, locks the AI subdevice. Every failure after comedi_open writes the 0 V code known
+  /// so far (best effort) before closing, and throws DriverError with comedilib's reason:
+  /// "cannot open /dev/comedi0: No such file or directory", a message naming the comedi.*
+  /// field when the board lacks what it asks for, the calibration file and what to do when
+  /// it is missing. Not real-time; a second call reopens.
   void configure() override;
   /// Writes 0 V and enables write(). Throws DriverError if not configured or the write fails.
   void activate() override;
-  /// One sample, rad: io_error if not configured or comedi_data_read fails, out_of_range at
-  /// the ends of the ADC scale. Real-time safe: no allocation, no exception.
+  /// One sample, rad: io_error if not configured or comedi_data_read fails (then the 0 V code
+  /// is written, best effort, and last_errno() says why), out_of_range at the ends of the ADC
+  /// scale. Real-time safe: no allocation, no exception.
   Reading read() noexcept override;
   /// Sends `volts` (at the motor) scaled and clamped; io_error if not active or
-  /// comedi_data_write fails, not_finite (and 0 V sent) for NaN. Real-time safe.
+  /// comedi_data_write fails (then the 0 V code is tried once more and last_errno() says
+  /// why), not_finite (and 0 V sent) for NaN. Real-time safe.
   IoStatus write(double volts) noexcept override;
   /// Writes 0 V (errors ignored) and disables write(). Never throws; safe to call twice.
   void deactivate() noexcept override;
 
   [[nodiscard]] std::string name() const override { return "comedi"; }
-  /// Device, board, channels, ranges and the calibration in use.
+  /// One line: device, driver and board name, the subdevice, channel, range and aref of each
+  /// side, the DAC clamp, and the calibration file used (or "nominal range, uncalibrated:
+  /// calibration none"). Before a successful configure(), "not configured" and the reason.
   [[nodiscard]] std::string description() const override;
+
+  /// comedi_errno() of the last comedi_data_read / comedi_data_write that failed in read() or
+  /// write() (ETIME, EIO, EACCES, ENODEV, ...), for the fault report; 0 if none failed since
+  /// configure(). A call refused because the driver is not configured or not active makes no
+  /// driver call and leaves it unchanged. Real-time safe (an atomic load), any thread.
+  [[nodiscard]] int last_errno() const noexcept { return last_errno_.load(std::memory_order_relaxed); }
+  /// comedilib's text for an error number (comedi_strerror: its own codes, else strerror).
+  /// Not real-time safe.
+  [[nodiscard]] static std::string error_text(int error_number);
 
   [[nodiscard]] const ComediConfig& config() const noexcept { return config_; }
   /// The conversions in use; empty before configure().
@@ -204,6 +227,9 @@ class ComediDriver final : public Driver {
 
  private:
   void close() noexcept;
+  void configure_device();
+  /// The 0 V code to the configured AO channel; the call's result. Real-time safe.
+  int write_zero() noexcept;
 
   ComediConfig config_;
   comedi_t* device_ = nullptr;
@@ -214,6 +240,7 @@ class ComediDriver final : public Driver {
   std::optional<ComediSignalPath> path_;
   lsampl_t zero_code_ = 0;  ///< the DAC code for 0 V at the motor
   bool active_ = false;
+  std::atomic<int> last_errno_{0};
   std::string description_;
 };
 
