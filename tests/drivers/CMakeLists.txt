@@ -23,3 +23,11 @@ target_link_libraries(test_comedi_fake PRIVATE selftune_fake_comedi selftune_com
 # Separate binary: the counting operator new applies to the whole program.
 selftune_test(test_comedi_no_malloc test_comedi_no_malloc.cpp)
 target_link_libraries(test_comedi_no_malloc PRIVATE selftune_fake_comedi selftune_comedi)
+
+# The real selftune against the fake board, for by-hand runs and the server's tests:
+#   SELFTUNE_FAKE_COMEDI="calibration_file=/tmp/cal,write_calibration=1" \
+#     build/ci/selftune-fakeboard serve --driver comedi --config rig.json
+# Built beside selftune.
+add_executable(selftune-fakeboard ${PROJECT_SOURCE_DIR}/server/main.cpp)
+target_link_libraries(selftune-fakeboard PRIVATE selftune_app selftune_fake_comedi selftune_warnings)
+set_target_properties(selftune-fakeboard PROPERTIES RUNTIME_OUTPUT_DIRECTORY ${PROJECT_BINARY_DIR})
