@@ -7,6 +7,7 @@
 #include <string>
 
 #include "drivers/comedi/comedi_driver.hpp"
+#include "tests/drivers/hardware_checks.hpp"
 
 using namespace selftune;
 
@@ -513,9 +514,9 @@ TEST_CASE("activate() before configure() throws, and the other lifecycle calls a
 
 // ---------------------------------------------------------------------------------------------
 // On a real board, only when asked: SELFTUNE_COMEDI_DEVICE=/dev/comedi0 (optionally
-// SELFTUNE_COMEDI_AI_CHANNEL and SELFTUNE_COMEDI_AI_AREF). It writes 0 V only. With the default
-// sensor scaling (1 rad/V, 0 rad) the readings it reports are calibrated volts, which is how
-// docs/comedi.md measures the sensor gain.
+// SELFTUNE_COMEDI_AI_CHANNEL and SELFTUNE_COMEDI_AI_AREF). The first case writes 0 V only; the
+// loopback case, only with SELFTUNE_COMEDI_LOOPBACK=<AI channel wired to AO 0>, writes up to
+// +-4.5 V: disconnect the amplifier first. test_comedi_fake runs both on the fake board.
 
 TEST_CASE("hardware: configure, activate, read, write 0 V, deactivate") {
   const char* device = std::getenv("SELFTUNE_COMEDI_DEVICE");
@@ -525,52 +526,21 @@ TEST_CASE("hardware: configure, activate, read, write 0 V, deactivate") {
   }
   ComediConfig config;
   config.device = device;
-  if (const char* channel = std::getenv("SELFTUNE_COMEDI_AI_CHANNEL")) config.ai.channel = std::atoi(channel);
-  if (const char* aref = std::getenv("SELFTUNE_COMEDI_AI_AREF")) {
-    const auto parsed = comedi_aref_from_string(aref);
-    REQUIRE_MESSAGE(parsed.has_value(), "SELFTUNE_COMEDI_AI_AREF must be ground, common, diff or other");
-    config.ai.aref = *parsed;
-  }
-  ComediDriver driver(config);
-  REQUIRE_NOTHROW(driver.configure());
-  MESSAGE(driver.description());
-  CHECK(driver.description().find(device) != std::string::npos);
-  REQUIRE(driver.signal_path().has_value());
-  const comedi_range& r = driver.signal_path()->input().range();
-  // A calibration polynomial may reach a little beyond the nominal range.
-  const double bound = std::abs(config.sensor_gain) * std::max(std::abs(r.min), std::abs(r.max)) * 1.1 +
-                       std::abs(config.sensor_offset);
+  hardware_checks::apply_environment(config);
+  hardware_checks::read_at_rest(config);
+}
 
-  REQUIRE_NOTHROW(driver.activate());
-  constexpr int kSamples = 100;
-  int ok = 0;
-  int out_of_range = 0;
-  double sum = 0.0;
-  double lo = std::numeric_limits<double>::infinity();
-  double hi = -std::numeric_limits<double>::infinity();
-  for (int n = 0; n < kSamples; ++n) {
-    const Reading reading = driver.read();
-    CAPTURE(n);
-    CHECK((reading.status == IoStatus::ok || reading.status == IoStatus::out_of_range));
-    if (reading.status == IoStatus::out_of_range) ++out_of_range;
-    if (reading.status == IoStatus::ok) {
-      ++ok;
-      CHECK(std::isfinite(reading.value));
-      CHECK(std::abs(reading.value) <= bound);
-      sum += reading.value;
-      lo = std::min(lo, reading.value);
-      hi = std::max(hi, reading.value);
-    }
+TEST_CASE("hardware loopback: AO 0 to an AI channel, amplifier disconnected, verifies the calibration") {
+  const char* device = std::getenv("SELFTUNE_COMEDI_DEVICE");
+  const char* channel = std::getenv("SELFTUNE_COMEDI_LOOPBACK");
+  if (device == nullptr || *device == '\0' || channel == nullptr || *channel == '\0') {
+    MESSAGE("skipped: set SELFTUNE_COMEDI_DEVICE and SELFTUNE_COMEDI_LOOPBACK (the AI channel wired to AO 0, "
+            "amplifier disconnected) to run the loopback check");
+    return;
   }
-  if (ok > 0) {
-    MESSAGE("input: mean " << sum / ok << ", min " << lo << ", max " << hi << " (" << ok << " of " << kSamples
-                           << " in range, " << out_of_range << " out of range)");
-  } else {
-    MESSAGE("input: all " << kSamples << " readings out of range");
-  }
-  CHECK(driver.write(0.0) == IoStatus::ok);
-  driver.deactivate();
-  driver.deactivate();
-  CHECK(driver.write(0.0) == IoStatus::io_error);  // inactive: the output stays at 0 V
-  CHECK(driver.read().status != IoStatus::io_error);
+  ComediConfig config;
+  config.device = device;
+  hardware_checks::apply_environment(config);
+  config.ai.channel = std::atoi(channel);
+  hardware_checks::loopback(config);
 }

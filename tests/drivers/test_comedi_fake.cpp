@@ -18,6 +18,7 @@
 
 #include "drivers/comedi/comedi_driver.hpp"
 #include "tests/drivers/fake_comedi.hpp"
+#include "tests/drivers/hardware_checks.hpp"
 
 using namespace selftune;
 namespace fake = fake_comedi;
@@ -864,5 +865,24 @@ TEST_CASE("closed loop: the driver's read and write move the emulated motor to t
     const double lsb_rad = 20.0 / 65535 / 3.0;
     if (calibrated) CHECK(std::abs(fake::angle() - y) < 3 * lsb_rad);
     else CHECK(std::abs(fake::angle() - y) > 5 * lsb_rad);
+  }
+}
+
+// ---------------------------------------------------------------------------------------------
+// docs/comedi.md's hardware checks (tests/drivers/hardware_checks.hpp), on the fake board.
+
+TEST_CASE("the hardware checks of docs/comedi.md pass on the fake board: at rest, and the AO 0 -> AI 1 loopback") {
+  for (ComediCalibration calibration : {ComediCalibration::automatic, ComediCalibration::none}) {
+    CAPTURE(calibration == ComediCalibration::automatic);
+    Rig rig;
+    ComediConfig config;
+    config.calibration = calibration;
+    config.ai.aref = ComediAref::diff;
+    hardware_checks::read_at_rest(config);
+    CHECK(std::abs(fake::dac_volts(0)) < 0.05);  // 0 V (uncalibrated: the DAC offset)
+    config.ai.channel = 1;
+    hardware_checks::loopback(config);
+    CHECK(last_session().ao_writes.back().code ==
+          (calibration == ComediCalibration::none ? kNominalZero : fake::ao_calibrated_code(0.0, 0)));
   }
 }
