@@ -228,6 +228,8 @@ bool g_environment_applied = false;
 
 void apply_environment() {
   g_environment_applied = true;
+  state().board = Board::bench();
+  rebuild_plant();
   const char* spec = std::getenv("SELFTUNE_FAKE_COMEDI");
   if (spec == nullptr) return;
   const std::string error = apply(spec);

@@ -44,7 +44,10 @@
 // on writes after a number of good ones, -1 from comedi_get_subdevice_flags.
 //
 // Environment, for a second executable (selftune-fakeboard): SELFTUNE_FAKE_COMEDI holds
-// comma-separated key=value pairs, applied on the first use of board():
+// comma-separated key=value pairs (the defaults shown), applied on the first use of board() to
+// Board::bench(): the ideal rig of reset() plus what a bench rig has and an ideal one lacks,
+// sensor noise (without it a disconnected amplifier looks like a dead sensor) and static
+// friction (without it the half-LSB residual of the "0 V" code slowly turns the motor).
 //   device=/dev/comedi0       the path comedi_open accepts (others: ENOENT, or ENOTTY if the
 //                             file exists)
 //   driver_name=ni_pcimio     board_name=pci-6251
@@ -65,12 +68,11 @@
 //                             the board's raw errors: offset as a fraction of half the span
 //   amplifier_gain=2.5        motor V per DAC V       amplifier_limit=24   motor V
 //   amplifier_disconnected=1  the DAC drives nothing
-//   breakaway_volts=0         motor V lost to static friction (a dead zone; 0: frictionless,
-//                             so the half-LSB residual of the "0 V" code slowly turns the motor)
+//   breakaway_volts=0.2       motor V lost to static friction (a dead zone; 0: frictionless)
 //   sensor_gain=3             AI V per rad            sensor_offset=0      AI V at 0 rad
 //   reversed_sensor=1         dead_sensor=1           dead_sensor_volts=1
 //   period=0.05               s of plant time per sensor read: match --period
-//   initial_angle=0 noise_std=0 load_torque=0          the SimMotor's (rad, rad, N m)
+//   initial_angle=0 noise_std=0.0003 load_torque=0     the SimMotor's (rad, rad, N m)
 //   log=PATH                  write the event log as CSV there at exit
 // An unknown key or a bad value prints the error and exits with status 2.
 //
@@ -154,9 +156,16 @@ struct Board {
     p.voltage_limit = 24.0;
     return p;
   }
+  /// The starting point of SELFTUNE_FAKE_COMEDI: 0.3 mrad of sensor noise, 0.2 V of break-away.
+  static Board bench() {
+    Board b;
+    b.plant.noise_std = 3e-4;
+    b.breakaway_volts = 0.2;
+    return b;
+  }
 };
 
-/// The one board. Its first use applies SELFTUNE_FAKE_COMEDI.
+/// The one board. Its first use starts from Board::bench() and applies SELFTUNE_FAKE_COMEDI.
 Board& board();
 /// Defaults (not the environment), a fresh plant at rest, an empty log, the device closed.
 void reset();
