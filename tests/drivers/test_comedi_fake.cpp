@@ -377,7 +377,7 @@ TEST_CASE("configure: calibration none runs on the nominal range and says so") {
   CHECK_FALSE(driver.signal_path()->input().calibrated());
 }
 
-TEST_CASE("configure: auto on a hardware-calibrated board needs no file; soft refuses it") {
+TEST_CASE("configure: auto on a hardware-calibrated board needs no file, and soft refuses it") {
   Rig rig;
   fake::board().soft_calibrated = false;
   fake::board().calibration_path = (rig.dir / "missing").string();
