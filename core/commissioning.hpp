@@ -64,7 +64,7 @@ enum class CommissioningVerdict : std::uint8_t {
   no_motion,    ///< the reading is alive but nothing moved at max_v: amplifier off or disconnected, rig blocked
   one_way,      ///< moved only one way (at an end stop?) or the same way twice
   implausible,  ///< moved too far for a small push: a wrong sensor gain, a runaway
-  noisy,        ///< the reading at rest is noisier than max_noise_rad
+  noisy,        ///< the reading at rest varies by more than max_noise_rad (noise, or still moving)
   aborted,      ///< stopped by a command or a fault
 };
 

@@ -58,7 +58,8 @@ RealtimeStatus ControlServer::start() {
   facts_.rt_cpu = status.cpu;
   publisher_ = std::make_unique<Publisher>(Publisher::Parts{*rt_, settings_, status_, *runs_, *commissioning_, hub_,
                                                             [this] { return state().dump(); },
-                                                            facts_.monotonic_to_wall_ns, options_.publish_hz});
+                                                            facts_.monotonic_to_wall_ns, options_.publish_hz,
+                                                            options_.period_s >= 2.0 / options_.publish_hz});
   publisher_->start();
   started_ = true;
   return status;
@@ -122,6 +123,7 @@ json ControlServer::health() const {
           {"driver_description", facts_.driver_description},
           {"loop_running", running},
           {"health", latest ? to_string(latest->health) : "starting"},
+          {"stopped", settings_.snapshot().stopped.has_value()},
           {"storage", runs_->storage()},
           {"version", SELFTUNE_VERSION}};
 }

@@ -58,8 +58,8 @@ class ControlServer {
   /// sequence number and the settings it produced; the caller may wait for it with
   /// settings().when_applied. Throws InputError (nothing changed) or BusyError.
   SettingsStore::Submitted submit(const nlohmann::json& body, SettingsStore::Scope scope);
-  /// Mode off at 0 V, never refused (SIGUSR1, `selftune stop`).
-  std::uint64_t stop_motor() { return settings_.stop_motor(); }
+  /// A latched STOP at 0 V, never refused (POST /api/stop, SIGUSR1 and `selftune stop`).
+  SettingsStore::Submitted stop(const std::string& by) { return settings_.stop(by); }
   /// Last resort from a fatal error on any thread: 0 V through the driver now. Never throws.
   void emergency_stop() noexcept { rt_->emergency_stop(); }
 

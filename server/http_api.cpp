@@ -40,8 +40,12 @@ void answer_when_applied(ControlServer& server, const SettingsStore::Submitted& 
   json settings = to_json(submitted.settings.settings);
   if (submitted.settings.plant) settings["plant"] = to_json(*submitted.settings.plant);
   const std::uint64_t seq = submitted.seq;
-  server.settings().when_applied(seq, server.apply_timeout(), [respond, seq, settings](bool applied) {
-    respond.send(Response::json(200, {{"ok", true}, {"seq", seq}, {"applied", applied}, {"settings", settings}}));
+  const json stopped = submitted.settings.stopped
+                           ? json{{"by", submitted.settings.stopped->by}, {"at", submitted.settings.stopped->at}}
+                           : json(nullptr);
+  server.settings().when_applied(seq, server.apply_timeout(), [respond, seq, settings, stopped](bool applied) {
+    respond.send(Response::json(
+        200, {{"ok", true}, {"seq", seq}, {"applied", applied}, {"settings", settings}, {"stopped", stopped}}));
   });
 }
 
@@ -71,6 +75,18 @@ void install_http_api(http::Server& http, ControlServer& server) {
       answer_when_applied(server, server.submit(parse_json_text(req.body), SettingsStore::Scope::command), respond);
     });
   });
+
+  // The emergency stop: no token, no body. Latched until {"resume": true}.
+  http.route(
+      "POST", "/api/stop",
+      [&server](const Request& req, Responder respond) {
+        guarded(respond, [&] {
+          const std::string agent = req.header("User-Agent");
+          answer_when_applied(server, server.stop(agent.find("Mozilla") != std::string::npos ? "dashboard" : "api"),
+                              respond);
+        });
+      },
+      true);
 
   http.route("GET", "/api/stream", [&server](const Request&, Responder respond) {
     guarded(respond, [&] {

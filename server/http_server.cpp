@@ -246,6 +246,7 @@ struct Route {
   std::string method;
   std::regex pattern;
   Handler handler;
+  bool open = false;
 };
 
 }  // namespace
@@ -322,6 +323,7 @@ class Session : public std::enable_shared_from_this<Session> {
   Session(tcp::socket socket, Server::Impl& server)
       : stream_(std::move(socket)),
         server_(server),
+        buffer_(server.limits.max_header_bytes + server.limits.max_body_bytes + 16 * 1024),
         waiting_since_(now_ns()),
         timer_(stream_.get_executor()),
         write_timer_(stream_.get_executor()) {}
@@ -375,7 +377,10 @@ class Session : public std::enable_shared_from_this<Session> {
     parser_.emplace();
     parser_->header_limit(static_cast<std::uint32_t>(server_.limits.max_header_bytes));
     parser_->body_limit(server_.limits.max_body_bytes);
-    if (!evicted_) waiting_since_ = now_ns();
+    // At the cap the oldest waiting connection goes first, and an idle kept-alive one before
+    // any that has not completed a request yet: a fresh connection (perhaps a STOP whose
+    // bytes wait behind a busy server) is the last to go.
+    if (!evicted_) waiting_since_ = now_ns() - (served_ ? kIdleFirst : 0);
     stream_.expires_after(server_.limits.request_timeout);
     bhttp::async_read_header(stream_, buffer_, *parser_,
                              [self = shared_from_this()](beast::error_code ec, std::size_t) { self->on_header(ec); });
@@ -393,6 +398,11 @@ class Session : public std::enable_shared_from_this<Session> {
       return write_response(Response::error(
           413, "request body over " + std::to_string(server_.limits.max_body_bytes) + " bytes"));
     }
+    if (ec == bhttp::error::buffer_overflow || ec == net::error::no_buffer_space) {
+      return write_response(Response::error(
+          413, "request over " + std::to_string(server_.limits.max_header_bytes + server_.limits.max_body_bytes) +
+                   " bytes in all (header, body, chunk framing and trailers)"));
+    }
     if (ec == bhttp::error::header_limit) {
       return write_response(Response::error(
           431, "request header over " + std::to_string(server_.limits.max_header_bytes) + " bytes"));
@@ -406,7 +416,9 @@ class Session : public std::enable_shared_from_this<Session> {
     version_ = header.version();
     keep_alive_ = header.keep_alive();
     if (auto refusal = server_.refuse(*parser_)) {
-      keep_alive_ = keep_alive_ && parser_->is_done();  // an unread body cannot be skipped
+      // Closed after the answer: an unread body cannot be skipped, and after a framing the
+      // server refused, where the next request starts is exactly what it does not know.
+      keep_alive_ = false;
       return write_response(std::move(*refusal));
     }
     if (parser_->is_done()) return on_body({});
@@ -430,6 +442,7 @@ class Session : public std::enable_shared_from_this<Session> {
     if (ec) return refuse_unread(ec);
     stream_.expires_never();
     waiting_since_ = std::numeric_limits<std::int64_t>::max();  // busy: not evictable
+    served_ = true;
     auto message = parser_->release();
     keep_alive_ = message.keep_alive();
     if (websocket::is_upgrade(message)) upgrade_ = message;  // used only if the route streams
@@ -709,11 +722,15 @@ class Session : public std::enable_shared_from_this<Session> {
 
   beast::tcp_stream stream_;
   Server::Impl& server_;
+  /// Bounded: everything of one request in flight, trailers of a chunked body included
+  /// (which the parser would otherwise gather without limit before parsing them).
   beast::flat_buffer buffer_;
   std::optional<bhttp::request_parser<bhttp::string_body>> parser_;
   std::list<std::weak_ptr<Session>>::iterator registered_;
   std::atomic<std::int64_t> waiting_since_;
   std::atomic<bool> evicted_{false};
+  bool served_ = false;  ///< a request was read on this connection
+  static constexpr std::int64_t kIdleFirst = std::int64_t{1} << 50;  ///< ns, about 13 days
   unsigned version_ = 11;
   bool keep_alive_ = true;
   bool head_ = false;
@@ -820,6 +837,28 @@ std::optional<Response> Server::Impl::refuse(const bhttp::request_parser<bhttp::
     return Response::error(431, "too many header fields (" + std::to_string(fields) + ", at most " +
                                     std::to_string(limits.max_header_fields) + ")");
   }
+  // Framing a proxy in front could read differently: refused rather than guessed. Beast
+  // ignores a Transfer-Encoding it does not know, and takes the first of repeated fields.
+  for (const bhttp::field once : {bhttp::field::host, bhttp::field::content_length, bhttp::field::transfer_encoding,
+                                  bhttp::field::content_type, bhttp::field::authorization, bhttp::field::origin}) {
+    if (header.count(once) > 1) {
+      return Response::error(400, "the " + std::string(bhttp::to_string(once)) + " header is repeated");
+    }
+  }
+  if (header.count(bhttp::field::transfer_encoding) == 1 &&
+      !iequals(trim(std::string(header[bhttp::field::transfer_encoding])), "chunked")) {
+    return Response::error(501, "Transfer-Encoding \"" + std::string(header[bhttp::field::transfer_encoding]) +
+                                    "\" is not supported: send Content-Length, or chunked alone");
+  }
+  if (header.count(bhttp::field::transfer_encoding) == 1 && header.count(bhttp::field::content_length) == 1) {
+    return Response::error(400, "both Content-Length and Transfer-Encoding: a request has one framing");
+  }
+  if (header.count(bhttp::field::content_length) == 1) {
+    const std::string length(header[bhttp::field::content_length]);
+    if (length.empty() || length.find_first_not_of("0123456789") != std::string::npos) {
+      return Response::error(400, "Content-Length \"" + length + "\" is not a plain number");
+    }
+  }
   const std::string host(header[bhttp::field::host]);
   if (host.empty()) return Response::error(400, "the Host header is missing");
   if (!hosts.allows(host)) {
@@ -837,10 +876,10 @@ std::optional<Response> Server::Impl::refuse(const bhttp::request_parser<bhttp::
   // A write to no route is answered 404 or 405 by dispatch, which names what would work.
   const auto target = std::string(header.target());
   const auto path = percent_decode(std::string_view(target).substr(0, target.find('?')), false);
-  const bool routed = path && std::any_of(routes.begin(), routes.end(), [&](const Route& r) {
-                        return r.method == method && std::regex_match(*path, r.pattern);
-                      });
-  if (!routed) return std::nullopt;
+  const auto route = !path ? routes.end() : std::find_if(routes.begin(), routes.end(), [&](const Route& r) {
+    return r.method == method && std::regex_match(*path, r.pattern);
+  });
+  if (route == routes.end() || route->open) return std::nullopt;
   if (!access.token.empty()) {
     const std::string authorization(header[bhttp::field::authorization]);
     if (authorization.empty()) {
@@ -931,8 +970,8 @@ Server::Server(Limits limits, Access access) : impl_(std::make_unique<Impl>(limi
 
 Server::~Server() { stop(); }
 
-void Server::route(const std::string& method, const std::string& pattern, Handler handler) {
-  impl_->routes.push_back({method, std::regex(pattern), std::move(handler)});
+void Server::route(const std::string& method, const std::string& pattern, Handler handler, bool open) {
+  impl_->routes.push_back({method, std::regex(pattern), std::move(handler), open});
 }
 
 void Server::set_static_dir(const fs::path& dir) {

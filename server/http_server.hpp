@@ -109,8 +109,10 @@ class Server {
   Server& operator=(const Server&) = delete;
 
   /// `pattern` is an ECMAScript regex for the whole path; its groups become Request::params.
-  /// A path that matches some route but not the method gets 405 with Allow.
-  void route(const std::string& method, const std::string& pattern, Handler handler);
+  /// A path that matches some route but not the method gets 405 with Allow. An `open` write
+  /// needs neither the token nor a JSON body (the STOP: nobody may be kept from it); the
+  /// Host and Origin checks still apply.
+  void route(const std::string& method, const std::string& pattern, Handler handler, bool open = false);
   /// Serves the files under `dir` for GET and HEAD of other paths; nothing outside it, symlinks
   /// included.
   void set_static_dir(const std::filesystem::path& dir);

@@ -1,5 +1,6 @@
 #include "server/publisher.hpp"
 
+#include <algorithm>
 #include <chrono>
 #include <iostream>
 #include <memory>
@@ -45,15 +46,25 @@ void Publisher::main() {
 void Publisher::round(std::vector<LoopRecord>& batch) {
   LoopRecord record;
   while (parts_.loop.records().pop(record)) batch.push_back(record);
+  // A STOP the loop applied between samples is acknowledged without waiting for a sample.
+  const std::uint64_t early = parts_.early_acks ? parts_.loop.early_applied_seq() : 0;
   if (batch.empty()) {
-    parts_.settings.applied(last_applied_);  // expires acknowledgements that waited too long
+    last_applied_ = std::max(last_applied_, early);
+    parts_.settings.applied(last_applied_);  // also expires acknowledgements that waited too long
     return;
   }
   parts_.status.update(batch);
   parts_.runs.observe(batch, parts_.settings.snapshot());
   parts_.commissioning.observe(batch);
   parts_.hub.broadcast(StreamEvent::make("samples", samples_json(batch, parts_.monotonic_to_wall_ns)));
-  last_applied_ = batch.back().applied_seq;
+  // A fault latches a STOP: clearing the fault must not restart the motor by itself.
+  for (const auto& r : batch) {
+    if (r.health == LoopHealth::fault && last_health_ != LoopHealth::fault) {
+      parts_.settings.stop(std::string("fault: ") + to_string(r.fault));
+    }
+    last_health_ = r.health;
+  }
+  last_applied_ = std::max(batch.back().applied_seq, early);
   parts_.settings.applied(last_applied_);
   // A status event whenever something a user watches changes state.
   std::string signature = status_signature(batch.back());

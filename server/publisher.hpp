@@ -34,6 +34,9 @@ class Publisher {
     std::function<std::string()> status_json;
     std::int64_t monotonic_to_wall_ns = 0;
     double publish_hz = 20.0;
+    /// Acknowledge a STOP the loop applied between samples without waiting for the next sample
+    /// (and the state that shows it): worth it only where samples are far apart.
+    bool early_acks = false;
   };
 
   explicit Publisher(Parts parts) : parts_(std::move(parts)) {}
@@ -57,6 +60,7 @@ class Publisher {
   std::atomic<std::uint64_t> errors_{0};
   std::string last_status_;
   std::uint64_t last_applied_ = 0;
+  LoopHealth last_health_ = LoopHealth::running;
 };
 
 }  // namespace selftune

@@ -1,6 +1,9 @@
 #include "server/rt_loop.hpp"
 
+#include <linux/futex.h>
 #include <sys/mman.h>
+#include <sys/syscall.h>
+#include <unistd.h>
 
 #include <algorithm>
 #include <cerrno>
@@ -136,6 +139,39 @@ void RealtimeLoop::emergency_stop() noexcept {
   driver_.deactivate();
 }
 
+void RealtimeLoop::wake_for_stop() {
+  wake_word_.fetch_add(1, std::memory_order_release);
+  syscall(SYS_futex, &wake_word_, FUTEX_WAKE_PRIVATE, 1, nullptr, nullptr, 0);
+}
+
+void RealtimeLoop::sleep_until(std::int64_t deadline) {
+  // A futex wait with an absolute CLOCK_MONOTONIC timeout: the same timer as clock_nanosleep,
+  // but a STOP can end it early. The sample itself still runs at the deadline.
+  const timespec wake_at = to_timespec(deadline);
+  for (;;) {
+    const std::uint32_t seen = wake_word_.load(std::memory_order_acquire);
+    if (seen != stop_seen_) {
+      stop_seen_ = seen;
+      stop_between_samples();
+    }
+    const long r = syscall(SYS_futex, &wake_word_, FUTEX_WAIT_BITSET_PRIVATE, seen, &wake_at, nullptr,
+                           FUTEX_BITSET_MATCH_ANY);
+    if (r != 0 && errno == ETIMEDOUT) return;
+    if (now_ns() >= deadline) return;
+    // Woken (or EINTR, EAGAIN): look at the word again.
+  }
+}
+
+void RealtimeLoop::stop_between_samples() {
+  // The commands go to the loop now (it steps at the deadline as always); if they leave it
+  // off, 0 V goes out now rather than a whole period later.
+  drain_commands();
+  if (health_ == LoopHealth::fault || loop_.settings().mode == Mode::off) {
+    driver_.write(0.0);
+    early_applied_seq_.store(applied_seq_, std::memory_order_release);
+  }
+}
+
 void* RealtimeLoop::thread_main(void* self) {
   static_cast<RealtimeLoop*>(self)->run();
   return nullptr;
@@ -189,9 +225,7 @@ void RealtimeLoop::run() {
   const auto period_ns = static_cast<std::int64_t>(std::llround(options_.period_s * 1e9));
   std::int64_t deadline = now_ns() + period_ns;
   while (running_.load(std::memory_order_relaxed)) {
-    const timespec wake_at = to_timespec(deadline);
-    while (clock_nanosleep(CLOCK_MONOTONIC, TIMER_ABSTIME, &wake_at, nullptr) == EINTR) {
-    }
+    sleep_until(deadline);
     const std::int64_t woke = now_ns();
 
     drain_commands();

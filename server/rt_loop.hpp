@@ -106,6 +106,12 @@ class RealtimeLoop {
   /// Last resort (std::terminate, a fatal signal): stops the loop and writes 0 V from the
   /// calling thread. Never throws; the thread is not joined.
   void emergency_stop() noexcept;
+  /// From any thread, after submitting a STOP: the loop thread takes its commands now, between
+  /// two samples, and writes 0 V at once instead of at the next sample (a period of 1 s is a
+  /// second of motion). Never blocks.
+  void wake_for_stop();
+  /// The newest command applied between samples by such a wake-up (0: none).
+  [[nodiscard]] std::uint64_t early_applied_seq() const { return early_applied_seq_.load(std::memory_order_acquire); }
   /// The consumer side of the records (one consumer: the publisher).
   SpscRing<LoopRecord>& records() { return ring_; }
 
@@ -116,6 +122,8 @@ class RealtimeLoop {
  private:
   static void* thread_main(void* self);
   void run();
+  void sleep_until(std::int64_t deadline_ns);
+  void stop_between_samples();
   void drain_commands();
   void enter_fault(FaultReason reason, IoStatus io);
 
@@ -136,6 +144,9 @@ class RealtimeLoop {
   std::atomic<bool> running_{false};
   std::atomic<std::uint64_t> dropped_records_{0};
   std::atomic<std::int64_t> stall_ns_{0};
+  std::atomic<std::uint32_t> wake_word_{0};  ///< bumped by wake_for_stop(); the futex word
+  std::uint32_t stop_seen_ = 0;              ///< loop thread: the last value of wake_word_ acted on
+  std::atomic<std::uint64_t> early_applied_seq_{0};
 
   // Real-time thread state.
   std::uint64_t applied_seq_ = 0;

@@ -160,20 +160,27 @@ void RunRecorder::load_previous_locked() {
       std::ifstream in(path);
       const json meta = json::parse(in);
       RunRecord run;
-      run.id = meta.at("id").get<int>();
+      // The file's name is the authority; a body that disagrees with it is damaged.
+      run.id = id_of(path.filename().string());
+      if (!meta.at("id").is_number_integer() || meta["id"].get<std::int64_t>() != run.id) continue;
       run.kind = meta.at("kind").get<std::string>();
       run.request = meta.value("request", json::object());
       run.state = run_state_from_string(meta.value("state", "done")).value_or(RunState::done);
       run.failure = meta.value("failure", json(nullptr)).is_string() ? meta["failure"].get<std::string>() : "";
-      run.samples_written = meta.value("samples", std::int64_t{0});
-      run.samples_wanted = meta.value("samples_wanted", std::int64_t{0});
+      run.samples_written = std::max<std::int64_t>(0, meta.value("samples", std::int64_t{0}));
+      run.samples_wanted = std::max<std::int64_t>(0, meta.value("samples_wanted", std::int64_t{0}));
       run.first_sample = meta.value("first_sample", std::int64_t{-1});
       run.created = meta.value("created", "");
       run.log_file = meta.value("log_file", "");
       run.summary = meta.value("summary", json::object());
       if (run.active()) {
-        // The previous server died during it: report what its log really holds.
+        // The previous server died during it, or could not record its end (a full disk):
+        // report what its log really holds.
         run.state = RunState::interrupted;
+        if (run.failure.empty()) {
+          run.failure = "the server stopped during the run, or could not record how it ended (its metadata said " +
+                        meta.value("state", std::string("recording")) + ")";
+        }
         const std::int64_t rows = run.log_file.empty() ? 0 : count_csv_rows((log_dir_ / run.log_file).string());
         run.samples_written = std::max<std::int64_t>(rows, 0);
         try {

@@ -81,6 +81,7 @@ bool is_ip_address(const std::string& address) {
 /// made every write impossible, since the header value is trimmed.
 void check_token(const std::string& token) {
   if (token.empty()) return;
+  if (token.size() < 8) throw InputError("--token", "--token needs at least 8 characters: a short one is guessed");
   if (token.size() > 256) throw InputError("--token", "--token is longer than 256 characters");
   for (char c : token) {
     const bool ok = std::isalnum(static_cast<unsigned char>(c)) || c == '-' || c == '.' || c == '_' || c == '~' ||
@@ -217,9 +218,14 @@ int serve_main(ServeArgs args) {
     if (!args.period_given && loop_part.contains("sample_time")) {
       options.period_s = json_detail::get_number(loop_part["sample_time"], "sample_time");
     }
+    // Checked again here: a "sample_time" from --config must keep to the same range.
+    if (!(std::isfinite(options.period_s) && options.period_s >= 0.0005 && options.period_s <= 1.0)) {
+      throw InputError(args.period_given ? "--period" : "sample_time",
+                       std::string(args.period_given ? "--period " : "sample_time ") +
+                           detail::format_value(options.period_s) + " must be in [0.0005, 1] s");
+    }
     loop_part["sample_time"] = options.period_s;
     const bool hardware = options.driver != "sim";
-    if (hardware) require_first_run_limits(loop_part);
     LoopSettings settings = parse_settings_patch(loop_part, LoopSettings{}, SettingsScope::experiment);
     if (hardware) {
       // A rig starts at 0 V whatever the file says; the controllers wait for commissioning.
@@ -242,6 +248,7 @@ int serve_main(ServeArgs args) {
     }
 
     std::unique_ptr<Driver> driver = make_driver(options.driver, driver_part, plant, options.period_s);
+    if (hardware) require_first_run_limits(loop_part);  // after the driver's own settings are known good
 
     // Signals go to the thread that waits for them, not to the loop or the HTTP threads.
     sigset_t signals;
@@ -284,9 +291,9 @@ int serve_main(ServeArgs args) {
       const int received = sigwaitinfo(&signals, &info);
       if (received == SIGUSR1) {
         // STOP without HTTP (`selftune stop`, kill -USR1): mode off, never refused.
-        const std::uint64_t seq = server.stop_motor();
+        const std::uint64_t seq = server.stop("signal from pid " + std::to_string(info.si_pid)).seq;
         const bool applied = server.settings().wait_applied(seq, std::chrono::seconds(1));
-        std::cerr << "selftune: SIGUSR1 from pid " << info.si_pid << ": mode off, output 0 V"
+        std::cerr << "selftune: SIGUSR1 from pid " << info.si_pid << ": stopped, mode off, output 0 V"
                   << (applied ? "" : " (not yet acknowledged by the loop)") << "\n";
         if (info.si_code == SI_QUEUE) {
           // The reply of `selftune stop`. SIGURG, whose default action is to do nothing, so a

@@ -3,6 +3,7 @@
 #include <algorithm>
 #include <cmath>
 #include <condition_variable>
+#include <ctime>
 #include <memory>
 
 namespace selftune {
@@ -13,8 +14,17 @@ using namespace json_detail;
 namespace {
 
 /// The server's own keys of one command object, taken out before the loop's parser sees the
-/// rest: clear_fault, and with the simulator the fault injection {"inject": {...}}.
-void take_actions(json& element, RtCommand& rt, bool simulator, const std::string& prefix) {
+/// rest: stop, resume, clear_fault, commission, and with the simulator {"inject": {...}}.
+void take_actions(json& element, SettingsStore::Parsed& out, bool simulator, const std::string& prefix) {
+  RtCommand& rt = out.rt;
+  for (const char* key : {"stop", "resume"}) {
+    if (!element.contains(key)) continue;
+    if (!get_bool(element[key], prefix + key)) throw InputError(prefix + key, prefix + key + " can only be true");
+    (std::string(key) == "stop" ? out.stop : out.resume) = true;
+    element.erase(key);
+  }
+  if (out.stop && out.resume) throw InputError(prefix + "resume", "stop and resume in one command contradict each other");
+  if (out.stop) element["mode"] = "off";
   if (element.contains("clear_fault")) {
     if (get_bool(element["clear_fault"], prefix + "clear_fault")) rt.clear_fault = true;
     element.erase("clear_fault");
@@ -55,14 +65,24 @@ bool is_only_mode_off(const json& body) {
     if (body.size() != 1) return false;
     one = &body[0];
   }
-  return one->is_object() && one->size() == 1 && one->contains("mode") && (*one)["mode"] == "off";
+  if (!one->is_object() || one->size() != 1) return false;
+  return ((*one).contains("mode") && (*one)["mode"] == "off") || ((*one).contains("stop") && (*one)["stop"] == true);
+}
+
+std::string iso_now() {
+  const std::time_t now = std::time(nullptr);
+  std::tm tm{};
+  gmtime_r(&now, &tm);
+  char buffer[32];
+  std::strftime(buffer, sizeof buffer, "%Y-%m-%dT%H:%M:%SZ", &tm);
+  return buffer;
 }
 
 }  // namespace
 
 SettingsStore::SettingsStore(const LoopSettings& settings, std::optional<SimPlantSettings> plant, RealtimeLoop& loop,
                              bool require_commissioning)
-    : loop_(loop), require_commissioning_(require_commissioning), current_{settings, std::move(plant)} {}
+    : loop_(loop), require_commissioning_(require_commissioning), current_{settings, std::move(plant), std::nullopt} {}
 
 SettingsStore::Parsed SettingsStore::parse_locked(const json& body, Scope scope, const std::string& prefix) const {
   check_depth(body);
@@ -87,7 +107,7 @@ SettingsStore::Parsed SettingsStore::parse_locked(const json& body, Scope scope,
     json element = body.is_array() ? body[i] : body;
     require_object(element, element_prefix.empty() ? "" : element_prefix.substr(0, element_prefix.size() - 1));
     const bool had_keys = !element.empty();
-    if (scope == Scope::command) take_actions(element, out.rt, simulator, element_prefix);
+    if (scope == Scope::command) take_actions(element, out, simulator, element_prefix);
     if (had_keys && element.empty()) continue;  // actions only
     const ParsedCommand parsed = parse_command(element, out.result.settings,
                                                out.result.plant ? &*out.result.plant : nullptr, SettingsScope::live,
@@ -102,6 +122,13 @@ SettingsStore::Parsed SettingsStore::parse_locked(const json& body, Scope scope,
   }
   out.rt.loop.settings = out.result.settings;
   const Mode mode = out.result.settings.mode;
+  const bool latched = (current_.stopped && !out.resume) || out.stop;
+  if (latched && (mode != Mode::off || out.rt.start_commissioning)) {
+    const std::string by = current_.stopped ? current_.stopped->by + " at " + current_.stopped->at : "this command";
+    throw BusyError(std::string(out.rt.start_commissioning ? "commission" : "mode ") +
+                    (out.rt.start_commissioning ? "" : to_string(mode)) + " refused: the loop is stopped (STOP by " + by +
+                    "); send {\"resume\": true} first, then choose a mode");
+  }
   if (out.rt.start_commissioning && mode != Mode::off) {
     throw InputError(prefix + "commission", "the commissioning check runs in mode off, not " + std::string(to_string(mode)) +
                                                 ": send {\"mode\": \"off\"} with it or before it");
@@ -126,7 +153,12 @@ std::uint64_t SettingsStore::queue_locked(Parsed& parsed) {
     loop_.force_off(parsed.rt.seq);  // STOP is never refused
   }
   ++next_seq_;
+  if (parsed.only_mode_off) loop_.wake_for_stop();
+  const std::optional<Stopped> stopped = current_.stopped;
   current_ = parsed.result;
+  current_.stopped = stopped;
+  if (parsed.resume) current_.stopped.reset();
+  if (parsed.stop && !current_.stopped) current_.stopped = Stopped{"api", iso_now()};
   return parsed.rt.seq;
 }
 
@@ -137,14 +169,18 @@ SettingsStore::Submitted SettingsStore::submit(const json& body, Scope scope, co
   return {seq, current_};
 }
 
-std::uint64_t SettingsStore::stop_motor() {
+SettingsStore::Submitted SettingsStore::stop(const std::string& by) {
   std::lock_guard lock(mutex_);
   Parsed parsed;
   parsed.result = current_;
   parsed.result.settings.mode = Mode::off;
   parsed.rt.loop.settings = parsed.result.settings;
   parsed.only_mode_off = true;
-  return queue_locked(parsed);
+  parsed.stop = true;
+  const bool was_stopped = current_.stopped.has_value();
+  const std::uint64_t seq = queue_locked(parsed);
+  if (!was_stopped) current_.stopped = Stopped{by, iso_now()};
+  return {seq, current_};
 }
 
 void SettingsStore::set_commissioned(bool passed) {

@@ -27,9 +27,18 @@ class SettingsStore {
   /// Called once: true when the loop has applied the command, false on timeout or shutdown.
   using AppliedCallback = std::function<void(bool applied)>;
 
+  /// A latched STOP: mode off, and every mode but off refused until an explicit resume, so
+  /// that commands queued before the STOP (a script's pipeline, a retry) cannot restart the
+  /// motor after it (as an emergency stop's reset must not restart a machine either).
+  struct Stopped {
+    std::string by;  ///< "dashboard", "signal", "api", "fault: sensor_read", ...
+    std::string at;  ///< ISO 8601 UTC
+  };
+
   struct Snapshot {
     LoopSettings settings;
     std::optional<SimPlantSettings> plant;  ///< set with the simulator only
+    std::optional<Stopped> stopped;         ///< set while a STOP is latched
   };
 
   /// Which keys a body may hold besides settings.
@@ -43,7 +52,9 @@ class SettingsStore {
   struct Parsed {
     RtCommand rt;
     Snapshot result;
-    bool only_mode_off = false;  ///< nothing but {"mode": "off"}: may bypass a full queue
+    bool only_mode_off = false;  ///< nothing but {"mode": "off"} or a STOP: may bypass a full queue
+    bool stop = false;           ///< {"stop": true}: latch
+    bool resume = false;         ///< {"resume": true}: release the latch
   };
 
   /// `require_commissioning`: modes other than off are refused until set_commissioned(true)
@@ -60,9 +71,9 @@ class SettingsStore {
   /// Parses, queues and records `body`. Throws InputError (and nothing changes) or BusyError
   /// when the loop's queue is full.
   Submitted submit(const nlohmann::json& body, Scope scope, const std::string& prefix = "");
-  /// Mode off, for the emergency paths (HTTP STOP, SIGUSR1): never refused, even with the
-  /// queue full; applied after every command queued before it.
-  std::uint64_t stop_motor();
+  /// A latched STOP (POST /api/stop, SIGUSR1, a fault): mode off, never refused, even with the
+  /// queue full; applied after every command queued before it. `by` says who stopped it.
+  Submitted stop(const std::string& by);
 
   [[nodiscard]] Snapshot snapshot() const;
   void set_commissioned(bool passed);

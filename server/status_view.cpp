@@ -139,6 +139,9 @@ json state_json(const StateInputs& in) {
   const LoopSnapshot& loop = in.loop;
   json out;
   out["settings"] = to_json(settings);
+  out["stopped"] = in.settings.stopped
+                       ? json{{"by", in.settings.stopped->by}, {"at", in.settings.stopped->at}}
+                       : json(nullptr);
   out["run"] = in.active_run;
   out["driver"] = {{"name", facts.driver_name}, {"description", facts.driver_description}};
   out["storage"] = in.storage;

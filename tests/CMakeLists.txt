@@ -48,6 +48,11 @@ selftune_test(test_safety SERIAL server/test_safety.cpp)
 target_link_libraries(test_safety PRIVATE PkgConfig::HTTPLIB nlohmann_json::nlohmann_json Threads::Threads)
 add_dependencies(test_safety selftune)
 
+# A first run on a rig: the commissioning check, the refusals of --driver comedi.
+selftune_test(test_rig SERIAL server/test_rig.cpp)
+target_link_libraries(test_rig PRIVATE PkgConfig::HTTPLIB nlohmann_json::nlohmann_json Threads::Threads)
+add_dependencies(test_rig selftune)
+
 add_subdirectory(drivers)
 add_subdirectory(browser)
 if(EXISTS ${CMAKE_CURRENT_SOURCE_DIR}/fuzz/CMakeLists.txt)
