@@ -26,13 +26,17 @@ function unexpectedErrors(allowedStatus = []) {
   return errors.filter((e) => !allowedStatus.some((s) => e.includes(`status of ${s}`)));
 }
 
-/** A loop fault (a stall of the unprivileged loop thread on a busy machine) is cleared first. */
+/**
+ * A loop fault (a stall of the unprivileged loop thread on a busy machine) is cleared first,
+ * and the STOP it (or an earlier test's STOP button) latched is released.
+ */
 async function clearFaultIfAny(t) {
   const s = await state();
   if (s.status && s.status.fault) {
     t.diagnostic(`loop was in fault (${s.status.fault.reason}); clearing it`);
     await api(server, 'api/commands', { method: 'POST', body: { clear_fault: true } });
   }
+  if ((await state()).stopped) await api(server, 'api/commands', { method: 'POST', body: { resume: true } });
 }
 
 describe('dashboard', { timeout: 120000 }, () => {
@@ -231,12 +235,25 @@ describe('dashboard', { timeout: 120000 }, () => {
     assert.equal(await page.getAttribute('#in-mode button[value=off]', 'aria-pressed'), 'true');
     const u = await waitFor('0 V plotted', async () => { const p = await lastPlotted(page, 'control', 'u applied'); return p.v === 0 ? p : null; });
     assert.equal(u.v, 0);
+    // The STOP is latched: a mode is refused, with the reason, until Resume.
+    assert.equal(s.stopped.by, 'dashboard');
+    await waitFor('STOPPED shown', () => page.locator('#badge-mode').textContent().then((x) => x === 'STOPPED'));
+    assert.equal(await page.isVisible('#resume'), true);
+    await page.click('#in-mode button[value=pd]');
+    await waitFor('the refusal', () => page.locator('#f-mode .answer').textContent().then((x) => /stopped/.test(x)));
+    assert.equal((await state()).settings.mode, 'off');
+    await page.click('#resume');
+    await waitFor('resumed', async () => (await state()).stopped === null);
+    assert.equal((await state()).settings.mode, 'off');  // Resume alone starts nothing
+    await waitFor('Resume hidden', async () => !(await page.isVisible('#resume')));
     // Keyboard: Esc outside a field is the stop.
     await page.click('#in-mode button[value=pd]');
     await waitFor('mode pd', async () => (await state()).status.mode === 'pd');
     await page.locator('#in-mode button[value=pd]').focus();
     await page.keyboard.press('Escape');
-    await waitFor('mode off after Esc', async () => { const x = await state(); return x.status.mode === 'off' && x.sample.u === 0; });
+    await waitFor('mode off after Esc', async () => { const x = await state(); return x.status.mode === 'off' && x.sample.u === 0 && x.stopped; });
+    await page.click('#resume');
+    await waitFor('resumed', async () => (await state()).stopped === null);
     await page.click('#in-mode button[value=pd]');
     await waitFor('mode pd', async () => (await state()).status.mode === 'pd');
   });
@@ -311,7 +328,7 @@ describe('dashboard', { timeout: 120000 }, () => {
     const png = await readFile(file);
     assert.ok(png.length > 20000, `${file}: ${png.length} bytes`);
     t.diagnostic(`screenshot: ${file}`);
-    assert.deepEqual(unexpectedErrors([400]), []);
+    assert.deepEqual(unexpectedErrors([400, 409]), []);  // 409: the refused mode of the STOP test
   });
 
   it('fits a laptop and a tablet screen without sideways scrolling, STOP in view', async (t) => {

@@ -47,7 +47,9 @@ export async function startServer({ port = 0, token = '', period = 0.01, logDir 
   if (!existsSync(BINARY)) throw new Error(`selftune binary not found: ${BINARY} (set SELFTUNE_BINARY)`);
   const ownLogDir = !logDir;
   if (ownLogDir) logDir = await mkdtemp(path.join(os.tmpdir(), 'selftune-browser-logs-'));
-  const args = ['serve', '--port', String(port), '--no-realtime', '--period', String(period),
+  // Missed deadlines do not fault the loop here: on a busy machine they happen, and the
+  // latched STOP of a fault would change what a test compares (the C++ tests cover it).
+  const args = ['serve', '--port', String(port), '--no-realtime', '--period', String(period), '--max-overruns', '1000000',
     '--log-dir', logDir, '--web-dir', webDir, ...(token ? ['--token', token] : []), ...extra];
   const proc = spawn(BINARY, args, { stdio: ['ignore', 'pipe', 'pipe'] });
   let output = '';

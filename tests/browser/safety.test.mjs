@@ -99,7 +99,9 @@ describe('STOP from the dashboard', { timeout: 120000 }, () => {
 
   /** Clicks STOP and times it until the page shows the loop's acknowledgement. */
   async function timedStop(page) {
-    await api(server, 'api/commands', { method: 'POST', body: { mode: 'pd', setpoint: 0.3 } });
+    // The previous STOP is latched: released first, as an operator would with Resume.
+    const armed = await api(server, 'api/commands', { method: 'POST', body: [{ resume: true }, { mode: 'pd', setpoint: 0.3 }] });
+    assert.equal(armed.status, 200);
     await page.evaluate(() => { document.getElementById('stop-answer').textContent = ''; });
     return page.evaluate(() => new Promise((resolve) => {
       const answer = document.getElementById('stop-answer');

@@ -15,6 +15,7 @@
 #include <sys/wait.h>
 #include <unistd.h>
 
+#include <algorithm>
 #include <chrono>
 #include <cstdio>
 #include <filesystem>
@@ -40,10 +41,16 @@ inline std::string make_temp_dir(const std::string& stem) {
 class ServerProcess {
  public:
   /// Starts `selftune serve --port 0 --log-dir DIR ARGS...`; fails the test if it does not
-  /// announce its port within 10 s.
+  /// announce its port within 10 s. Unless ARGS say otherwise, missed deadlines do not fault
+  /// the loop (`--max-overruns 1000000`): on a shared machine a few do happen, and the fault
+  /// they cause (a latched STOP) would change the settings a test compares. The tests of that
+  /// fault pass their own --max-overruns.
   explicit ServerProcess(std::vector<std::string> args, std::string log_dir = "") : log_dir_(std::move(log_dir)) {
     if (log_dir_.empty()) log_dir_ = make_temp_dir("selftune-api");
     std::vector<std::string> argv = {SELFTUNE_BINARY, "serve", "--port", "0", "--log-dir", log_dir_};
+    if (std::find(args.begin(), args.end(), "--max-overruns") == args.end()) {
+      argv.insert(argv.end(), {"--max-overruns", "1000000"});
+    }
     argv.insert(argv.end(), args.begin(), args.end());
     start(argv);
   }

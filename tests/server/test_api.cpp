@@ -363,7 +363,7 @@ TEST_CASE("identification with PRBS converges to the simulator's true values, an
 }
 
 TEST_CASE("a write token: reads are open, writes need Authorization: Bearer") {
-  ServerProcess server({"--period", "0.01", "--no-realtime", "--token", "s3cret"});
+  ServerProcess server({"--period", "0.01", "--no-realtime", "--token", "s3cret-token"});
   auto c = server.client();
   CHECK(c->Get("/api/state")->status == 200);
   auto res = post(*c, "/api/commands", R"({"setpoint": 1})");
@@ -375,7 +375,7 @@ TEST_CASE("a write token: reads are open, writes need Authorization: Bearer") {
   CHECK(c->Patch("/api/config", R"({"setpoint": 1})", "application/json")->status == 401);
   CHECK(post(*c, "/api/runs", R"({"kind": "step", "to": 1})")->status == 401);
   CHECK(get_json(*c, "/api/config")["setpoint"] == 0.0);
-  httplib::Headers right = {{"Authorization", "Bearer s3cret"}};
+  httplib::Headers right = {{"Authorization", "Bearer s3cret-token"}};
   res = c->Post("/api/commands", right, R"({"setpoint": 1})", "application/json");
   REQUIRE(res);
   CHECK(res->status == 200);
@@ -396,7 +396,8 @@ TEST_CASE("start-up refusals: beyond loopback without a token, bad options, exit
   CHECK(out.find("cannot open") != std::string::npos);
   // A missing Comedi device: one clear line at start-up.
   const std::string dir = make_temp_dir("selftune-comedi");
-  std::ofstream(dir + "/rig.json") << R"({"comedi": {"device": "/dev/comedi-missing", "ai": {"aref": "diff"}}})";
+  std::ofstream(dir + "/rig.json") << R"({"comedi": {"device": "/dev/comedi-missing", "ai": {"aref": "diff"}},
+      "voltage_limit": 3, "safety": {"position_min": -1, "position_max": 1, "max_rate": 20}})";
   std::tie(status, out) = run_selftune("serve --driver comedi --config " + dir + "/rig.json --port 0 --no-realtime");
   CHECK(status == 2);
   CHECK(out.find("cannot open /dev/comedi-missing: No such file or directory") != std::string::npos);
@@ -636,7 +637,7 @@ TEST_CASE("SIGTERM: exit 0 within a second, the run's log is complete CSV") {
 }
 
 TEST_CASE("a failing sensor or a stalled loop: 0 V, fault reported, cleared by a command") {
-  ServerProcess server({"--period", "0.01", "--no-realtime"});
+  ServerProcess server({"--period", "0.01", "--no-realtime", "--max-overruns", "3"});
   auto c = server.client();
   REQUIRE(post(*c, "/api/commands", R"({"setpoint": 1.0})")->status == 200);
   wait_for_state(*c, [](const json& s) { return std::abs(s["sample"]["y"].get<double>() - 1.0) < 0.05; }, 5.0);
@@ -652,8 +653,10 @@ TEST_CASE("a failing sensor or a stalled loop: 0 V, fault reported, cleared by a
   REQUIRE(post(*c, "/api/commands", R"({"clear_fault": true})")->status == 200);
   std::this_thread::sleep_for(std::chrono::milliseconds(100));
   CHECK(get_json(*c, "/api/state")["status"]["health"] == "fault");
-  // Sensor back, fault cleared: the loop resumes and reaches the setpoint.
-  REQUIRE(post(*c, "/api/commands", R"([{"inject": {"sensor": "none"}}, {"clear_fault": true}])")->status == 200);
+  // Sensor back, fault cleared, the latched STOP released, a mode chosen again: the loop
+  // reaches the setpoint.
+  REQUIRE(post(*c, "/api/commands", R"([{"inject": {"sensor": "none"}}, {"clear_fault": true}, {"resume": true},
+                                       {"mode": "pd"}])")->status == 200);
   state = wait_for_state(*c, [](const json& s) { return std::abs(s["sample"]["y"].get<double>() - 2.0) < 0.05; }, 5.0);
   CHECK(state["status"]["health"] == "running");
   CHECK(std::abs(state["sample"]["y"].get<double>() - 2.0) < 0.05);

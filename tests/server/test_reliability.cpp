@@ -25,9 +25,9 @@ int post_status(httplib::Client& c, const std::string& path, const std::string& 
 }  // namespace
 
 TEST_CASE("more than 100 malformed requests: each a clear 4xx, none changes the state") {
-  ServerProcess server({"--period", "0.01", "--no-realtime", "--token", "tok"});
+  ServerProcess server({"--period", "0.01", "--no-realtime", "--token", "tok-en-12"});
   auto c = server.client();
-  const httplib::Headers auth = {{"Authorization", "Bearer tok"}};
+  const httplib::Headers auth = {{"Authorization", "Bearer tok-en-12"}};
   const json before = get_json(*c, "/api/config");
 
   std::vector<std::string> bodies = {"", " ", "{", "}", "[", "nul", "{\"a\":}", "{'setpoint': 1}", "\x01\x02\x03",
@@ -154,7 +154,7 @@ TEST_CASE("more than 100 malformed requests: each a clear 4xx, none changes the 
 }
 
 TEST_CASE("injected faults: 0 V within one sample, reported, logged, recovered on command") {
-  ServerProcess server({"--period", "0.01", "--no-realtime"});
+  ServerProcess server({"--period", "0.01", "--no-realtime", "--max-overruns", "3"});
   auto c = server.client();
   REQUIRE(post_status(*c, "/api/commands", R"({"setpoint": 1.0, "mode": "auto", "identification": true,
                                              "prbs": {"enabled": true}, "safety": {"position_min": -10, "position_max": 10,
@@ -176,10 +176,10 @@ TEST_CASE("injected faults: 0 V within one sample, reported, logged, recovered o
       {R"({"plant": {"noise_std": 2.0}})", "sensor_jump", R"({"plant": {"noise_std": 0.0}})"},
       // Stuck sensor: a stiff PD drives the output to saturation and the reading never moves.
       {R"([{"inject": {"sensor": "stuck"}}, {"mode": "pd"}, {"pd": {"kp": 10}}, {"setpoint": 2.5}])", "sensor_stuck",
-       R"([{"inject": {"sensor": "none"}}, {"pd": {"kp": 0.5}}, {"setpoint": 1.0}, {"mode": "auto"}])"},
+       R"([{"inject": {"sensor": "none"}}, {"pd": {"kp": 0.5}}, {"setpoint": 1.0}])"},
       // A load that drags the motor (negative: a positive load opposes positive motion) past the soft limit.
       {R"([{"mode": "off"}, {"plant": {"load_torque": 0.05}}])", "soft_limit",
-       R"([{"plant": {"load_torque": 0.0, "initial_angle": 0.0}}, {"mode": "auto"}])"},
+       R"([{"plant": {"load_torque": 0.0, "initial_angle": 0.0}}])"},
       {R"({"inject": {"stall": 0.2}})", "overrun", "[]"},
   };
   int survived = 0;
@@ -198,9 +198,18 @@ TEST_CASE("injected faults: 0 V within one sample, reported, logged, recovered o
       REQUIRE(back["sample"]["y"].get<double>() > -8.0);
       REQUIRE(post_status(*c, "/api/commands", R"({"plant": {"load_torque": 0.0}})") == 200);
     }
+    // The fault latched a STOP: no mode may be set until an explicit resume.
+    CHECK(state["stopped"]["by"] == "fault: " + f.reason);
+    CHECK(post_status(*c, "/api/commands", R"({"mode": "auto"})") == 409);
     REQUIRE(post_status(*c, "/api/commands", R"({"clear_fault": true})") == 200);
     state = wait_for_state(*c, [](const json& s) { return s["status"]["health"] == "running"; }, 5.0);
     REQUIRE_MESSAGE(state["status"]["health"] == "running", state["status"].dump() << " y " << state["sample"]["y"]);
+    // Clearing the fault does not restart the motor by itself.
+    std::this_thread::sleep_for(std::chrono::milliseconds(100));
+    state = get_json(*c, "/api/state");
+    CHECK(state["sample"]["u"] == 0.0);
+    CHECK(state["settings"]["mode"] == "off");
+    REQUIRE(post_status(*c, "/api/commands", R"([{"resume": true}, {"mode": "auto"}])") == 200);
     state = wait_for_state(*c, [](const json& s) { return std::abs(s["sample"]["u"].get<double>()) > 0.0; }, 5.0);
     CHECK(std::abs(state["sample"]["u"].get<double>()) > 0.0);  // the loop drives again
     ++survived;

@@ -624,8 +624,10 @@ TEST_CASE("selftune stop and SIGUSR1: mode off at 0 V without HTTP") {
   json state = get_json(*c, "/api/state");
   CHECK(state["status"]["mode"] == "off");
   CHECK(state["sample"]["u"] == 0.0);
-
-  REQUIRE(c->Post("/api/commands", R"({"mode": "pd"})", "application/json")->status == 200);
+  // Latched: what a script had queued cannot restart the motor; an explicit resume can.
+  CHECK(state["stopped"]["by"].get<std::string>().find("signal from pid") == 0);
+  CHECK(c->Post("/api/commands", R"({"mode": "pd"})", "application/json")->status == 409);
+  REQUIRE(c->Post("/api/commands", R"([{"resume": true}, {"mode": "pd"}])", "application/json")->status == 200);
   kill(server.pid(), SIGUSR1);
   state = wait_for_state(*c, [](const json& s) { return s["status"]["mode"] == "off"; }, 2);
   CHECK(state["status"]["mode"] == "off");
@@ -666,7 +668,7 @@ TEST_CASE("small holes: array error index, static symlinks, token and option ran
     CHECK(res->status == 400);
   }
   // Start-up refusals.
-  for (const char* args : {"--token '   '", "--token 'a b'", "--max-stream-clients -1", "--max-stream-clients 0",
+  for (const char* args : {"--token '   '", "--token 'a b'", "--token short", "--max-stream-clients -1", "--max-stream-clients 0",
                            "--max-stream-clients 100000", "--allowed-host 'bad host'", "--bind nowhere"}) {
     const auto [status, out] = run_selftune_under("timeout 5", std::string("serve --port 0 --no-realtime ") + args);
     INFO(args << ": " << out);
@@ -687,4 +689,145 @@ TEST_CASE("a crash in any thread writes 0 V through the driver before the proces
   MESSAGE("SIGSEGV: " << out);
   CHECK(out.find("fatal signal: output at 0 V") != std::string::npos);
   CHECK(out.find("exit=139") != std::string::npos);  // still dies of the signal, for a core dump
+}
+
+TEST_CASE("a STOP is latched: commands a client had queued before it cannot restart the motor") {
+  ServerProcess server({"--period", "0.01", "--no-realtime"});
+  auto c = server.client();
+  REQUIRE(c->Post("/api/commands", R"({"mode": "pd", "setpoint": 1})", "application/json")->status == 200);
+  // 100 commands pipelined on one connection: the server reads them one after another, each
+  // answered once applied, so most are still waiting when the STOP comes.
+  RawConnection pipeline(server.port());
+  const std::string body = R"({"mode": "pd", "setpoint": 2})";
+  std::string requests;
+  for (int i = 0; i < 100; ++i) {
+    requests += "POST /api/commands HTTP/1.1\r\n" + host_header(server.port()) +
+                "Content-Type: application/json\r\nContent-Length: " + std::to_string(body.size()) + "\r\n\r\n" + body;
+  }
+  REQUIRE(pipeline.send(requests));
+  std::this_thread::sleep_for(std::chrono::milliseconds(300));
+  httplib::Client stopper("127.0.0.1", server.port());
+  auto res = stopper.Post("/api/stop");  // no token, no body
+  REQUIRE(res);
+  REQUIRE(res->status == 200);
+  CHECK(json::parse(res->body)["applied"] == true);
+  // For the next 3 s (while the pipeline drains) the motor stays at 0 V.
+  const auto t0 = std::chrono::steady_clock::now();
+  int samples = 0, moving = 0;
+  while (seconds_since(t0) < 3.0) {
+    const json state = get_json(*c, "/api/state");
+    ++samples;
+    if (state["sample"]["u"] != 0.0 || state["settings"]["mode"] != "off") ++moving;
+    std::this_thread::sleep_for(std::chrono::milliseconds(30));
+  }
+  const std::string answers = pipeline.read(5.0);
+  std::size_t refused = 0;
+  for (std::size_t at = answers.find("HTTP/1.1 409"); at != std::string::npos; at = answers.find("HTTP/1.1 409", at + 1)) {
+    ++refused;
+  }
+  MESSAGE("STOP latched: " << refused << " queued commands refused after it; " << moving << " of " << samples
+                           << " states after it showed the motor on");
+  CHECK(moving == 0);
+  CHECK(refused > 20);
+  const json state = get_json(*c, "/api/state");
+  CHECK(state["stopped"]["by"] == "api");
+  REQUIRE(c->Post("/api/commands", R"({"resume": true})", "application/json")->status == 200);
+  CHECK(get_json(*c, "/api/state")["settings"]["mode"] == "off");  // resuming starts nothing
+  CHECK(c->Post("/api/commands", R"({"mode": "pd"})", "application/json")->status == 200);
+}
+
+TEST_CASE("POST /api/stop needs no token, still refuses a foreign origin, and acts at once at a 1 s period") {
+  ServerProcess server({"--period", "1", "--no-realtime", "--token", "s3cret-token"});
+  const httplib::Headers auth = {{"Authorization", "Bearer s3cret-token"}};
+  auto c = server.client();
+  REQUIRE(c->Post("/api/commands", auth, R"({"mode": "pd", "setpoint": 1})", "application/json")->status == 200);
+  std::this_thread::sleep_for(std::chrono::milliseconds(1500));
+  CHECK(raw_status(server.port(), "POST /api/stop HTTP/1.1\r\n" + host_header(server.port()) +
+                                      "Origin: http://evil.example\r\nContent-Length: 0\r\n\r\n") == 403);
+  // Between two samples: the STOP goes out now, not at the next one a second later.
+  std::vector<double> latencies;
+  for (int i = 0; i < 5; ++i) {
+    const auto t0 = std::chrono::steady_clock::now();
+    auto res = c->Post("/api/stop");
+    latencies.push_back(seconds_since(t0));
+    REQUIRE(res->status == 200);
+    CHECK(json::parse(res->body)["applied"] == true);
+    REQUIRE(c->Post("/api/commands", auth, R"([{"resume": true}, {"mode": "pd"}])", "application/json")->status == 200);
+    std::this_thread::sleep_for(std::chrono::milliseconds(200 * i));
+  }
+  MESSAGE("STOP at a 1 s period: answered in " << quantile(latencies, 0.5) * 1e3 << " ms median, "
+                                               << quantile(latencies, 1.0) * 1e3 << " ms at most");
+  CHECK(quantile(latencies, 1.0) < 0.3);
+}
+
+TEST_CASE("framing a proxy could read differently is refused, and closes the connection") {
+  ServerProcess server({"--period", "0.01", "--no-realtime"});
+  const int port = server.port();
+  const std::string smuggled = "GET /api/health HTTP/1.1\r\n" + host_header(port) + "\r\n";
+  struct Case {
+    std::string what, request;
+    int status;
+  };
+  const std::vector<Case> cases = {
+      {"an unknown Transfer-Encoding", "POST /api/commands HTTP/1.1\r\n" + host_header(port) +
+                                           "Content-Type: application/json\r\nTransfer-Encoding: identity\r\n\r\n" + smuggled, 501},
+      {"gzip, chunked", "POST /api/commands HTTP/1.1\r\n" + host_header(port) +
+                            "Content-Type: application/json\r\nTransfer-Encoding: gzip, chunked\r\n\r\n0\r\n\r\n" + smuggled, 501},
+      {"Content-Length and Transfer-Encoding", "POST /api/commands HTTP/1.1\r\n" + host_header(port) +
+                                                   "Content-Type: application/json\r\nContent-Length: 5\r\n"
+                                                   "Transfer-Encoding: chunked\r\n\r\n0\r\n\r\n" + smuggled, 400},
+      {"two Host headers", "GET /api/state HTTP/1.1\r\n" + host_header(port) + "Host: evil.example\r\n\r\n" + smuggled, 400},
+      {"two Origins", "POST /api/commands HTTP/1.1\r\n" + host_header(port) + "Origin: http://127.0.0.1:" +
+                          std::to_string(port) + "\r\nOrigin: http://evil.example\r\nContent-Type: application/json\r\n"
+                          "Content-Length: 2\r\n\r\n{}" + smuggled, 400},
+      {"two Content-Types", "POST /api/commands HTTP/1.1\r\n" + host_header(port) +
+                                "Content-Type: application/json\r\nContent-Type: text/plain\r\nContent-Length: 2\r\n\r\n{}" +
+                                smuggled, 400},
+  };
+  for (const auto& k : cases) {
+    RawConnection c(port);
+    c.send(k.request);
+    const std::string answers = c.read(3.0);
+    INFO(k.what << ": " << answers.substr(0, 300));
+    CHECK(answers.rfind("HTTP/1.1 " + std::to_string(k.status), 0) == 0);
+    CHECK(answers.find("HTTP/1.1 200") == std::string::npos);  // the smuggled request was never served
+  }
+  // Trailers after a chunked body count against the request's bytes (once: 300 MB kept).
+  RawConnection c(port);
+  c.send("POST /api/commands HTTP/1.1\r\n" + host_header(port) +
+         "Content-Type: application/json\r\nTransfer-Encoding: chunked\r\n\r\n10\r\n{\"setpoint\":0.1}\r\n0\r\n");
+  const std::string line = "X-T: " + std::string(1000, 'a') + "\r\n";
+  std::size_t sent = 0;
+  while (sent < (50u << 20) && c.send(line)) sent += line.size();
+  const long rss = rss_kb(server.pid());
+  MESSAGE("chunked trailers: the server closed after " << sent / 1024 << " KiB; RSS " << rss / 1024 << " MB");
+  CHECK(sent < (50u << 20));
+  if (!under_tsan()) CHECK(rss < 40 * 1024);
+  auto client = server.client();
+  CHECK(get_json(*client, "/api/config")["setpoint"] == 0.0);
+}
+
+TEST_CASE("at the connection cap, idle kept-alive connections go before a fresh one") {
+  ServerProcess server({"--period", "0.01", "--no-realtime"});
+  std::vector<std::unique_ptr<RawConnection>> idle;
+  for (int i = 0; i < 300; ++i) {
+    auto c = std::make_unique<RawConnection>(server.port());
+    c->send("GET /api/health HTTP/1.1\r\n" + host_header(server.port()) + "\r\n");
+    if (c->response(2) == 200) idle.push_back(std::move(c));  // served, now idle and kept alive
+  }
+  const auto [seconds, applied] = timed_stop(server.port());
+  MESSAGE("STOP with " << idle.size() << " idle kept-alive connections open: " << seconds * 1e3 << " ms");
+  CHECK(applied);
+  CHECK(seconds < 0.5);
+}
+
+TEST_CASE("a sample_time in --config keeps to the --period range") {
+  const std::string dir = make_temp_dir("selftune-period");
+  for (const char* period : {"8", "0.0001"}) {
+    std::ofstream(dir + "/config.json") << "{\"sample_time\": " << period << "}";
+    const auto [status, out] = run_selftune_under("timeout 5", "serve --port 0 --no-realtime --config " + dir + "/config.json");
+    INFO(out);
+    CHECK(status == 2);
+    CHECK(out.find("sample_time") != std::string::npos);
+  }
 }

@@ -64,6 +64,8 @@ export const getConfig = () => request('GET', 'api/config');
 export const getRuns = () => request('GET', 'api/runs');
 /** One command object or an array of them; resolves to {ok, seq, applied, settings}. */
 export const sendCommand = (command) => request('POST', 'api/commands', command);
+/** The emergency stop: needs no token and no body; latched until {resume: true}. */
+export const stopNow = () => request('POST', 'api/stop');
 /** {kind: "step", to, duration} or {kind: "prbs", duration, amplitude}; resolves to the run. */
 export const startRun = (run) => request('POST', 'api/runs', run);
 export const runLogUrl = (id) => `api/runs/${encodeURIComponent(id)}/log.csv`;

@@ -5,7 +5,7 @@
 // the user is not editing. An input being edited is "dirty" until it is sent (or Esc).
 // A 400 answer names the field; the message is shown beside that input.
 
-import { sendCommand, startRun } from './api.js';
+import { sendCommand, startRun, stopNow } from './api.js';
 
 const ANSWER_CLEAR_MS = 6000;
 
@@ -92,8 +92,14 @@ export class Controls {
     const stop = document.getElementById('stop');
     const clear = document.getElementById('clear-fault');
     const answer = document.getElementById('stop-answer');
-    stop.addEventListener('click', () => this.send(null, { mode: 'off' }, [], answer, 'stopped: mode off, 0 V'));
-    clear.addEventListener('click', () => this.send(null, { clear_fault: true }, [], answer, 'fault cleared'));
+    const resume = document.getElementById('resume');
+    stop.addEventListener('click', () => this.stop(answer));
+    resume.addEventListener('click', () => this.send(null, { resume: true }, [], answer, 'resumed: choose a mode'));
+    clear.addEventListener('click', async () => {
+      const res = await this.send(null, { clear_fault: true }, [], answer, 'fault cleared');
+      // A fault latches a STOP: say that clearing it did not restart anything.
+      if (res && res.stopped) this.answer(answer, 'fault cleared; still stopped: Resume, then choose a mode', 'ok');
+    });
     // Esc anywhere but in a field or a dialog is the emergency stop.
     document.addEventListener('keydown', (e) => {
       if (e.key !== 'Escape' || e.defaultPrevented) return;
@@ -101,6 +107,19 @@ export class Controls {
       if (t.closest && (t.closest('dialog') || t.matches('input, select, textarea'))) return;
       stop.click();
     });
+  }
+
+  /** STOP: POST api/stop (never a token prompt in the way), latched until Resume. */
+  async stop(answerEl) {
+    this.answer(answerEl, 'stopping…', 'pending');
+    const ticket = (answerEl.ticket = (answerEl.ticket || 0) + 1);
+    try {
+      const res = await stopNow();
+      if (answerEl.ticket === ticket) this.answer(answerEl, res && res.applied ? 'stopped: mode off, 0 V' : 'stop sent; not yet acknowledged', 'ok');
+      if (res && res.settings) this.sync(res.settings, res.seq);
+    } catch (err) {
+      if (answerEl.ticket === ticket) this.answer(answerEl, `STOP failed: ${err.message} (HTTP ${err.status}): use the hardware stop`, 'error');
+    }
   }
 
   revert(input) {

@@ -49,9 +49,16 @@ export class StatusPanel {
 
     this.renderCommissioning(state.commissioning);
 
+    // A latched STOP (the button, SIGUSR1, a fault): Resume releases it.
+    const stopped = state.stopped;
+    const resume = $('resume');
+    if (resume) {
+      resume.hidden = !stopped;
+      resume.title = stopped ? `Stopped by ${stopped.by} at ${stopped.at}: release the STOP; the loop stays off until you choose a mode` : '';
+    }
     const badgeMode = $('badge-mode');
-    badgeMode.textContent = `mode ${st.mode ?? '–'} · active ${st.active ?? '–'}`;
-    badgeMode.dataset.state = st.mode === 'off' ? 'warn' : 'ok';
+    badgeMode.textContent = stopped ? 'STOPPED' : `mode ${st.mode ?? '–'} · active ${st.active ?? '–'}`;
+    badgeMode.dataset.state = stopped ? 'bad' : st.mode === 'off' ? 'warn' : 'ok';
     const badgeHealth = $('badge-health');
     badgeHealth.textContent = fault ? `FAULT: ${fault.reason}` : (st.health ?? '–');
     badgeHealth.dataset.state = fault ? 'bad' : 'ok';
@@ -80,7 +87,7 @@ export class StatusPanel {
         no_motion: 'FAILED: nothing moved at the largest voltage: amplifier off or disconnected, or the rig is blocked',
         one_way: 'FAILED: moved one way only: at an end stop, or backlash',
         implausible: 'FAILED: moved far more than a small push should: check sensor_gain',
-        noisy: 'FAILED: the reading at rest is too noisy to control',
+        noisy: 'FAILED: the reading at rest varies too much: sensor noise, or the rig was still moving',
         aborted: 'stopped before the end',
       }[v] || v;
       text = `${why}${figures.length ? ` (${figures.join(', ')})` : ''}${c.last.time ? `, ${c.last.time}` : ''}`;
