@@ -46,6 +46,10 @@ class Driver {
   /// Puts the output at 0 V. Never throws; safe to call twice.
   virtual void deactivate() noexcept = 0;
 
+  /// The system error (errno) behind the last read or write that failed, 0 if none is known:
+  /// ETIME, EACCES, ENODEV tell a fault report more than io_error alone. Real-time safe.
+  [[nodiscard]] virtual int last_error() const noexcept { return 0; }
+
   /// "sim" or "comedi".
   [[nodiscard]] virtual std::string name() const = 0;
   /// One line for the status: device, channels, calibration in use.

@@ -24,7 +24,7 @@ void read_channel(const json& j, ComediChannelConfig& channel, const std::string
     else if (key == "aref") {
       const std::string text = get_string(value, field);
       const auto aref = comedi_aref_from_string(text);
-      if (!aref) throw InputError(field, field + " \"" + text + "\" must be ground, common, diff or other");
+      if (!aref) throw InputError(field, field + " \"" + text + "\" must be ground, common or diff");
       channel.aref = *aref;
     } else {
       unknown_key(field);

@@ -191,6 +191,7 @@ void RealtimeLoop::drain_commands() {
       health_ = LoopHealth::running;
       fault_ = FaultReason::none;
       fault_io_ = IoStatus::ok;
+      fault_errno_ = 0;
       consecutive_overruns_ = 0;
       stuck_samples_ = 0;
       last_y_ = NAN;  // a jump across the fault is not a new fault
@@ -214,11 +215,12 @@ void RealtimeLoop::drain_commands() {
   }
 }
 
-void RealtimeLoop::enter_fault(FaultReason reason, IoStatus io) {
+void RealtimeLoop::enter_fault(FaultReason reason, IoStatus io, int error) {
   if (health_ == LoopHealth::fault) return;  // keep the first reason
   health_ = LoopHealth::fault;
   fault_ = reason;
   fault_io_ = io;
+  fault_errno_ = error;
 }
 
 void RealtimeLoop::run() {
@@ -236,7 +238,8 @@ void RealtimeLoop::run() {
     const Reading reading = driver_.read();
     double y = reading.value;
     if (reading.status != IoStatus::ok || !std::isfinite(y)) {
-      enter_fault(FaultReason::sensor_read, reading.status == IoStatus::ok ? IoStatus::not_finite : reading.status);
+      enter_fault(FaultReason::sensor_read, reading.status == IoStatus::ok ? IoStatus::not_finite : reading.status,
+                  reading.status == IoStatus::io_error ? driver_.last_error() : 0);
       if (!std::isfinite(y) || reading.status != IoStatus::ok) y = NAN;
     }
     const SafetyConfig& safety = loop_.settings().safety;
@@ -271,7 +274,7 @@ void RealtimeLoop::run() {
     record.sample.u = u;
     const IoStatus written = driver_.write(u);
     if (written != IoStatus::ok) {
-      enter_fault(FaultReason::actuator_write, written);
+      enter_fault(FaultReason::actuator_write, written, written == IoStatus::io_error ? driver_.last_error() : 0);
       driver_.write(0.0);
     }
 
@@ -304,6 +307,7 @@ void RealtimeLoop::run() {
     record.health = health_;
     record.fault = fault_;
     record.io = fault_io_;
+    record.io_errno = fault_errno_;
     if (!ring_.push(record)) dropped_records_.fetch_add(1, std::memory_order_relaxed);
   }
   driver_.write(0.0);

@@ -62,6 +62,7 @@ struct LoopRecord {
   LoopHealth health = LoopHealth::running;
   FaultReason fault = FaultReason::none;
   IoStatus io = IoStatus::ok;  ///< the driver status behind a sensor or actuator fault
+  int io_errno = 0;            ///< and the system error behind it, when the driver knows it
   CommissioningResult commissioning;  ///< the check's state: running, or the last verdict
 };
 
@@ -125,7 +126,7 @@ class RealtimeLoop {
   void sleep_until(std::int64_t deadline_ns);
   void stop_between_samples();
   void drain_commands();
-  void enter_fault(FaultReason reason, IoStatus io);
+  void enter_fault(FaultReason reason, IoStatus io, int error = 0);
 
   AnyLoop loop_;
   Driver& driver_;
@@ -153,6 +154,7 @@ class RealtimeLoop {
   LoopHealth health_ = LoopHealth::running;
   FaultReason fault_ = FaultReason::none;
   IoStatus fault_io_ = IoStatus::ok;
+  int fault_errno_ = 0;
   int consecutive_overruns_ = 0;
   double last_y_ = NAN;       ///< the last good reading, for the jump and stuck checks
   std::int64_t stuck_samples_ = 0;

@@ -427,8 +427,10 @@ void RunRecorder::observe(const std::vector<LoopRecord>& records, const Settings
       const bool faulted = r.health == LoopHealth::fault;
       if (faulted && !in_fault_) {
         if (!run.summary.contains("faults")) run.summary["faults"] = json::array();
-        run.summary["faults"].push_back(
-            {{"t", r.sample.t}, {"n", r.sample.n}, {"reason", to_string(r.fault)}, {"io", to_string(r.io)}});
+        json fault = fault_json(r);
+        fault["t"] = r.sample.t;
+        fault["n"] = r.sample.n;
+        run.summary["faults"].push_back(std::move(fault));
         try_save_meta_locked(run);
       }
       in_fault_ = faulted;

@@ -265,6 +265,7 @@ int serve_main(ServeArgs args) {
     install_last_resort_handlers();
     const RealtimeStatus status = server.start();
     for (const auto& warning : status.warnings) std::cerr << "selftune: " << warning << "\n";
+    std::cerr << "selftune: driver: " << server.health()["driver_description"].get<std::string>() << "\n";
     if (const json storage = server.runs().storage(); !storage["ok"].get<bool>()) {
       std::cerr << "selftune: warning: " << storage["error"].get<std::string>()
                 << ": recorded runs are refused until the folder can be written\n";

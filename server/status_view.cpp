@@ -1,6 +1,7 @@
 #include "server/status_view.hpp"
 
 #include <cmath>
+#include <cstring>
 #include <sstream>
 
 #include "core/motor.hpp"
@@ -95,6 +96,16 @@ double wall_ms(const LoopRecord& r, std::int64_t monotonic_to_wall_ns) {
 
 }  // namespace
 
+json fault_json(const LoopRecord& r) {
+  json out = {{"reason", to_string(r.fault)}, {"io", to_string(r.io)}};
+  if (r.io_errno != 0) {
+    const char* name = strerrorname_np(r.io_errno);
+    out["errno"] = name ? name : std::to_string(r.io_errno);
+    out["detail"] = std::strerror(r.io_errno);
+  }
+  return out;
+}
+
 json json_number(double v) { return std::isfinite(v) ? json(v) : json(nullptr); }
 
 json sample_json(const Sample& s) {
@@ -183,9 +194,7 @@ json state_json(const StateInputs& in) {
                    {"p_trace", json_number(s.p_trace)},
                    {"excitation", json_number(s.excitation)},
                    {"health", to_string(r.health)},
-                   {"fault", r.health == LoopHealth::fault
-                                 ? json{{"reason", to_string(r.fault)}, {"io", to_string(r.io)}}
-                                 : json(nullptr)}};
+                   {"fault", r.health == LoopHealth::fault ? fault_json(r) : json(nullptr)}};
   out["poles"] = poles_json(s, settings);
   out["applied_seq"] = r.applied_seq;
   return out;

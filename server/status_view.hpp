@@ -72,6 +72,8 @@ struct StateInputs {
 
 /// A finite number for JSON (NaN and infinities are not JSON): null otherwise.
 nlohmann::json json_number(double v);
+/// A record's fault: reason, driver status and, when known, the system error ("ETIME").
+nlohmann::json fault_json(const LoopRecord& r);
 /// The sample's values as /api/state shows them.
 nlohmann::json sample_json(const Sample& s);
 /// The simulator's exact ZOH parameters at Ts, truncated to the estimator's order.

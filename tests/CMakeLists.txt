@@ -51,7 +51,8 @@ add_dependencies(test_safety selftune)
 # A first run on a rig: the commissioning check, the refusals of --driver comedi.
 selftune_test(test_rig SERIAL server/test_rig.cpp)
 target_link_libraries(test_rig PRIVATE PkgConfig::HTTPLIB nlohmann_json::nlohmann_json Threads::Threads)
-add_dependencies(test_rig selftune)
+add_dependencies(test_rig selftune selftune-fakeboard)
+target_compile_definitions(test_rig PRIVATE SELFTUNE_FAKEBOARD_BINARY="$<TARGET_FILE:selftune-fakeboard>")
 
 add_subdirectory(drivers)
 add_subdirectory(browser)

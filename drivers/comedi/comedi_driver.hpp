@@ -217,6 +217,7 @@ class ComediDriver final : public Driver {
   /// configure(). A call refused because the driver is not configured or not active makes no
   /// driver call and leaves it unchanged. Real-time safe (an atomic load), any thread.
   [[nodiscard]] int last_errno() const noexcept { return last_errno_.load(std::memory_order_relaxed); }
+  [[nodiscard]] int last_error() const noexcept override { return last_errno(); }
   /// comedilib's text for an error number (comedi_strerror: its own codes, else strerror).
   /// Not real-time safe.
   [[nodiscard]] static std::string error_text(int error_number);

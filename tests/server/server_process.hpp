@@ -45,9 +45,16 @@ class ServerProcess {
   /// the loop (`--max-overruns 1000000`): on a shared machine a few do happen, and the fault
   /// they cause (a latched STOP) would change the settings a test compares. The tests of that
   /// fault pass their own --max-overruns.
-  explicit ServerProcess(std::vector<std::string> args, std::string log_dir = "") : log_dir_(std::move(log_dir)) {
+  explicit ServerProcess(std::vector<std::string> args, std::string log_dir = "")
+      : ServerProcess(SELFTUNE_BINARY, {}, std::move(args), std::move(log_dir)) {}
+
+  /// The same with another selftune executable (selftune-fakeboard) and extra environment
+  /// variables ("NAME=value").
+  ServerProcess(const std::string& binary, std::vector<std::string> env, std::vector<std::string> args,
+                std::string log_dir = "")
+      : log_dir_(std::move(log_dir)), env_(std::move(env)) {
     if (log_dir_.empty()) log_dir_ = make_temp_dir("selftune-api");
-    std::vector<std::string> argv = {SELFTUNE_BINARY, "serve", "--port", "0", "--log-dir", log_dir_};
+    std::vector<std::string> argv = {binary, "serve", "--port", "0", "--log-dir", log_dir_};
     if (std::find(args.begin(), args.end(), "--max-overruns") == args.end()) {
       argv.insert(argv.end(), {"--max-overruns", "1000000"});
     }
@@ -101,6 +108,7 @@ class ServerProcess {
       dup2(pipe_fds[1], STDOUT_FILENO);
       close(pipe_fds[0]);
       close(pipe_fds[1]);
+      for (const auto& e : env_) putenv(const_cast<char*>(e.c_str()));
       execv(raw[0], raw.data());
       _exit(127);
     }
@@ -124,6 +132,7 @@ class ServerProcess {
   }
 
   std::string log_dir_;
+  std::vector<std::string> env_;
   pid_t pid_ = -1;
   FILE* out_ = nullptr;
   int port_ = 0;
