@@ -5,6 +5,7 @@
 // node_modules installed), SELFTUNE_TEST_OUTPUT (where the screenshot goes), CHROMIUM
 // (default /usr/bin/chromium).
 
+import './node-check.cjs';  // first: one line, not a stack, when this Node.js is too old
 import { spawn } from 'node:child_process';
 import { existsSync } from 'node:fs';
 import { mkdtemp, rm } from 'node:fs/promises';
