@@ -4,6 +4,8 @@
 #include <cmath>
 #include <ctime>
 
+#include <unistd.h>
+
 namespace selftune {
 
 using nlohmann::json;
@@ -36,6 +38,7 @@ ControlServer::ControlServer(const ServeOptions& options, const LoopSettings& se
       settings_(settings, std::move(plant), *rt_, options.require_commissioning),
       hub_(options.max_stream_clients, 200) {
   facts_.period_s = options.period_s;
+  facts_.instance = fingerprint_of(std::to_string(clock_ns(CLOCK_REALTIME)) + " " + std::to_string(getpid()));
   facts_.driver_name = driver_->name();
   facts_.driver_description = driver_->description();
   runs_ = std::make_unique<RunRecorder>(options_.log_dir, options_.period_s, facts_.driver_description, settings_);
@@ -58,7 +61,8 @@ RealtimeStatus ControlServer::start() {
   facts_.rt_cpu = status.cpu;
   publisher_ = std::make_unique<Publisher>(Publisher::Parts{*rt_, settings_, status_, *runs_, *commissioning_, hub_,
                                                             [this] { return state().dump(); },
-                                                            facts_.monotonic_to_wall_ns, options_.publish_hz,
+                                                            facts_.monotonic_to_wall_ns, facts_.instance,
+                                                            options_.publish_hz,
                                                             options_.period_s >= 2.0 / options_.publish_hz});
   publisher_->start();
   started_ = true;

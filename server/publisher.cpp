@@ -56,7 +56,7 @@ void Publisher::round(std::vector<LoopRecord>& batch) {
   parts_.status.update(batch);
   parts_.runs.observe(batch, parts_.settings.snapshot());
   parts_.commissioning.observe(batch);
-  parts_.hub.broadcast(StreamEvent::make("samples", samples_json(batch, parts_.monotonic_to_wall_ns)));
+  parts_.hub.broadcast(StreamEvent::make("samples", samples_json(batch, parts_.monotonic_to_wall_ns, parts_.instance)));
   // A fault latches a STOP: clearing the fault must not restart the motor by itself.
   for (const auto& r : batch) {
     if (r.health == LoopHealth::fault && last_health_ != LoopHealth::fault) {

@@ -33,6 +33,7 @@ class Publisher {
     /// watches changed.
     std::function<std::string()> status_json;
     std::int64_t monotonic_to_wall_ns = 0;
+    std::string instance;  ///< this process's id, in every samples event
     double publish_hz = 20.0;
     /// Acknowledge a STOP the loop applied between samples without waiting for the next sample
     /// (and the state that shows it): worth it only where samples are far apart.

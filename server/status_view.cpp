@@ -155,6 +155,7 @@ json state_json(const StateInputs& in) {
                        : json(nullptr);
   out["run"] = in.active_run;
   out["driver"] = {{"name", facts.driver_name}, {"description", facts.driver_description}};
+  out["server"] = facts.instance;
   out["storage"] = in.storage;
   out["commissioning"] = in.commissioning;
   out["loop"] = {{"period_s", facts.period_s},
@@ -200,7 +201,8 @@ json state_json(const StateInputs& in) {
   return out;
 }
 
-std::string samples_json(const std::vector<LoopRecord>& records, std::int64_t monotonic_to_wall_ns) {
+std::string samples_json(const std::vector<LoopRecord>& records, std::int64_t monotonic_to_wall_ns,
+                         const std::string& server) {
   // Columns of numbers, so a browser appends them directly.
   const int N = records.front().sample.order;
   json columns;
@@ -231,6 +233,7 @@ std::string samples_json(const std::vector<LoopRecord>& records, std::int64_t mo
   columns["ident"] = std::move(ident);
   const LoopRecord& last = records.back();
   columns["n0"] = records.front().sample.n;
+  columns["server"] = server;
   columns["count"] = records.size();
   columns["mode"] = to_string(last.sample.mode);
   columns["active"] = to_string(last.sample.active);

@@ -55,6 +55,7 @@ struct ServerFacts {
   bool memory_locked = false;
   int rt_cpu = -1;
   std::int64_t monotonic_to_wall_ns = 0;  ///< CLOCK_REALTIME - CLOCK_MONOTONIC at start
+  std::string instance;                   ///< random per process: tells a restarted server apart
 };
 
 /// Everything GET /api/state shows, gathered before building.
@@ -81,7 +82,10 @@ nlohmann::json true_parameters(const SimPlantSettings& plant, double Ts, int ord
 
 nlohmann::json state_json(const StateInputs& in);
 /// The stream's samples event data for a batch of records (not empty): columns of numbers.
-std::string samples_json(const std::vector<LoopRecord>& records, std::int64_t monotonic_to_wall_ns);
+/// `server` identifies this server process, so a client tells a restarted server's samples
+/// from the old one's even when their times overlap.
+std::string samples_json(const std::vector<LoopRecord>& records, std::int64_t monotonic_to_wall_ns,
+                         const std::string& server);
 /// What decides whether a status event is due: changes of what a user watches.
 std::string status_signature(const LoopRecord& last);
 

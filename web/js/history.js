@@ -78,7 +78,9 @@ export class History {
     let result = 'appended';
     const sameColumns = names.length === this.names.length && names.every((n, i) => n === this.names[i]);
     const lastT = this.raw.size ? this.raw.at('t', this.raw.size - 1) : -Infinity;
-    if (!sameColumns || (this.nextN !== null && batch.n0 < this.nextN) || !(batch.t[0] > lastT)) {
+    // Another server (a restart: its times may overlap the old one's), or time going back.
+    const otherServer = batch.server !== undefined && this.server !== undefined && batch.server !== this.server;
+    if (!sameColumns || otherServer || (this.nextN !== null && batch.n0 < this.nextN) || !(batch.t[0] > lastT)) {
       this.reset(names);
       result = 'reset';
     }
@@ -89,6 +91,7 @@ export class History {
       this.addToBucket(get);
     }
     this.nextN = batch.n0 + count;
+    this.server = batch.server;
     this.total += count;
     return result;
   }
