@@ -287,7 +287,7 @@ TEST_CASE("STOP is never refused: with the loop's command queue full it is appli
   MESSAGE("70 commands at once into a 64-slot queue: " << ok.load() << " taken, " << busy.load()
                                                         << " refused busy; STOP applied " << applied << " in "
                                                         << seconds << " s");
-  CHECK(busy.load() >= 1);
+  if (!under_tsan()) CHECK(busy.load() >= 1);  // there, 70 requests take longer than a period to arrive
   CHECK(applied);
   auto c = server.client();
   const json state = wait_for_state(*c, [](const json& s) { return s["status"]["mode"] == "off"; }, 3);
@@ -677,6 +677,12 @@ TEST_CASE("small holes: array error index, static symlinks, token and option ran
 }
 
 TEST_CASE("a crash in any thread writes 0 V through the driver before the process ends") {
+  if (under_tsan()) {
+    // ThreadSanitizer defers the signal and its own locks are taken inside the handler (which
+    // is not async-signal-safe by design: the process is lost anyway): it would hang.
+    MESSAGE("skipped under ThreadSanitizer");
+    return;
+  }
   const std::string dir = make_temp_dir("selftune-crash");
   const std::string command = std::string("(") + SELFTUNE_BINARY + " serve --port 0 --no-realtime --log-dir " + dir +
                               " & pid=$!; sleep 1; kill -SEGV $pid; wait $pid; echo exit=$?) 2>&1";
