@@ -53,17 +53,18 @@ void Publisher::round(std::vector<LoopRecord>& batch) {
     parts_.settings.applied(last_applied_);  // also expires acknowledgements that waited too long
     return;
   }
-  parts_.status.update(batch);
-  parts_.runs.observe(batch, parts_.settings.snapshot());
-  parts_.commissioning.observe(batch);
-  parts_.hub.broadcast(StreamEvent::make("samples", samples_json(batch, parts_.monotonic_to_wall_ns, parts_.instance)));
-  // A fault latches a STOP: clearing the fault must not restart the motor by itself.
+  // A fault latches a STOP: clearing the fault must not restart the motor by itself. Latched
+  // before the state shows the fault, so that no reader sees one without the other.
   for (const auto& r : batch) {
     if (r.health == LoopHealth::fault && last_health_ != LoopHealth::fault) {
       parts_.settings.stop(std::string("fault: ") + to_string(r.fault));
     }
     last_health_ = r.health;
   }
+  parts_.status.update(batch);
+  parts_.runs.observe(batch, parts_.settings.snapshot());
+  parts_.commissioning.observe(batch);
+  parts_.hub.broadcast(StreamEvent::make("samples", samples_json(batch, parts_.monotonic_to_wall_ns, parts_.instance)));
   last_applied_ = std::max(batch.back().applied_seq, early);
   parts_.settings.applied(last_applied_);
   // A status event whenever something a user watches changes state.
