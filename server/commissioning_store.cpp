@@ -5,8 +5,9 @@
 
 #include <cerrno>
 #include <cstring>
-#include <ctime>
 #include <fstream>
+
+#include "server/iso_time.hpp"
 
 namespace selftune {
 
@@ -23,19 +24,6 @@ std::string fingerprint_of(const std::string& text) {
   std::snprintf(out, sizeof out, "%016llx", static_cast<unsigned long long>(h));
   return out;
 }
-
-namespace {
-
-std::string iso_now() {
-  const std::time_t now = std::time(nullptr);
-  std::tm tm{};
-  gmtime_r(&now, &tm);
-  char buffer[32];
-  std::strftime(buffer, sizeof buffer, "%Y-%m-%dT%H:%M:%SZ", &tm);
-  return buffer;
-}
-
-}  // namespace
 
 CommissioningStore::CommissioningStore(fs::path log_dir, std::string fingerprint, bool required,
                                        SettingsStore& settings)

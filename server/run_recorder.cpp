@@ -7,10 +7,10 @@
 #include <cerrno>
 #include <cmath>
 #include <cstring>
-#include <ctime>
 #include <fstream>
 #include <sstream>
 
+#include "server/iso_time.hpp"
 #include "server/status_view.hpp"
 
 namespace selftune {
@@ -37,15 +37,6 @@ std::optional<RunState> run_state_from_string(const std::string& text) {
 }
 
 namespace {
-
-std::string iso_now() {
-  const std::time_t now = std::time(nullptr);
-  std::tm tm{};
-  gmtime_r(&now, &tm);
-  char buffer[32];
-  std::strftime(buffer, sizeof buffer, "%Y-%m-%dT%H:%M:%SZ", &tm);
-  return buffer;
-}
 
 /// The id of "run-<id>.json" or "run-<id>-<kind>.csv", or 0.
 int id_of(const std::string& name) {

@@ -3,8 +3,9 @@
 #include <algorithm>
 #include <cmath>
 #include <condition_variable>
-#include <ctime>
 #include <memory>
+
+#include "server/iso_time.hpp"
 
 namespace selftune {
 
@@ -67,15 +68,6 @@ bool is_only_mode_off(const json& body) {
   }
   if (!one->is_object() || one->size() != 1) return false;
   return ((*one).contains("mode") && (*one)["mode"] == "off") || ((*one).contains("stop") && (*one)["stop"] == true);
-}
-
-std::string iso_now() {
-  const std::time_t now = std::time(nullptr);
-  std::tm tm{};
-  gmtime_r(&now, &tm);
-  char buffer[32];
-  std::strftime(buffer, sizeof buffer, "%Y-%m-%dT%H:%M:%SZ", &tm);
-  return buffer;
 }
 
 }  // namespace

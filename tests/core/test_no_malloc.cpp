@@ -14,34 +14,21 @@
 #include "core/loop.hpp"
 #include "drivers/sim/sim_motor.hpp"
 
-namespace {
-std::atomic<long> g_allocations{0};
-std::atomic<bool> g_counting{false};
-}  // namespace
-
-void* operator new(std::size_t size) {
-  if (g_counting.load(std::memory_order_relaxed)) g_allocations.fetch_add(1, std::memory_order_relaxed);
-  if (void* p = std::malloc(size == 0 ? 1 : size)) return p;
-  throw std::bad_alloc();
-}
-void operator delete(void* p) noexcept { std::free(p); }
-void operator delete(void* p, std::size_t) noexcept { std::free(p); }
+#include "tests/allocation_counter.hpp"
 
 using namespace selftune;
+using selftune::testing::g_allocations;
 
 namespace {
 
+/// Counts allocations, and makes Eigen assert on any of its own.
 class NoAllocationScope {
  public:
-  NoAllocationScope() {
-    g_allocations = 0;
-    g_counting = true;
-    Eigen::internal::set_is_malloc_allowed(false);
-  }
-  ~NoAllocationScope() {
-    Eigen::internal::set_is_malloc_allowed(true);
-    g_counting = false;
-  }
+  NoAllocationScope() { Eigen::internal::set_is_malloc_allowed(false); }
+  ~NoAllocationScope() { Eigen::internal::set_is_malloc_allowed(true); }
+
+ private:
+  selftune::testing::CountAllocations count_;
 };
 
 template <typename Loop>

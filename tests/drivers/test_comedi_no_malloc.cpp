@@ -15,35 +15,11 @@
 #include "drivers/comedi/comedi_driver.hpp"
 #include "tests/drivers/fake_comedi.hpp"
 
-namespace {
-std::atomic<long> g_allocations{0};
-std::atomic<bool> g_counting{false};
-}  // namespace
-
-void* operator new(std::size_t size) {
-  if (g_counting.load(std::memory_order_relaxed)) g_allocations.fetch_add(1, std::memory_order_relaxed);
-  if (void* p = std::malloc(size == 0 ? 1 : size)) return p;
-  throw std::bad_alloc();
-}
-void operator delete(void* p) noexcept { std::free(p); }
-void operator delete(void* p, std::size_t) noexcept { std::free(p); }
+#include "tests/allocation_counter.hpp"
 
 using namespace selftune;
-
-namespace {
-
-class CountAllocations {
- public:
-  CountAllocations() {
-    g_allocations = 0;
-    g_counting = true;
-  }
-  ~CountAllocations() { g_counting = false; }
-  CountAllocations(const CountAllocations&) = delete;
-  CountAllocations& operator=(const CountAllocations&) = delete;
-};
-
-}  // namespace
+using selftune::testing::CountAllocations;
+using selftune::testing::g_allocations;
 
 TEST_CASE("ComediDriver read() and write() allocate nothing, failing or not") {
   fake_comedi::reset();
