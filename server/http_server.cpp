@@ -21,6 +21,7 @@
 #include <mutex>
 #include <regex>
 #include <thread>
+#include <vector>
 
 #include "core/error.hpp"
 
@@ -810,19 +811,26 @@ void Server::Impl::accept() {
 }
 
 void Server::Impl::evict_one() {
-  std::shared_ptr<detail::Session> victim;
+  // Declared before the lock, so released after it: dropping the last reference to a session
+  // that closed meanwhile runs ~Session, which takes sessions_mutex itself (a self-deadlock
+  // that froze the whole server, seen under load at the connection cap).
+  std::vector<std::shared_ptr<detail::Session>> alive;
+  detail::Session* victim = nullptr;
   {
     std::lock_guard lock(sessions_mutex);
+    alive.reserve(sessions.size());
     std::int64_t oldest = std::numeric_limits<std::int64_t>::max();
     for (const auto& weak : sessions) {
       auto s = weak.lock();
-      if (s && s->waiting_since() < oldest) {
+      if (!s) continue;
+      if (s->waiting_since() < oldest) {
         oldest = s->waiting_since();
-        victim = std::move(s);
+        victim = s.get();
       }
+      alive.push_back(std::move(s));
     }
     // Marked under the lock, so the next accept chooses another one.
-    if (victim && !victim->mark_evicted()) victim.reset();
+    if (victim && !victim->mark_evicted()) victim = nullptr;
   }
   if (victim) {
     ++evicted;

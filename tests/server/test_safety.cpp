@@ -257,11 +257,13 @@ TEST_CASE("a flood of idle connections beyond the connection cap: the oldest are
   std::this_thread::sleep_for(std::chrono::milliseconds(300));
   const auto [seconds, applied] = timed_stop(server.port());
   auto c = server.client();
-  const std::string metrics = c->Get("/metrics")->body;
+  auto res = c->Get("/metrics");
+  CHECK(applied);
+  REQUIRE_MESSAGE(res, "GET /metrics after the STOP: " << httplib::to_string(res.error()));
+  const std::string metrics = res->body;
   MESSAGE("400 idle connections: STOP answered in " << seconds * 1e3 << " ms; open now "
                                                      << metric(metrics, "selftune_http_connections") << ", evicted "
                                                      << metric(metrics, "selftune_http_connections_evicted_total"));
-  CHECK(applied);
   CHECK(seconds < 0.5);
   CHECK(metric(metrics, "selftune_http_connections") <= 257);  // the cap, plus this request's until its victim closes
   CHECK(metric(metrics, "selftune_http_connections_evicted_total") >= 140);
