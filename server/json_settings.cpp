@@ -88,6 +88,17 @@ void check_plant_at(const SimPlantSettings& plant, double Ts, const std::string&
   if (auto error = validate_discretization(plant.motor, Ts, prefix + "motor.")) {
     throw InputError(error->field, error->message);
   }
+  if (!plant.substepped()) return;
+  constexpr int kMaxSubsteps = 100000;  // beyond this a sample costs milliseconds
+  const int substeps = SimMotor::substeps_for(plant, Ts);
+  if (Ts / plant.substep > kMaxSubsteps) {
+    throw InputError(prefix + "substep", prefix + "substep " + detail::format_value(plant.substep) + " s gives more than " +
+                                             std::to_string(kMaxSubsteps) + " substeps in a " +
+                                             detail::format_value(Ts) + " s sample");
+  }
+  if (auto error = validate_discretization(plant.motor, Ts / substeps, prefix + "motor.")) {
+    throw InputError(error->field, error->message);
+  }
 }
 
 }  // namespace json_detail
@@ -322,6 +333,14 @@ json to_json(const CommissioningResult& r) {
 
 SimPlantSettings parse_plant_patch(const json& patch, const SimPlantSettings& current, const std::string& prefix) {
   SimPlantSettings p = current;
+  // A preset replaces the whole plant first, whatever the key order; the other keys then change it.
+  if (patch.is_object() && patch.contains("preset")) {
+    const std::string field = prefix + "preset";
+    const std::string name = get_string(patch["preset"], field);
+    const auto preset = sim_plant_preset(name);
+    if (!preset) throw InputError(field, field + " \"" + name + "\" must be " + sim_plant_preset_names());
+    p = *preset;
+  }
   auto motor_setters = [&p]() {
     return std::map<std::string, Setter>{{"La", number_into(p.motor.La)}, {"Ra", number_into(p.motor.Ra)},
                                          {"Jm", number_into(p.motor.Jm)}, {"Bm", number_into(p.motor.Bm)},
@@ -334,6 +353,18 @@ SimPlantSettings parse_plant_patch(const json& patch, const SimPlantSettings& cu
   setters["voltage_limit"] = number_into(p.voltage_limit);
   setters["load_torque"] = number_into(p.load_torque);
   setters["initial_angle"] = number_into(p.initial_angle);
+  setters["friction"] = [&p](const json& v, const std::string& f) {
+    read_object(v, f + ".",
+                {{"coulomb", number_into(p.friction.coulomb)},
+                 {"static", number_into(p.friction.static_torque)},
+                 {"stribeck_speed", number_into(p.friction.stribeck_speed)}});
+  };
+  setters["dead_zone"] = number_into(p.dead_zone);
+  setters["backlash"] = number_into(p.backlash);
+  setters["sensor_bias"] = number_into(p.sensor_bias);
+  setters["sensor_dead_band"] = number_into(p.sensor_dead_band);
+  setters["substep"] = number_into(p.substep);
+  setters["preset"] = [](const json&, const std::string&) {};  // applied above
   setters["seed"] = [&p](const json& v, const std::string& f) {
     // Up to 2^64 - 1 (parsed JSON holds those as unsigned), or a non-negative signed integer
     // (a value built in code): get<int64_t>() alone would wrap the large ones negative.
@@ -460,9 +491,22 @@ json to_json(const MotorParams& m) {
 }
 
 json to_json(const SimPlantSettings& p) {
-  return {{"motor", to_json(p.motor)},     {"noise_std", p.noise_std},         {"seed", p.seed},
-          {"quantization", p.quantization}, {"voltage_limit", p.voltage_limit}, {"load_torque", p.load_torque},
-          {"initial_angle", p.initial_angle}};
+  return {{"motor", to_json(p.motor)},
+          {"noise_std", p.noise_std},
+          {"seed", p.seed},
+          {"quantization", p.quantization},
+          {"voltage_limit", p.voltage_limit},
+          {"load_torque", p.load_torque},
+          {"initial_angle", p.initial_angle},
+          {"friction",
+           {{"coulomb", p.friction.coulomb},
+            {"static", p.friction.static_torque},
+            {"stribeck_speed", p.friction.stribeck_speed}}},
+          {"dead_zone", p.dead_zone},
+          {"backlash", p.backlash},
+          {"sensor_bias", p.sensor_bias},
+          {"sensor_dead_band", p.sensor_dead_band},
+          {"substep", p.substep}};
 }
 
 json to_json(const LoopSettings& s) {

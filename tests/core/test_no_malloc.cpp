@@ -109,3 +109,17 @@ TEST_CASE("a runtime plant change in the simulator allocates nothing (it runs be
   CHECK(g_allocations.load() == 0);
   CHECK(std::isfinite(sim.read()));
 }
+
+TEST_CASE("the rig plant (friction, backlash, substeps) and turning it on at run time allocate nothing") {
+  LoopSettings settings;
+  AnyLoop loop(settings);
+  SimMotor sim(*sim_plant_preset("lab-servo"), settings.sample_time);
+  CHECK(run_all_modes(loop, sim, settings.sample_time) == 0);
+  SimMotor ideal(SimPlantSettings{}, 0.01);
+  const SimPlantSettings rig = *sim_plant_preset("lab-servo");
+  NoAllocationScope scope;
+  ideal.set_parameters(rig);
+  ideal.write(1.0);
+  CHECK(g_allocations.load() == 0);
+  CHECK(std::isfinite(ideal.read()));
+}

@@ -209,3 +209,49 @@ TEST_CASE("integers built in code (signed) read the same as parsed ones (unsigne
   CHECK(c.loop.settings.prbs.config.bits == 7);
   refused({{"plant", {{"seed", std::int64_t{-1}}}}}, "plant.seed");
 }
+
+TEST_CASE("rig plants: a preset first whatever the key order, then the keys beside it, every field checked") {
+  const LoopSettings current;
+  const SimPlantSettings ideal;
+  // "preset" after a key it would otherwise overwrite: the key still wins.
+  const auto parsed = parse_command(json::parse(R"({"plant": {"noise_std": 0.001, "preset": "lab-servo"}})"), current, &ideal);
+  REQUIRE(parsed.plant);
+  const SimPlantSettings lab = *sim_plant_preset("lab-servo");
+  CHECK(parsed.plant->noise_std == 0.001);
+  CHECK(parsed.plant->friction.static_torque == lab.friction.static_torque);
+  CHECK(parsed.plant->backlash == lab.backlash);
+  CHECK(parsed.plant->sensor_dead_band == lab.sensor_dead_band);
+  // Nested and flat keys, and the round trip of every rig field.
+  const auto patched = parse_plant_patch(
+      json::parse(R"({"friction": {"coulomb": 0.01, "static": 0.02, "stribeck_speed": 0.5}, "dead_zone": 0.2,
+                      "backlash": 0.01, "sensor_bias": -0.003, "sensor_dead_band": 0.2, "substep": 2e-4})"),
+      ideal);
+  CHECK(patched.friction.coulomb == 0.01);
+  CHECK(patched.friction.stribeck_speed == 0.5);
+  CHECK(patched.sensor_bias == -0.003);
+  CHECK(patched.substep == 2e-4);
+  CHECK(to_json(parse_plant_patch(to_json(patched), SimPlantSettings{})) == to_json(patched));
+  CHECK(to_json(parse_plant_patch(to_json(lab), SimPlantSettings{})) == to_json(lab));
+
+  CHECK(refused({{"plant", {{"preset", "quanser"}}}}, "plant.preset").find("ideal or lab-servo") != std::string::npos);
+  refused({{"plant", {{"preset", 3}}}}, "plant.preset");
+  refused({{"plant", {{"friction", {{"coulomb", 0.05}}}}}}, "plant.friction.static");
+  refused({{"plant", {{"friction", {{"static", -1}}}}}}, "plant.friction.static");
+  refused({{"plant", {{"friction", {{"viscous", 1}}}}}}, "plant.friction.viscous");
+  refused({{"plant", {{"friction", 0.1}}}}, "plant.friction");
+  refused({{"plant", {{"dead_zone", -0.1}}}}, "plant.dead_zone");
+  refused({{"plant", {{"backlash", 4}}}}, "plant.backlash");
+  refused({{"plant", {{"sensor_dead_band", 3.2}}}}, "plant.sensor_dead_band");
+  refused({{"plant", {{"sensor_bias", nullptr}}}}, "plant.sensor_bias");
+  refused({{"plant", {{"substep", 1e-6}}}}, "plant.substep");
+  // A substep valid alone but too fine for a long sample.
+  LoopSettings slow;
+  slow.sample_time = 5.0;
+  slow.pole_placement.wn = 0.1;
+  try {
+    parse_command(json::parse(R"({"plant": {"backlash": 0.01, "substep": 1e-5}})"), slow, &ideal);
+    FAIL("accepted 500000 substeps a sample");
+  } catch (const InputError& e) {
+    CHECK(e.field() == "plant.substep");
+  }
+}
