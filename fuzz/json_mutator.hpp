@@ -32,7 +32,9 @@ inline constexpr std::array kVocabulary{
     "min_rcond", "gain_sign", "converge_window", "converge_tolerance", "position_min", "position_max", "max_rate",
     "stuck_after", "reset_estimator", "plant", "motor", "La", "Ra", "Jm", "Bm", "Kb", "Km", "noise_std",
     "quantization", "load_torque", "initial_angle", "name", "description", "duration", "events", "t", "off", "pd",
-    "adaptive", "auto", "exponential", "directional", "paper", "2dof"};
+    "adaptive", "auto", "exponential", "directional", "paper", "2dof", "friction", "coulomb", "static",
+    "stribeck_speed", "dead_zone", "backlash", "sensor_bias", "sensor_dead_band", "substep", "preset", "lab-servo",
+    "ideal"};
 
 inline nlohmann::json edge_number(std::minstd_rand& rng) {
   using nlohmann::json;
