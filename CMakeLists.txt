@@ -46,7 +46,7 @@ add_library(selftune_app STATIC server/json_settings.cpp server/experiment.cpp s
                                 server/status_view.cpp server/stream_hub.cpp server/run_recorder.cpp
                                 server/publisher.cpp server/commissioning_store.cpp server/control_server.cpp
                                 server/http_server.cpp
-                                server/http_api.cpp server/serve.cpp server/driver_factory.cpp)
+                                server/http_api.cpp server/serve.cpp server/driver_factory.cpp server/replay.cpp)
 target_link_libraries(selftune_app PUBLIC selftune_core selftune_sim nlohmann_json::nlohmann_json CLI11::CLI11
                       selftune_comedi Boost::headers Threads::Threads PRIVATE selftune_warnings)
 # Asio without its deprecated names; Beast's sources stay in the headers (one translation unit uses them).

@@ -88,29 +88,7 @@ class SelfTuningLoop {
     const bool y_ok = std::isfinite(y);
     const bool identify = settings_.identification && y_ok && !hold_off;
 
-    // Identification with phi(n) built from the past applied inputs (section 2).
-    const double du = u_past_[0] - u_past_[1];
-    excitation_ms_ += (du * du - excitation_ms_) / settings_.estimator.excitation_window;
-    s.excitation = std::sqrt(excitation_ms_);
-    if (identify) {
-      const EstimatorSettings& est = settings_.estimator;
-      const bool frozen_before = low_excitation_count_ >= est.freeze_after;
-      const double base = est.excitation_threshold > 0.0 ? est.excitation_threshold
-                                                         : std::max(settings_.prbs.config.amplitude / 3.0, 0.01);
-      const double threshold = base * (frozen_before ? est.resume_factor : 1.0);
-      const bool low = s.excitation < threshold;
-      low_excitation_count_ = low ? std::min(low_excitation_count_ + 1, est.freeze_after) : 0;
-      const Vector phi = arx_regressor<N>(y_past_, u_past_);
-      if (est.freeze_on_low_excitation && low_excitation_count_ >= est.freeze_after) {
-        s.ident = IdentState::frozen;
-        s.e = y - erls_.theta().dot(phi);
-      } else {
-        const ErlsResult result = erls_.update(phi, y);
-        s.ident = result == ErlsResult::updated ? IdentState::updating : IdentState::rejected;
-        s.e = erls_.prediction_error();
-        if (result == ErlsResult::updated) track_convergence();
-      }
-    }
+    identify_sample(y, identify, s);
 
     // Redesign from the current estimate every sample; keep the last good controller.
     std::array<double, N> a, b;
@@ -195,6 +173,32 @@ class SelfTuningLoop {
     snapshot_ = erls_.theta();
   }
 
+  /// Replays one recorded sample (`selftune replay`): identification from the measured y(n)
+  /// exactly as step() does it, then the recorded applied voltage u(n) into the histories in
+  /// place of a computed one. `identify` is whether the recording identified at this sample; a
+  /// start of identification restarts the excitation count, as switching it on does live.
+  /// Real-time safe, though it is meant for logs.
+  Sample replay(double y, double u, bool identify) {
+    Sample s;
+    s.n = n_;
+    s.t = static_cast<double>(n_) * settings_.sample_time;
+    s.y = y;
+    s.u = u;
+    s.mode = settings_.mode;
+    s.order = N;
+    const bool y_ok = std::isfinite(y);
+    if (identify && !replay_identifying_) low_excitation_count_ = 0;
+    replay_identifying_ = identify;
+    identify_sample(y, identify && y_ok, s);
+    shift(y_past_, y_ok ? y : y_past_[0]);
+    shift(u_past_, std::isfinite(u) ? u : 0.0);
+    for (int k = 0; k < kParams; ++k) s.theta[k] = erls_.theta()(k);
+    s.p_trace = erls_.covariance_trace();
+    s.converged = converged_;
+    ++n_;
+    return s;
+  }
+
   [[nodiscard]] const LoopSettings& settings() const { return settings_; }
   [[nodiscard]] const Erls<kParams>& estimator() const { return erls_; }
   [[nodiscard]] const ControllerCoefficients<N>& controller() const { return controller_; }
@@ -207,6 +211,33 @@ class SelfTuningLoop {
     Vector v;
     for (int k = 0; k < kParams; ++k) v(k) = settings_.estimator.theta0[k];
     return v;
+  }
+
+  /// Identification with phi(n) built from the past applied inputs (section 2): the excitation
+  /// measure, the freeze on low excitation and the ERLS update. Shared by step() and replay().
+  void identify_sample(double y, bool identify, Sample& s) {
+    const double du = u_past_[0] - u_past_[1];
+    excitation_ms_ += (du * du - excitation_ms_) / settings_.estimator.excitation_window;
+    s.excitation = std::sqrt(excitation_ms_);
+    if (identify) {
+      const EstimatorSettings& est = settings_.estimator;
+      const bool frozen_before = low_excitation_count_ >= est.freeze_after;
+      const double base = est.excitation_threshold > 0.0 ? est.excitation_threshold
+                                                         : std::max(settings_.prbs.config.amplitude / 3.0, 0.01);
+      const double threshold = base * (frozen_before ? est.resume_factor : 1.0);
+      const bool low = s.excitation < threshold;
+      low_excitation_count_ = low ? std::min(low_excitation_count_ + 1, est.freeze_after) : 0;
+      const Vector phi = arx_regressor<N>(y_past_, u_past_);
+      if (est.freeze_on_low_excitation && low_excitation_count_ >= est.freeze_after) {
+        s.ident = IdentState::frozen;
+        s.e = y - erls_.theta().dot(phi);
+      } else {
+        const ErlsResult result = erls_.update(phi, y);
+        s.ident = result == ErlsResult::updated ? IdentState::updating : IdentState::rejected;
+        s.e = erls_.prediction_error();
+        if (result == ErlsResult::updated) track_convergence();
+      }
+    }
   }
 
   template <std::size_t M>
@@ -274,6 +305,7 @@ class SelfTuningLoop {
 
   double excitation_ms_ = 0.0;
   int low_excitation_count_ = 0;
+  bool replay_identifying_ = false;
 
   bool converged_ = false;
   int converge_count_ = 0;
@@ -291,6 +323,9 @@ class AnyLoop {
   /// Real-time safe.
   Sample step(double y, bool hold_off = false) {
     return std::visit([y, hold_off](auto& loop) { return loop.step(y, hold_off); }, loop_);
+  }
+  Sample replay(double y, double u, bool identify) {
+    return std::visit([=](auto& loop) { return loop.replay(y, u, identify); }, loop_);
   }
   /// Real-time safe.
   bool apply(const LoopCommand& command) {

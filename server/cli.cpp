@@ -23,6 +23,7 @@
 #include "core/pole_placement.hpp"
 #include "server/csv_log.hpp"
 #include "server/experiment.hpp"
+#include "server/replay.hpp"
 #include "server/runner.hpp"
 #include "server/serve.hpp"
 
@@ -140,6 +141,37 @@ int run_design(const std::string& model_text, double zeta, double wn, double Ts,
   return kExitOk;
 }
 
+/// The schedule as `selftune replay` reads it back: each event with its time, in order.
+json events_json(const Experiment& ex) {
+  json events = json::array();
+  for (const ExperimentEvent& event : ex.events) {
+    json e = event.source;
+    e["t"] = event.t;
+    events.push_back(std::move(e));
+  }
+  return events;
+}
+
+int run_replay(const std::string& log_path, const std::string& config_path, const std::string& csv_path) {
+  const RecordedLog log = read_recorded_log(log_path);
+  const json patch = config_path.empty() ? json::object() : read_json_file(config_path, "--config");
+  const ReplayResult result = replay_log(log, patch);
+  if (!csv_path.empty()) {
+    const std::vector<std::string> comments = {std::string("selftune ") + SELFTUNE_VERSION + " replay " + log_path,
+                                               "settings: " + to_json(result.settings).dump(),
+                                               "units: t s, r y rad, u prbs V, e rad; ident 0 off 1 updating 2 "
+                                               "frozen 3 rejected"};
+    CsvLog out(csv_path, result.settings.estimator.order, comments, CsvLog::Open::replace);
+    for (const Sample& s : result.samples) out.write(s);
+    if (out.close() != 0) {
+      std::cerr << "selftune replay: " << csv_path << ": " << out.error_text() << "\n";
+      return kExitFailure;
+    }
+  }
+  std::cout << to_json(result).dump(2) << "\n";
+  return kExitOk;
+}
+
 int run_run(const std::string& path, const std::string& csv_path) {
   const Experiment ex = load_experiment(path);
   std::unique_ptr<CsvLog> log;
@@ -148,6 +180,7 @@ int run_run(const std::string& path, const std::string& csv_path) {
                                          "experiment: " + (ex.name.empty() ? std::string("(unnamed)") : ex.name),
                                          "settings: " + to_json(ex.settings).dump(),
                                          "plant: " + to_json(ex.plant).dump(),
+                                         "events: " + events_json(ex).dump(),
                                          "units: t s, r y rad, u prbs V, e rad; ident 0 off 1 updating 2 frozen 3 rejected"};
     log = std::make_unique<CsvLog>(csv_path, ex.settings.estimator.order, comments, CsvLog::Open::replace);
   }
@@ -298,6 +331,13 @@ int cli_main(int argc, char** argv) {
   serve->add_option("--allowed-host", serve_args.options.allowed_hosts,
                     "Another Host name clients use (a reverse proxy: lab.example.org or name:port); repeatable");
 
+  std::string replay_log_path, replay_config, replay_csv;
+  auto* replay = app.add_subcommand(
+      "replay", "Re-run identification over a recorded log's y and u; print the estimates and the model's fit");
+  replay->add_option("log", replay_log_path, "CSV log of selftune run --csv or of a server run")->required();
+  replay->add_option("--config", replay_config, "JSON settings to replay with instead of the log's (estimator, prbs, ...)");
+  replay->add_option("--csv", replay_csv, "Write the replayed samples to this CSV file");
+
   int stop_pid = 0;
   auto* stop = app.add_subcommand("stop", "Put every running selftune serve (or --pid) in mode off at 0 V, without HTTP");
   stop->add_option("--pid", stop_pid, "Only this server process");
@@ -323,6 +363,7 @@ int cli_main(int argc, char** argv) {
       return serve_main(serve_args);
     }
     if (*stop) return run_stop(stop_pid);
+    if (*replay) return run_replay(replay_log_path, replay_config, replay_csv);
     if (*model) return run_model(motor, model_Ts, model_json);
     if (*design) return run_design(design_model, zeta, wn, design_Ts, design_json_flag);
   } catch (const InputError& e) {

@@ -4,10 +4,14 @@
 #include <nlohmann/json.hpp>
 #include <sys/wait.h>
 
+#include <algorithm>
 #include <array>
 #include <cstdio>
 #include <filesystem>
 #include <fstream>
+#include <functional>
+#include <sstream>
+#include <vector>
 
 using nlohmann::json;
 
@@ -133,4 +137,162 @@ TEST_CASE("bad arguments and experiments: a message naming the field, exit statu
   CHECK(help.status == 0);
   CHECK(help.out.find("run") != std::string::npos);
   std::filesystem::remove(bad);
+}
+
+namespace {
+
+struct LogColumns {
+  std::vector<double> y, u;
+};
+
+/// y and u of a selftune CSV log, read here independently of the replay's reader.
+LogColumns read_y_u(const std::string& path) {
+  std::ifstream in(path);
+  std::string line;
+  LogColumns columns;
+  bool header = false;
+  while (std::getline(in, line)) {
+    if (line.rfind("#", 0) == 0) continue;
+    if (!header) {
+      REQUIRE(line.rfind("t,r,y,u,", 0) == 0);
+      header = true;
+      continue;
+    }
+    std::stringstream fields(line);
+    std::string t, r, y, u;
+    std::getline(fields, t, ',');
+    std::getline(fields, r, ',');
+    std::getline(fields, y, ',');
+    std::getline(fields, u, ',');
+    columns.y.push_back(std::stod(y));
+    columns.u.push_back(std::stod(u));
+  }
+  return columns;
+}
+
+}  // namespace
+
+TEST_CASE("selftune replay reproduces a run's estimates from its log, exactly, and other settings change them") {
+  for (const std::string name : {"paper-identification", "adaptive-step", "inertia-change", "long-run"}) {
+    CAPTURE(name);
+    const std::string csv = temp_path("selftune_replay_" + name + ".csv");
+    const Result run = selftune("run " + std::string(SELFTUNE_SOURCE_DIR) + "/experiments/" + name + ".json --csv " + csv);
+    REQUIRE(run.status == 0);
+    const json summary = json::parse(run.out);
+    const Result replay = selftune("replay " + csv);
+    REQUIRE_MESSAGE(replay.status == 0, replay.out);
+    const json j = json::parse(replay.out);
+    CHECK(j["samples"] == summary["samples"]);
+    CHECK(j["max_difference_from_log"].get<double>() <= 1e-12);
+    for (const auto& [key, value] : summary["final_estimates"].items()) {
+      CHECK(j["final_estimates"][key].get<double>() == doctest::Approx(value.get<double>()).epsilon(1e-12));
+    }
+    std::filesystem::remove(csv);
+  }
+
+  const std::string csv = temp_path("selftune_replay_ident.csv");
+  REQUIRE(selftune("run " + std::string(SELFTUNE_SOURCE_DIR) + "/experiments/paper-identification.json --csv " + csv).status == 0);
+  const json own = json::parse(selftune("replay " + csv).out);
+  const std::string config = temp_path("selftune_replay_lambda.json");
+  std::ofstream(config) << R"({"estimator": {"lambda": 0.8}})";
+  const std::string out_csv = temp_path("selftune_replay_out.csv");
+  const Result other = selftune("replay " + csv + " --config " + config + " --csv " + out_csv);
+  REQUIRE_MESSAGE(other.status == 0, other.out);
+  const json j = json::parse(other.out);
+  CHECK(j["estimator"]["lambda"] == 0.8);
+  CHECK(j["max_difference_from_log"].get<double>() > 1e-3);  // a different estimator tracked differently
+  CHECK(j["logged_final_estimates"] == own["final_estimates"]);
+  const LogColumns replayed = read_y_u(out_csv), recorded = read_y_u(csv);
+  CHECK(replayed.y == recorded.y);
+  CHECK(replayed.u == recorded.u);
+
+  // The fit, computed here from the log and the final estimates (MATLAB compare's NRMSE fit).
+  const double a1 = own["final_estimates"]["a1"], a2 = own["final_estimates"]["a2"];
+  const double b1 = own["final_estimates"]["b1"], b2 = own["final_estimates"]["b2"];
+  const auto& y = recorded.y;
+  const auto& u = recorded.u;
+  double mean = 0.0;
+  for (std::size_t n = 2; n < y.size(); ++n) mean += y[n];
+  mean /= static_cast<double>(y.size() - 2);
+  double sse_one = 0.0, sse_sim = 0.0, sst = 0.0;
+  std::vector<double> sim = {y[0], y[1]};
+  for (std::size_t n = 2; n < y.size(); ++n) {
+    const double one = -a1 * y[n - 1] - a2 * y[n - 2] + b1 * u[n - 1] + b2 * u[n - 2];
+    sim.push_back(-a1 * sim[n - 1] - a2 * sim[n - 2] + b1 * u[n - 1] + b2 * u[n - 2]);
+    sse_one += (y[n] - one) * (y[n] - one);
+    sse_sim += (y[n] - sim[n]) * (y[n] - sim[n]);
+    sst += (y[n] - mean) * (y[n] - mean);
+  }
+  const double fit_one = 100.0 * (1.0 - std::sqrt(sse_one / sst)), fit_sim = 100.0 * (1.0 - std::sqrt(sse_sim / sst));
+  MESSAGE("paper identification, final model: one-step fit " << fit_one << " %, simulated " << fit_sim << " %");
+  CHECK(own["fit_percent"]["one_step"].get<double>() == doctest::Approx(fit_one).epsilon(1e-9));
+  CHECK(own["fit_percent"]["simulated"].get<double>() == doctest::Approx(fit_sim).epsilon(1e-9));
+  CHECK(fit_one > 99.0);
+  std::filesystem::remove(config);
+  std::filesystem::remove(out_csv);
+  std::filesystem::remove(csv);
+}
+
+TEST_CASE("selftune replay refuses what is not a selftune log, naming the line, with exit status 2") {
+  const std::string csv = temp_path("selftune_replay_good.csv");
+  REQUIRE(selftune("run " + std::string(SELFTUNE_SOURCE_DIR) + "/experiments/paper-identification.json --csv " + csv).status == 0);
+  std::vector<std::string> lines;
+  {
+    std::ifstream in(csv);
+    for (std::string line; std::getline(in, line);) lines.push_back(line);
+  }
+  const auto write_variant = [&](const std::string& name, const std::function<void(std::vector<std::string>&)>& change) {
+    std::vector<std::string> copy = lines;
+    change(copy);
+    const std::string path = temp_path(name);
+    std::ofstream out(path);
+    for (const auto& line : copy) out << line << "\n";
+    return path;
+  };
+  const std::size_t header = static_cast<std::size_t>(
+      std::find_if(lines.begin(), lines.end(), [](const std::string& l) { return l.rfind("t,", 0) == 0; }) - lines.begin());
+  REQUIRE(header < 10);
+  const struct {
+    std::string file, expected;
+    std::function<void(std::vector<std::string>&)> change;
+  } cases[] = {
+      {"selftune_replay_short.csv", "line 20: 16 fields, the header has 17",
+       [](auto& l) { l[19] = l[19].substr(0, l[19].rfind(',')); }},
+      {"selftune_replay_number.csv", "line 10 column y: \"x\" is not a number",
+       [](auto& l) {
+         const auto a = l[9].find(',', l[9].find(',') + 1);
+         l[9] = l[9].substr(0, a + 1) + "x" + l[9].substr(l[9].find(',', a + 1));
+       }},
+      {"selftune_replay_nosettings.csv", "no \"# settings:\" line",
+       [](auto& l) { std::erase_if(l, [](const std::string& s) { return s.rfind("# settings:", 0) == 0; }); }},
+      {"selftune_replay_badsettings.csv", "settings.estimator.lambda",
+       [](auto& l) {
+         for (auto& s : l) {
+           if (s.rfind("# settings:", 0) == 0) s.replace(s.find("\"lambda\":0.95"), 13, "\"lambda\":7");
+         }
+       }},
+      {"selftune_replay_noheader.csv", "the header has no column u",
+       [header](auto& l) { l[header].replace(l[header].find(",u,"), 3, ",v,"); }},
+  };
+  for (const auto& c : cases) {
+    CAPTURE(c.file);
+    const std::string path = write_variant(c.file, c.change);
+    const Result r = selftune("replay " + path);
+    CHECK(r.status == 2);
+    CHECK_MESSAGE(r.out.find(c.expected) != std::string::npos, r.out);
+    std::filesystem::remove(path);
+  }
+  const std::string config = temp_path("selftune_replay_bad_config.json");
+  for (const auto& [text, field] : std::vector<std::pair<std::string, std::string>>{
+           {R"({"sample_time": 0.01})", "sample_time is the log's"},
+           {R"({"estimator": {"lambda": 2}})", "estimator.lambda"},
+           {R"({"estimator": {"colour": 1}})", "estimator.colour"}}) {
+    std::ofstream(config) << text;
+    const Result r = selftune("replay " + csv + " --config " + config);
+    CHECK(r.status == 2);
+    CHECK_MESSAGE(r.out.find(field) != std::string::npos, r.out);
+  }
+  CHECK(selftune("replay /nonexistent/log.csv").status == 2);
+  std::filesystem::remove(config);
+  std::filesystem::remove(csv);
 }

@@ -1,0 +1,231 @@
+#include "server/replay.hpp"
+
+#include <charconv>
+#include <cmath>
+#include <fstream>
+#include <map>
+#include <optional>
+
+#include "core/error.hpp"
+#include "core/loop.hpp"
+#include "drivers/sim/sim_motor.hpp"
+#include "server/json_settings.hpp"
+
+namespace selftune {
+
+using nlohmann::json;
+
+namespace {
+
+std::vector<std::string_view> split_commas(std::string_view line) {
+  std::vector<std::string_view> fields;
+  std::size_t start = 0;
+  while (true) {
+    const std::size_t comma = line.find(',', start);
+    fields.push_back(line.substr(start, comma == std::string_view::npos ? std::string_view::npos : comma - start));
+    if (comma == std::string_view::npos) return fields;
+    start = comma + 1;
+  }
+}
+
+double parse_number(std::string_view text, const std::string& where) {
+  double value = 0.0;
+  const auto result = std::from_chars(text.data(), text.data() + text.size(), value);
+  if (result.ec != std::errc{} || result.ptr != text.data() + text.size() || text.empty()) {
+    throw InputError(where, where + ": \"" + std::string(text) + "\" is not a number");
+  }
+  return value;
+}
+
+}  // namespace
+
+RecordedLog read_recorded_log(const std::string& path) {
+  std::ifstream in(path);
+  if (!in) throw InputError("log", "cannot read " + path);
+  RecordedLog log;
+  bool have_settings = false;
+  std::vector<std::string> columns;
+  std::map<std::string, std::size_t> index;
+  std::vector<std::size_t> theta_columns;
+  std::size_t y_col = 0, u_col = 0, t_col = 0, ident_col = 0;
+  std::optional<std::size_t> r_col;
+  std::string line;
+  std::size_t line_number = 0;
+  while (std::getline(in, line)) {
+    ++line_number;
+    const std::string where = path + " line " + std::to_string(line_number);
+    if (line.starts_with("#")) {
+      static constexpr std::string_view kSettings = "# settings: ";
+      if (line.starts_with(kSettings) && columns.empty()) {
+        json settings;
+        try {
+          settings = parse_json_text(line.substr(kSettings.size()), "settings");
+        } catch (const InputError& e) {
+          throw InputError("log", where + ": the recorded settings are not valid JSON: " + e.what());
+        }
+        log.settings = parse_settings_patch(settings, LoopSettings{}, SettingsScope::experiment, "settings.");
+        have_settings = true;
+      }
+      static constexpr std::string_view kEvents = "# events: ";
+      if (line.starts_with(kEvents) && columns.empty()) {
+        log.events = parse_json_text(line.substr(kEvents.size()), "events");
+        if (!log.events.is_array()) throw InputError("log", where + ": the recorded events are not a JSON array");
+      }
+      continue;
+    }
+    if (columns.empty()) {
+      if (!have_settings) throw InputError("log", path + " is not a selftune log: no \"# settings:\" line before its header");
+      for (const auto field : split_commas(line)) columns.emplace_back(field);
+      for (std::size_t i = 0; i < columns.size(); ++i) index[columns[i]] = i;
+      for (const char* name : {"t", "y", "u", "ident"}) {
+        if (!index.contains(name)) throw InputError("log", where + ": the header has no column " + name);
+      }
+      t_col = index["t"];
+      y_col = index["y"];
+      u_col = index["u"];
+      ident_col = index["ident"];
+      if (index.contains("r")) r_col = index["r"];
+      const int order = log.settings.estimator.order;
+      for (const char part : {'a', 'b'}) {
+        for (int k = 1; k <= order; ++k) {
+          std::string name(1, part);  // not a + on a temporary: GCC 12 warns falsely (PR 105329)
+          name += std::to_string(k);
+          if (!index.contains(name)) throw InputError("log", where + ": the header has no column " + name);
+          theta_columns.push_back(index[name]);
+        }
+      }
+      continue;
+    }
+    const auto fields = split_commas(line);
+    if (fields.size() != columns.size()) {
+      throw InputError("log", where + ": " + std::to_string(fields.size()) + " fields, the header has " +
+                                  std::to_string(columns.size()));
+    }
+    const auto number = [&](std::size_t col) { return parse_number(fields[col], where + " column " + columns[col]); };
+    log.t.push_back(number(t_col));
+    log.r.push_back(r_col ? number(*r_col) : 0.0);
+    log.y.push_back(number(y_col));
+    log.u.push_back(number(u_col));
+    const double ident = number(ident_col);
+    if (ident != 0 && ident != 1 && ident != 2 && ident != 3) {
+      throw InputError("log", where + " column ident: " + std::string(fields[ident_col]) + " is not 0, 1, 2 or 3");
+    }
+    log.identified.push_back(ident != 0);
+    std::vector<double> theta;
+    for (const std::size_t col : theta_columns) theta.push_back(number(col));
+    log.theta.push_back(std::move(theta));
+  }
+  if (columns.empty()) throw InputError("log", path + " is not a selftune log: no header");
+  if (log.y.empty()) throw InputError("log", path + " has no samples");
+  return log;
+}
+
+double fit_percent(const std::vector<double>& y, const std::vector<double>& yhat) {
+  double mean = 0.0;
+  for (const double v : y) mean += v;
+  mean /= static_cast<double>(y.size());
+  double error = 0.0, spread = 0.0;
+  for (std::size_t i = 0; i < y.size(); ++i) {
+    error += (y[i] - yhat[i]) * (y[i] - yhat[i]);
+    spread += (y[i] - mean) * (y[i] - mean);
+  }
+  return 100.0 * (1.0 - std::sqrt(error) / std::sqrt(spread));
+}
+
+ReplayResult replay_log(const RecordedLog& log, const json& settings_patch) {
+  ReplayResult result;
+  result.settings = settings_patch.empty()
+                        ? log.settings
+                        : parse_settings_patch(settings_patch, log.settings, SettingsScope::experiment);
+  if (result.settings.sample_time != log.settings.sample_time) {
+    throw InputError("sample_time", "sample_time is the log's (" + detail::format_value(log.settings.sample_time) +
+                                        " s): a replay cannot change it");
+  }
+  const int order = result.settings.estimator.order;
+  const bool same_order = order == log.settings.estimator.order;
+  AnyLoop loop(result.settings);
+  result.samples.reserve(log.y.size());
+  const double Ts = result.settings.sample_time;
+  LoopSettings running = result.settings;
+  const SimPlantSettings plant;  // lets plant commands parse; the plant itself is the log
+  std::size_t next_event = 0;
+  for (std::size_t n = 0; n < log.y.size(); ++n) {
+    // As the runner does: each event before the first sample at or after its time.
+    const double t = static_cast<double>(n) * Ts;
+    while (next_event < log.events.size()) {
+      const json& event = log.events[next_event];
+      const std::string field = "events[" + std::to_string(next_event) + "]";
+      if (!event.is_object() || !event.contains("t") || !event["t"].is_number()) {
+        throw InputError("log", "the log's " + field + " has no time t");
+      }
+      if (event["t"].get<double>() > t + 1e-9 * Ts) break;
+      json body = event;
+      body.erase("t");
+      const ParsedCommand command = parse_command(body, running, &plant, SettingsScope::live, "log " + field + ".");
+      loop.apply(command.loop);
+      running = command.loop.settings;
+      ++next_event;
+    }
+    Sample s = loop.replay(log.y[n], log.u[n], log.identified[n]);
+    s.t = log.t[n];
+    s.r = log.r[n];
+    if (s.ident == IdentState::updating) ++result.identified_samples;
+    if (same_order) {
+      for (int k = 0; k < 2 * order; ++k) {
+        result.max_difference_from_log = std::max(result.max_difference_from_log, std::abs(s.theta[k] - log.theta[n][k]));
+      }
+    }
+    result.samples.push_back(s);
+  }
+  const Sample& last = result.samples.back();
+  result.final_estimates.assign(last.theta.begin(), last.theta.begin() + 2 * order);
+  if (same_order) result.logged_final_estimates = log.theta.back();
+
+  // The final model against the whole log: one step ahead from the measured past, and simulated
+  // from the recorded input alone (started from the first N measured outputs).
+  const auto a = [&](int k) { return result.final_estimates[k - 1]; };
+  const auto b = [&](int k) { return result.final_estimates[order + k - 1]; };
+  std::vector<double> measured, one_step, simulated(log.y.begin(), log.y.begin() + std::min<std::size_t>(order, log.y.size()));
+  for (std::size_t n = order; n < log.y.size(); ++n) {
+    double predicted = 0.0, free_run = 0.0;
+    for (int k = 1; k <= order; ++k) {
+      predicted += -a(k) * log.y[n - k] + b(k) * log.u[n - k];
+      free_run += -a(k) * simulated[n - k] + b(k) * log.u[n - k];
+    }
+    measured.push_back(log.y[n]);
+    one_step.push_back(predicted);
+    simulated.push_back(free_run);
+  }
+  if (!measured.empty()) {
+    result.one_step_fit_percent = fit_percent(measured, one_step);
+    result.simulated_fit_percent =
+        fit_percent(measured, std::vector<double>(simulated.begin() + order, simulated.end()));
+  }
+  return result;
+}
+
+json to_json(const ReplayResult& r) {
+  const int order = r.settings.estimator.order;
+  const auto named = [order](const std::vector<double>& theta) {
+    if (theta.empty()) return json(nullptr);
+    json out = json::object();
+    for (int k = 0; k < order; ++k) {
+      std::string a = "a", b = "b";
+      a += std::to_string(k + 1);
+      b += std::to_string(k + 1);
+      out[a] = theta[k];
+      out[b] = theta[order + k];
+    }
+    return out;
+  };
+  const auto number = [](double v) { return std::isfinite(v) ? json(v) : json(nullptr); };
+  return {{"samples", r.samples.size()},
+          {"identified_samples", r.identified_samples},
+          {"estimator", to_json(r.settings)["estimator"]},
+          {"final_estimates", named(r.final_estimates)},
+          {"logged_final_estimates", named(r.logged_final_estimates)},
+          {"max_difference_from_log", r.logged_final_estimates.empty() ? json(nullptr) : json(r.max_difference_from_log)},
+          {"fit_percent", {{"one_step", number(r.one_step_fit_percent)}, {"simulated", number(r.simulated_fit_percent)}}}};
+}
+
+}  // namespace selftune

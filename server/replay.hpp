@@ -1,0 +1,53 @@
+#pragma once
+// `selftune replay LOG.csv`: identification re-run offline over a recorded log's y and u, with
+// the log's estimator settings or others, and the fit of the resulting model to the log.
+
+#include <nlohmann/json.hpp>
+
+#include <string>
+#include <vector>
+
+#include "core/sample.hpp"
+#include "core/settings.hpp"
+
+namespace selftune {
+
+/// The columns of a selftune CSV log that replay needs, and the settings it recorded.
+struct RecordedLog {
+  LoopSettings settings;  ///< from the "# settings:" comment: the settings at the first sample
+  /// From "# events:" (logs of `selftune run`): the schedule of commands, each with its time t.
+  /// A server run's log has none: changes made while it ran are not recorded.
+  nlohmann::json events = nlohmann::json::array();
+  std::vector<double> t, r, y, u;  ///< r is 0 where the log has no r column
+  std::vector<bool> identified;             ///< ident column not 0 (off)
+  std::vector<std::vector<double>> theta;   ///< the logged estimates, [a1..aN, b1..bN] per row
+};
+
+/// Reads a log written by `selftune run --csv` or a server run. Throws InputError naming the
+/// line and column for anything else (not a selftune log, a malformed or short row, a number
+/// that does not parse).
+RecordedLog read_recorded_log(const std::string& path);
+
+/// Model fit in percent, as MATLAB's compare reports it: 100 (1 - |y - yhat| / |y - mean(y)|).
+double fit_percent(const std::vector<double>& y, const std::vector<double>& yhat);
+
+struct ReplayResult {
+  LoopSettings settings;
+  std::vector<Sample> samples;
+  int identified_samples = 0;
+  std::vector<double> final_estimates;  ///< [a1..aN, b1..bN]
+  std::vector<double> logged_final_estimates;
+  double max_difference_from_log = 0.0;  ///< largest difference of any estimate at any sample
+  double one_step_fit_percent = 0.0;     ///< one-step-ahead prediction with the final estimates
+  double simulated_fit_percent = 0.0;    ///< the model simulated from u alone
+};
+
+/// Replays `log` with its own settings patched by `settings_patch` (a settings object as in a
+/// --config file; empty: the log's own), applying the log's events at their times as the run
+/// did (their plant changes aside: the plant is the log). Throws InputError for a patch that is
+/// not valid.
+ReplayResult replay_log(const RecordedLog& log, const nlohmann::json& settings_patch);
+
+nlohmann::json to_json(const ReplayResult& result);
+
+}  // namespace selftune
