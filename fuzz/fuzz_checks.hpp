@@ -157,14 +157,19 @@ inline json expected_settings(const json& patch, json current) {
   return current;
 }
 
-/// The model of parse_plant_patch: flat motor keys go under "motor"; keys are visited in the
-/// parser's order (sorted), so a nested "motor" wins over flat keys.
+/// The model of parse_plant_patch: a "preset" replaces the whole plant before any other key;
+/// flat motor keys go under "motor"; keys are visited in the parser's order (sorted), so a
+/// nested "motor" wins over flat keys; "motor" and "friction" objects merge.
 inline json expected_plant(const json& patch, json current) {
+  if (patch.contains("preset") && patch["preset"].is_string()) {
+    if (const auto preset = selftune::sim_plant_preset(patch["preset"].get<std::string>())) current = to_json(*preset);
+  }
   for (const auto& [key, value] : patch.items()) {
+    if (key == "preset") continue;
     if (key == "La" || key == "Ra" || key == "Jm" || key == "Bm" || key == "Kb" || key == "Km") {
       current["motor"][key] = value;
-    } else if (key == "motor") {
-      current["motor"].merge_patch(value);
+    } else if (key == "motor" || key == "friction") {
+      current[key].merge_patch(value);
     } else {
       current[key] = value;
     }
