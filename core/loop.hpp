@@ -219,6 +219,15 @@ class SelfTuningLoop {
     const double du = u_past_[0] - u_past_[1];
     excitation_ms_ += (du * du - excitation_ms_) / settings_.estimator.excitation_window;
     s.excitation = std::sqrt(excitation_ms_);
+    // The output's response (EstimatorSettings::freeze_on_no_response): the average of
+    // 2 dy(n) dy(n-1) / (dy(n)^2 + dy(n-1)^2), each sample's term scale-free, so a large motion
+    // is forgotten within the window once it stops.
+    const double dy = std::isfinite(y) ? y - y_past_[0] : 0.0;
+    const double energy = dy * dy + dy_past_ * dy_past_;
+    const double agreement = energy > 0.0 ? 2.0 * dy * dy_past_ / energy : -1.0;
+    response_ += (agreement - response_) / settings_.estimator.response_window;
+    dy_past_ = dy;
+    s.response = response_;
     if (identify) {
       const EstimatorSettings& est = settings_.estimator;
       const bool frozen_before = low_excitation_count_ >= est.freeze_after;
@@ -226,10 +235,12 @@ class SelfTuningLoop {
                                                          : std::max(settings_.prbs.config.amplitude / 3.0, 0.01);
       const double threshold = base * (frozen_before ? est.resume_factor : 1.0);
       const bool low = s.excitation < threshold;
-      low_excitation_count_ = low ? std::min(low_excitation_count_ + 1, est.freeze_after) : 0;
+      const bool unresponsive = est.freeze_on_no_response && s.response < (frozen_before ? 0.2 : -0.15);
+      low_excitation_count_ = (low || unresponsive) ? std::min(low_excitation_count_ + 1, est.freeze_after) : 0;
       const Vector phi = arx_regressor<N>(y_past_, u_past_);
-      if (est.freeze_on_low_excitation && low_excitation_count_ >= est.freeze_after) {
-        s.ident = IdentState::frozen;
+      const bool freeze = (est.freeze_on_low_excitation && low) || unresponsive;
+      if (freeze && low_excitation_count_ >= est.freeze_after) {
+        s.ident = low && est.freeze_on_low_excitation ? IdentState::frozen : IdentState::no_response;
         s.e = y - erls_.theta().dot(phi);
       } else {
         const ErlsResult result = erls_.update(phi, y);
@@ -305,6 +316,8 @@ class SelfTuningLoop {
 
   double excitation_ms_ = 0.0;
   int low_excitation_count_ = 0;
+  double response_ = 0.0;  ///< exponential average of the increments' agreement
+  double dy_past_ = 0.0;
   bool replay_identifying_ = false;
 
   bool converged_ = false;

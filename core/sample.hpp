@@ -14,6 +14,7 @@ enum class IdentState : std::uint8_t {
   updating = 1,  ///< an update was committed at this sample
   frozen = 2,    ///< enabled, but held: excitation lost
   rejected = 3,  ///< enabled, but the update was not finite and was dropped
+  no_response = 4,  ///< enabled, but held: the output does not respond to the input above its noise
 };
 
 const char* to_string(IdentState state);
@@ -43,6 +44,10 @@ struct Sample {
   bool commissioning = false;  ///< the output came from the commissioning check, not a controller
   double p_trace = 0.0;        ///< trace of the ERLS covariance
   double excitation = 0.0;     ///< RMS of the regressor's input increment, V
+  /// How consecutive increments of the output agree, averaged (EstimatorSettings): about +1
+  /// while the output moves, -0.27 when it carries white sensor noise only, -1 when it does not
+  /// change at all.
+  double response = 0.0;
   double rcond = 0.0;          ///< conditioning of the latest design
 };
 

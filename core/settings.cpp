@@ -37,6 +37,7 @@ const char* to_string(IdentState state) {
     case IdentState::updating: return "updating";
     case IdentState::frozen: return "frozen";
     case IdentState::rejected: return "rejected";
+    case IdentState::no_response: return "no_response";
   }
   return "?";
 }
@@ -92,6 +93,7 @@ std::optional<ValidationError> LoopSettings::validate() const {
   if (auto e = check_int("estimator.excitation_window", estimator.excitation_window, 1, 100000)) return e;
   if (auto e = check_int("estimator.freeze_after", estimator.freeze_after, 1, 1000000)) return e;
   if (auto e = check_range("estimator.resume_factor", estimator.resume_factor, 1.0, 1e3, true, true)) return e;
+  if (auto e = check_int("estimator.response_window", estimator.response_window, 1, 1000000)) return e;
 
   if (auto e = prbs.config.validate("prbs.")) return e;
   if (auto e = pd.validate("pd.")) return e;

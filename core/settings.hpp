@@ -56,6 +56,22 @@ struct EstimatorSettings {
   /// Once frozen, updates resume only when the measure exceeds this multiple of the threshold:
   /// the hysteresis keeps sensor-noise bursts from unfreezing a loop at rest. >= 1.
   double resume_factor = 2.0;
+  /// Freeze the update, too, while the output does not respond: a PRBS below the break-away
+  /// voltage of a motor with static friction, a dead zone or a stalled motor move the input but
+  /// not the output, and a model fitted to that is noise. Judged without a noise level, by how
+  /// consecutive increments of the output agree, 2 dy(n) dy(n-1) / (dy(n)^2 + dy(n-1)^2),
+  /// averaged: a moving output's increments are smooth (near +1: the sample time is below the
+  /// mechanical time constant), white sensor noise gives increments correlated -1/2, whose
+  /// average agreement is (1 - sqrt(1 - 1/4)) / (-1/2) = -0.27, and an output that does not
+  /// change counts -1. Frozen below -0.15 (motion whose increments vary less than a third of
+  /// the noise's: correlation -0.29), resumed above 0.2 (+3.5 standard deviations of the noise's
+  /// average over 30 samples). Off by default for now: it stops all updates on a motor that
+  /// does not move, but a PRBS moving a motor under PD with 10 mrad of noise also reads as
+  /// weak agreement (the closed loop's increments change sign with the PRBS), and 7 % of such
+  /// samples froze (tests/server/test_scenarios.cpp).
+  bool freeze_on_no_response = false;
+  /// Time constant of that average (exponential), samples.
+  int response_window = 30;
 };
 
 struct PrbsSettings {

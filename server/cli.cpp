@@ -160,7 +160,7 @@ int run_replay(const std::string& log_path, const std::string& config_path, cons
     const std::vector<std::string> comments = {std::string("selftune ") + SELFTUNE_VERSION + " replay " + log_path,
                                                "settings: " + to_json(result.settings).dump(),
                                                "units: t s, r y rad, u prbs V, e rad; ident 0 off 1 updating 2 "
-                                               "frozen 3 rejected"};
+                                               "frozen 3 rejected 4 no response"};
     CsvLog out(csv_path, result.settings.estimator.order, comments, CsvLog::Open::replace);
     for (const Sample& s : result.samples) out.write(s);
     if (out.close() != 0) {
@@ -181,7 +181,8 @@ int run_run(const std::string& path, const std::string& csv_path) {
                                          "settings: " + to_json(ex.settings).dump(),
                                          "plant: " + to_json(ex.plant).dump(),
                                          "events: " + events_json(ex).dump(),
-                                         "units: t s, r y rad, u prbs V, e rad; ident 0 off 1 updating 2 frozen 3 rejected"};
+                                         "units: t s, r y rad, u prbs V, e rad; ident 0 off 1 updating 2 frozen 3 "
+                                         "rejected 4 no response"};
     log = std::make_unique<CsvLog>(csv_path, ex.settings.estimator.order, comments, CsvLog::Open::replace);
   }
   std::function<void(const Sample&)> on_sample;

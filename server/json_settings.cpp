@@ -171,7 +171,9 @@ void read_estimator(const json& j, EstimatorSettings& s, SettingsScope scope, co
                {"excitation_threshold", number_into(s.excitation_threshold)},
                {"excitation_window", int_into(s.excitation_window)},
                {"freeze_after", int_into(s.freeze_after)},
-               {"resume_factor", number_into(s.resume_factor)}});
+               {"resume_factor", number_into(s.resume_factor)},
+               {"freeze_on_no_response", bool_into(s.freeze_on_no_response)},
+               {"response_window", int_into(s.response_window)}});
 }
 
 void read_prbs(const json& j, PrbsSettings& s, const std::string& prefix) {
@@ -529,7 +531,9 @@ json to_json(const LoopSettings& s) {
         {"excitation_threshold", s.estimator.excitation_threshold},
         {"excitation_window", s.estimator.excitation_window},
         {"freeze_after", s.estimator.freeze_after},
-        {"resume_factor", s.estimator.resume_factor}}},
+        {"resume_factor", s.estimator.resume_factor},
+        {"freeze_on_no_response", s.estimator.freeze_on_no_response},
+        {"response_window", s.estimator.response_window}}},
       {"prbs",
        {{"enabled", s.prbs.enabled},
         {"bits", s.prbs.config.bits},

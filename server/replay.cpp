@@ -107,8 +107,8 @@ RecordedLog read_recorded_log(const std::string& path) {
     log.y.push_back(number(y_col));
     log.u.push_back(number(u_col));
     const double ident = number(ident_col);
-    if (ident != 0 && ident != 1 && ident != 2 && ident != 3) {
-      throw InputError("log", where + " column ident: " + std::string(fields[ident_col]) + " is not 0, 1, 2 or 3");
+    if (ident != 0 && ident != 1 && ident != 2 && ident != 3 && ident != 4) {
+      throw InputError("log", where + " column ident: " + std::string(fields[ident_col]) + " is not 0, 1, 2, 3 or 4");
     }
     log.identified.push_back(ident != 0);
     std::vector<double> theta;

@@ -303,7 +303,7 @@ json RunRecorder::start(const json& request) {
                                          "run: " + request.dump(), "driver: " + driver_description_,
                                          "settings: " + to_json(preview.result.settings).dump()};
     if (preview.result.plant) comments.push_back("plant: " + to_json(*preview.result.plant).dump());
-    comments.push_back("units: t s, r y rad, u prbs V, e rad; ident 0 off 1 updating 2 frozen 3 rejected");
+    comments.push_back("units: t s, r y rad, u prbs V, e rad; ident 0 off 1 updating 2 frozen 3 rejected 4 no response");
     const fs::path log_path = log_dir_ / run.log_file;
     std::unique_ptr<CsvLog> log;
     try {

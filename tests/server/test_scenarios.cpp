@@ -1,6 +1,11 @@
 // The shipped experiments, run through the headless runner: what each one is there to show.
 #include <doctest/doctest.h>
 
+#include <cmath>
+#include <random>
+
+#include "core/loop.hpp"
+#include "server/experiment.hpp"
 #include "server/runner.hpp"
 
 using namespace selftune;
@@ -96,6 +101,7 @@ TEST_CASE("windup-guard: ten minutes without excitation, with noise: bounded, an
   Experiment unguarded = ex;
   auto strip = [](LoopSettings& s) {
     s.estimator.freeze_on_low_excitation = false;
+    s.estimator.freeze_on_no_response = false;
     s.estimator.erls.trace_bound_factor = 1e12;
   };
   strip(unguarded.settings);
@@ -121,4 +127,96 @@ TEST_CASE("long-run: a simulated hour at 1 kHz with noise and no excitation stay
     CHECK(*s.steps[i].settling_time < 3.0);
     CHECK(std::abs(s.steps[i].steady_state_error) < 1e-3);
   }
+}
+
+namespace {
+
+struct IdentCounts {
+  int updating = 0, frozen = 0, no_response = 0;
+  RunSummary summary;
+};
+
+/// PD holds 1 rad; identification with a PRBS of `amplitude` from 5 s to 25 s.
+IdentCounts identify_with_prbs(const nlohmann::json& plant, double amplitude, bool guard = true) {
+  const nlohmann::json document = {
+      {"duration", 25},
+      {"mode", "pd"},
+      {"plant", plant},
+      {"estimator", {{"freeze_on_no_response", guard}}},
+      {"events",
+       {{{"t", 0}, {"setpoint", 1.0}},
+        {{"t", 5}, {"identification", true}, {"prbs", {{"enabled", true}, {"amplitude", amplitude}}}}}}};
+  IdentCounts counts;
+  counts.summary = run_experiment(parse_experiment(document), [&](const Sample& s) {
+    if (s.t < 6.0) return;  // the first second: the measures are still filling
+    counts.updating += s.ident == IdentState::updating;
+    counts.frozen += s.ident == IdentState::frozen;
+    counts.no_response += s.ident == IdentState::no_response;
+  });
+  return counts;
+}
+
+}  // namespace
+
+TEST_CASE("estimator.freeze_on_no_response: a PRBS that does not move the motor freezes identification and says so") {
+  // Static friction of 0.06 N m: break-away at 0.1 + 0.06 Ra / Km = 0.91 V, beyond the PD's
+  // 0.2 V, the PRBS's 0.3 V and what the sensor noise adds through the derivative: it never moves.
+  const nlohmann::json stalled = {{"preset", "lab-servo"}, {"friction", {{"static", 0.06}, {"coulomb", 0.046}}}};
+  const IdentCounts stuck = identify_with_prbs(stalled, 0.3);
+  MESSAGE("stalled lab servo, 0.3 V PRBS: " << stuck.updating << " updates, " << stuck.no_response
+                                            << " samples without response");
+  CHECK(stuck.updating == 0);
+  CHECK(stuck.no_response == 381);
+  // Without the guard the same run fits a model to noise.
+  const IdentCounts unguarded = identify_with_prbs(stalled, 0.3, false);
+  CHECK(unguarded.no_response == 0);
+  CHECK(unguarded.updating == 381);
+  const auto error = [](const IdentCounts& c) {
+    return relative_parameter_error(c.summary.final_estimates, c.summary.true_parameters, 2);
+  };
+  MESSAGE("final relative parameter error: " << error(stuck) << " with the guard, " << error(unguarded) << " without");
+  CHECK(error(unguarded) > 1.0);
+
+  // The preset itself at 0.3 V: at the edge of break-away (PD 0.2 V + PRBS 0.3 V + noise through
+  // the derivative), it slips now and then; only the samples that move it update.
+  const IdentCounts edge = identify_with_prbs({{"preset", "lab-servo"}}, 0.3);
+  MESSAGE("lab servo, 0.3 V PRBS: " << edge.updating << " updates, " << edge.no_response << " without response");
+  CHECK(edge.no_response > 0.5 * 381);
+  // 1.5 V moves it all the time: identification runs.
+  const IdentCounts moving = identify_with_prbs({{"preset", "lab-servo"}}, 1.5);
+  MESSAGE("lab servo, 1.5 V PRBS: " << moving.updating << " updates, " << moving.no_response << " without response");
+  CHECK(moving.updating >= 0.95 * 381);
+
+  // An ideal motor with 10 mrad of sensor noise moves under the PRBS, but its closed-loop
+  // increments change sign with the PRBS and agree weakly: the guard holds a few samples after
+  // the PRBS starts from rest. Why it is off by default.
+  const IdentCounts noisy = identify_with_prbs({{"noise_std", 0.01}, {"seed", 5}}, 0.3);
+  MESSAGE("ideal motor, 10 mrad noise, 0.3 V PRBS: " << noisy.updating << " updates, " << noisy.no_response
+                                                     << " without response");
+  CHECK(noisy.no_response < 0.1 * 381);
+  CHECK(identify_with_prbs({{"noise_std", 0.01}, {"seed", 5}}, 0.3, false).no_response == 0);  // off: never
+  // Nor on the noiseless paper motor.
+  CHECK(identify_with_prbs(nlohmann::json::object(), 0.3).no_response == 0);
+}
+
+TEST_CASE("the response measure: -0.27 for white noise alone, near +1 for smooth motion, -1 for none") {
+  LoopSettings settings;
+  settings.identification = true;
+  settings.mode = Mode::off;
+  SelfTuningLoop<2> noise_only(settings), moving(settings), still(settings);
+  std::mt19937_64 rng(7);
+  std::normal_distribution<double> noise(0.0, 0.002);
+  double mean_noise = 0.0, mean_moving = 0.0;
+  const int count = 20000;
+  for (int n = 0; n < count; ++n) {
+    mean_noise += noise_only.step(1.0 + noise(rng)).response / count;
+    mean_moving += moving.step(0.3 * std::sin(0.05 * n)).response / count;
+    if (n == count - 1) CHECK(still.step(1.0).response == doctest::Approx(-1.0));
+    else still.step(1.0);
+  }
+  MESSAGE("mean response: white noise " << mean_noise << ", a slow sine " << mean_moving);
+  // Increments of white noise are bivariate normal, correlation -1/2, equal variances: with
+  // (a, b) = r (cos t, sin t), 2ab / (a^2 + b^2) = sin 2t, whose mean is (1 - sqrt(1 - rho^2)) / rho.
+  CHECK(mean_noise == doctest::Approx((1.0 - std::sqrt(0.75)) / -0.5).epsilon(0.05));
+  CHECK(mean_moving > 0.9);  // -1 for a few samples at each turn of the sine
 }
