@@ -40,6 +40,10 @@ target_link_libraries(selftune_sim PUBLIC selftune_core PRIVATE selftune_warning
 # Comedi hardware driver (comedilib via pkg-config).
 add_subdirectory(drivers/comedi)
 
+# An external plant: a child process speaking text lines over its stdin and stdout.
+add_library(selftune_external STATIC drivers/external/external_driver.cpp)
+target_link_libraries(selftune_external PUBLIC selftune_sim PRIVATE selftune_warnings)
+
 # The application layer: JSON settings and experiments, the headless runner, the CLI.
 add_library(selftune_app STATIC server/json_settings.cpp server/experiment.cpp server/runner.cpp
                                 server/csv_log.cpp server/cli.cpp server/rt_loop.cpp server/settings_store.cpp

@@ -31,3 +31,12 @@ target_link_libraries(test_comedi_no_malloc PRIVATE selftune_fake_comedi selftun
 add_executable(selftune-fakeboard ${PROJECT_SOURCE_DIR}/server/main.cpp)
 target_link_libraries(selftune-fakeboard PRIVATE selftune_app selftune_fake_comedi selftune_warnings)
 set_target_properties(selftune-fakeboard PROPERTIES RUNTIME_OUTPUT_DIRECTORY ${PROJECT_BINARY_DIR})
+
+# The external plant driver against real child processes (python3). SERIAL: one case checks
+# that a read waits no longer than the period.
+selftune_test(test_external SERIAL test_external.cpp)
+target_link_libraries(test_external PRIVATE selftune_external)
+
+# Separate binary: the counting operator new applies to the whole program.
+selftune_test(test_external_no_malloc test_external_no_malloc.cpp)
+target_link_libraries(test_external_no_malloc PRIVATE selftune_external)
