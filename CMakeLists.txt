@@ -45,14 +45,14 @@ add_library(selftune_external STATIC drivers/external/external_driver.cpp)
 target_link_libraries(selftune_external PUBLIC selftune_sim PRIVATE selftune_warnings)
 
 # The application layer: JSON settings and experiments, the headless runner, the CLI.
-add_library(selftune_app STATIC server/json_settings.cpp server/experiment.cpp server/runner.cpp
+add_library(selftune_app STATIC server/json_settings.cpp server/experiment.cpp server/runner.cpp server/batch_plant.cpp
                                 server/csv_log.cpp server/cli.cpp server/rt_loop.cpp server/settings_store.cpp
                                 server/status_view.cpp server/stream_hub.cpp server/run_recorder.cpp
                                 server/publisher.cpp server/commissioning_store.cpp server/control_server.cpp
                                 server/http_server.cpp
                                 server/http_api.cpp server/serve.cpp server/driver_factory.cpp)
-target_link_libraries(selftune_app PUBLIC selftune_core selftune_sim nlohmann_json::nlohmann_json CLI11::CLI11
-                      selftune_comedi Boost::headers Threads::Threads PRIVATE selftune_warnings)
+target_link_libraries(selftune_app PUBLIC selftune_core selftune_sim selftune_external nlohmann_json::nlohmann_json
+                      CLI11::CLI11 selftune_comedi Boost::headers Threads::Threads PRIVATE selftune_warnings)
 # Asio without its deprecated names; Beast's sources stay in the headers (one translation unit uses them).
 target_compile_definitions(selftune_app PRIVATE BOOST_ASIO_NO_DEPRECATED BOOST_BEAST_USE_STD_STRING_VIEW)
 target_compile_definitions(selftune_app PUBLIC SELFTUNE_VERSION="${PROJECT_VERSION}"

@@ -22,6 +22,7 @@
 #include "core/polynomial.hpp"
 #include "core/pole_placement.hpp"
 #include "server/csv_log.hpp"
+#include "server/driver_factory.hpp"
 #include "server/experiment.hpp"
 #include "server/runner.hpp"
 #include "server/serve.hpp"
@@ -147,7 +148,7 @@ int run_run(const std::string& path, const std::string& csv_path) {
     std::vector<std::string> comments = {std::string("selftune ") + SELFTUNE_VERSION + " run " + path,
                                          "experiment: " + (ex.name.empty() ? std::string("(unnamed)") : ex.name),
                                          "settings: " + to_json(ex.settings).dump(),
-                                         "plant: " + to_json(ex.plant).dump(),
+                                         "plant: " + (ex.external ? to_json(*ex.external) : to_json(ex.plant)).dump(),
                                          "units: t s, r y rad, u prbs V, e rad; ident 0 off 1 updating 2 frozen 3 rejected"};
     log = std::make_unique<CsvLog>(csv_path, ex.settings.estimator.order, comments, CsvLog::Open::replace);
   }
@@ -160,6 +161,11 @@ int run_run(const std::string& path, const std::string& csv_path) {
     return kExitFailure;
   }
   std::cout << to_json(summary).dump(2) << "\n";
+  if (summary.fault) {
+    std::cerr << "selftune run: " << summary.fault->reason << " fault at t = " << summary.fault->t << " s (sample "
+              << summary.fault->sample << "): " << summary.fault->detail << "\n";
+    return kExitFailure;
+  }
   return kExitOk;
 }
 
@@ -277,8 +283,10 @@ int cli_main(int argc, char** argv) {
   serve_args.options.web_dir = SELFTUNE_WEB_DIR;
   bool no_realtime = false;
   auto* serve = app.add_subcommand("serve", "Run the loop in real time and serve the API and dashboard");
-  serve->add_option("--driver", serve_args.options.driver, "sim (default) or comedi");
-  serve->add_option("--config", serve_args.config_path, "JSON settings: loop settings, \"plant\", \"comedi\"");
+  serve->add_option("--driver", serve_args.options.driver,
+                    "sim (default), comedi, or external (the child process of the config's plant.external)");
+  serve->add_option("--config", serve_args.config_path,
+                    "JSON settings: loop settings, \"plant\" (the simulator's, or {\"external\": {...}}), \"comedi\"");
   auto* period = serve->add_option("--period", serve_args.options.period_s, "Sample period, s (0.0005 .. 1)");
   serve->add_option("--bind", serve_args.options.bind, "Address to listen on (default 127.0.0.1)");
   serve->add_option("--port", serve_args.options.port, "Port (default 8080; 0 picks a free one)");
@@ -326,6 +334,9 @@ int cli_main(int argc, char** argv) {
     if (*model) return run_model(motor, model_Ts, model_json);
     if (*design) return run_design(design_model, zeta, wn, design_Ts, design_json_flag);
   } catch (const InputError& e) {
+    std::cerr << "selftune: " << e.what() << "\n";
+    return kExitBadInput;
+  } catch (const DriverError& e) {  // a plant that cannot start: a start-up refusal, like bad input
     std::cerr << "selftune: " << e.what() << "\n";
     return kExitBadInput;
   } catch (const std::exception& e) {

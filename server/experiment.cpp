@@ -3,6 +3,8 @@
 #include <algorithm>
 #include <cmath>
 
+#include "server/driver_factory.hpp"
+
 namespace selftune {
 
 using nlohmann::json;
@@ -22,7 +24,11 @@ Experiment parse_experiment(const json& document) {
     } else if (key == "duration") {
       ex.duration = get_number(value, key);
     } else if (key == "plant") {
-      ex.plant = parse_plant_patch(value, ex.plant, "plant.");
+      if (names_external_plant(value)) {
+        ex.external = parse_external_plant(value, "plant.");
+      } else {
+        ex.plant = parse_plant_patch(value, ex.plant, "plant.");
+      }
     } else if (key == "events") {
       if (!value.is_array()) throw InputError("events", "events must be an array");
       events = &value;
@@ -62,7 +68,11 @@ Experiment parse_experiment(const json& document) {
       ExperimentEvent event;
       event.t = t;
       event.source = body;
-      event.command = parse_command(body, running, &plant, SettingsScope::live, field + ".");
+      if (ex.external && body.contains("plant")) {
+        throw InputError(field + ".plant", field + ".plant: plant commands change the simulator, and this "
+                                           "experiment's plant is external (plant.external)");
+      }
+      event.command = parse_command(body, running, ex.external ? nullptr : &plant, SettingsScope::live, field + ".");
       running = event.command.loop.settings;
       if (event.command.plant) plant = *event.command.plant;
       ex.events.push_back(std::move(event));

@@ -1,13 +1,16 @@
 #pragma once
 // Experiment files (ARCHITECTURE.md "Experiment files"): initial settings for the loop and the
-// simulated plant, a duration and a schedule of commands.
+// plant (the simulator's settings, or an external child process), a duration and a schedule
+// of commands.
 
 #include <nlohmann/json.hpp>
 
+#include <optional>
 #include <string>
 #include <vector>
 
 #include "core/settings.hpp"
+#include "drivers/external/external_driver.hpp"
 #include "drivers/sim/sim_motor.hpp"
 #include "server/json_settings.hpp"
 
@@ -24,7 +27,9 @@ struct Experiment {
   std::string description;
   double duration = 40.0;  ///< s; samples n = 0 .. round(duration / Ts)
   LoopSettings settings;   ///< before the first event
-  SimPlantSettings plant;
+  SimPlantSettings plant;  ///< the simulator's; unused when `external` is set
+  /// "plant": {"external": {...}}: a child process is the plant (no plant commands then).
+  std::optional<ExternalPlantConfig> external;
   std::vector<ExperimentEvent> events;  ///< sorted by t, each validated against the state before it
 };
 

@@ -4,6 +4,7 @@
 #include <cmath>
 
 #include "core/loop.hpp"
+#include "server/batch_plant.hpp"
 #include "server/step_metrics.hpp"
 
 namespace selftune {
@@ -12,8 +13,11 @@ using nlohmann::json;
 
 namespace {
 
-std::vector<double> truth_for_order(const SimMotor& sim, int order) {
-  const DiscreteModel model = sim.true_model();
+/// The plant's true parameters, empty when they are unknown.
+std::vector<double> truth_for_order(const BatchPlant& plant, int order) {
+  const std::optional<DiscreteModel> known = plant.true_model();
+  if (!known) return {};
+  const DiscreteModel& model = *known;
   std::vector<double> truth;
   for (int k = 1; k <= order; ++k) truth.push_back(model.den[k]);
   for (int k = 1; k <= order; ++k) truth.push_back(model.num[k]);
@@ -37,20 +41,20 @@ double relative_parameter_error(const std::vector<double>& estimate, const std::
 }
 
 bool RunSummary::final_relative_error_below(double bound) const {
-  return relative_parameter_error(final_estimates, true_parameters, order) < bound;
+  return truth_known() && relative_parameter_error(final_estimates, true_parameters, order) < bound;
 }
 
 RunSummary run_experiment(const Experiment& ex, const std::function<void(const Sample&)>& on_sample) {
   const double Ts = ex.settings.sample_time;
   AnyLoop loop(ex.settings);
-  SimMotor sim(ex.plant, Ts);
+  const std::unique_ptr<BatchPlant> plant = make_batch_plant(ex);
   const int order = ex.settings.estimator.order;
   const auto last_n = static_cast<std::int64_t>(std::llround(ex.duration / Ts));
 
   RunSummary summary;
   summary.name = ex.name;
   summary.order = order;
-  std::vector<double> truth = truth_for_order(sim, order);
+  std::vector<double> truth = truth_for_order(*plant, order);
   StepTracker steps(ex.settings.setpoint, Ts);
 
   std::optional<IdentificationEpisode> episode;
@@ -76,6 +80,10 @@ RunSummary run_experiment(const Experiment& ex, const std::function<void(const S
   std::vector<double> estimate(2 * order);
   double last_error = 0.0;
   Sample s;
+  std::int64_t completed = 0;
+  auto fault = [&](std::int64_t n, const char* reason) {
+    summary.fault = RunFault{static_cast<double>(n) * Ts, n, reason, ""};
+  };
   for (std::int64_t n = 0; n <= last_n; ++n) {
     const double t = static_cast<double>(n) * Ts;
     bool plant_changed = false;
@@ -84,8 +92,8 @@ RunSummary run_experiment(const Experiment& ex, const std::function<void(const S
       const ParsedCommand& command = ex.events[next_event].command;
       loop.apply(command.loop);
       if (command.plant) {
-        sim.set_parameters(*command.plant);
-        truth = truth_for_order(sim, order);
+        plant->set_parameters(*command.plant);
+        truth = truth_for_order(*plant, order);
         plant_changed = true;
       }
       ++next_event;
@@ -98,10 +106,15 @@ RunSummary run_experiment(const Experiment& ex, const std::function<void(const S
       last_above_2 = kNever;
     }
 
-    s = loop.step(sim.read());
-    sim.write(s.u);
+    const Reading y = plant->measure();
+    if (y.status != IoStatus::ok || !std::isfinite(y.value)) {
+      fault(n, "sensor_read");
+      break;
+    }
+    s = loop.step(y.value);
+    const IoStatus written = plant->advance(s.u);
 
-    if (episode) {
+    if (episode && !truth.empty()) {
       for (int i = 0; i < 2 * order; ++i) estimate[i] = s.theta[i];
       last_error = relative_parameter_error(estimate, truth, order);
       if (!(last_error < 0.05)) last_above_5 = t;
@@ -114,11 +127,18 @@ RunSummary run_experiment(const Experiment& ex, const std::function<void(const S
     summary.max_p_trace = std::max(summary.max_p_trace, s.p_trace);
     for (int i = 0; i < 2 * order; ++i) summary.max_abs_estimate = std::max(summary.max_abs_estimate, std::abs(s.theta[i]));
     if (on_sample) on_sample(s);
+    completed = n + 1;
+    if (written != IoStatus::ok) {
+      fault(n, "actuator_write");
+      break;
+    }
   }
-  close_episode(static_cast<double>(last_n) * Ts, last_error);
+  const std::string fault_detail = plant->finish();
+  if (summary.fault) summary.fault->detail = fault_detail;
+  close_episode(static_cast<double>(std::max<std::int64_t>(completed - 1, 0)) * Ts, last_error);
   steps.finish();
 
-  summary.samples = last_n + 1;
+  summary.samples = completed;
   summary.final_estimates.assign(s.theta.begin(), s.theta.begin() + 2 * order);
   summary.true_parameters = truth;
   summary.steps = steps.steps();
@@ -131,11 +151,13 @@ json to_json(const RunSummary& s) {
   auto optional = [](const std::optional<double>& v) { return v ? json(*v) : json(nullptr); };
   json ident = json::array();
   for (const auto& e : s.identification) {
-    ident.push_back({{"t_start", e.t_start},
-                     {"t_end", e.t_end},
-                     {"within_5pct", optional(e.within_5pct)},
-                     {"within_2pct", optional(e.within_2pct)},
-                     {"final_relative_error", e.final_relative_error}});
+    json episode = {{"t_start", e.t_start}, {"t_end", e.t_end}};
+    if (s.truth_known()) {  // else there is nothing to measure the estimates against
+      episode["within_5pct"] = optional(e.within_5pct);
+      episode["within_2pct"] = optional(e.within_2pct);
+      episode["final_relative_error"] = e.final_relative_error;
+    }
+    ident.push_back(episode);
   }
   json steps = json::array();
   for (const auto& st : s.steps) {
@@ -158,21 +180,26 @@ json to_json(const RunSummary& s) {
     }
     return out;
   };
-  return {{"name", s.name},
-          {"samples", s.samples},
-          {"order", s.order},
-          {"final_estimates", named(s.final_estimates)},
-          {"true_parameters", named(s.true_parameters)},
-          {"final_relative_error", relative_parameter_error(s.final_estimates, s.true_parameters, s.order)},
-          {"converged_at", optional(s.converged_at)},
-          {"identification", ident},
-          {"steps", steps},
-          {"max_abs_u", s.max_abs_u},
-          {"saturated_samples", s.saturated_samples},
-          {"final_p_trace", s.final_p_trace},
-          {"max_p_trace", s.max_p_trace},
-          {"max_abs_estimate", s.max_abs_estimate},
-          {"final_mode", s.final_mode}};
+  json out = {{"name", s.name},
+             {"samples", s.samples},
+             {"order", s.order},
+             {"final_estimates", named(s.final_estimates)},
+             {"true_parameters", s.truth_known() ? named(s.true_parameters) : json(nullptr)},
+             {"final_relative_error", s.truth_known() ? json(relative_parameter_error(s.final_estimates, s.true_parameters, s.order))
+                                                      : json(nullptr)},
+             {"converged_at", optional(s.converged_at)},
+             {"identification", ident},
+             {"steps", steps},
+             {"max_abs_u", s.max_abs_u},
+             {"saturated_samples", s.saturated_samples},
+             {"final_p_trace", s.final_p_trace},
+             {"max_p_trace", s.max_p_trace},
+             {"max_abs_estimate", s.max_abs_estimate},
+             {"final_mode", s.final_mode}};
+  if (s.fault) {
+    out["fault"] = {{"t", s.fault->t}, {"sample", s.fault->sample}, {"reason", s.fault->reason}, {"detail", s.fault->detail}};
+  }
+  return out;
 }
 
 }  // namespace selftune

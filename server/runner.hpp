@@ -1,6 +1,7 @@
 #pragma once
-// The headless experiment runner: the same SelfTuningLoop on virtual time with the simulator,
-// as fast as the CPU allows, with a JSON summary of what happened.
+// The headless experiment runner: the same SelfTuningLoop on virtual time with the simulator
+// or an external plant (server/batch_plant.hpp), as fast as the CPU allows, with a JSON
+// summary of what happened.
 
 #include <nlohmann/json.hpp>
 
@@ -22,7 +23,15 @@ struct IdentificationEpisode {
   double t_end = 0.0;
   std::optional<double> within_5pct;  ///< s after t_start from which the largest relative error stays < 5 %
   std::optional<double> within_2pct;
-  double final_relative_error = 0.0;
+  double final_relative_error = 0.0;  ///< these three only when the true plant is known
+};
+
+/// A plant that failed to answer: the run ends there.
+struct RunFault {
+  double t = 0.0;            ///< s, the sample that failed
+  std::int64_t sample = 0;
+  std::string reason;        ///< "sensor_read" or "actuator_write", as the server names them
+  std::string detail;        ///< what the plant did ("... printed \"abc\": not a number")
 };
 
 struct RunSummary {
@@ -30,7 +39,9 @@ struct RunSummary {
   std::int64_t samples = 0;
   int order = 2;
   std::vector<double> final_estimates;  ///< [a1..aN, b1..bN]
-  std::vector<double> true_parameters;  ///< the exact ZOH model of the plant at the end, truncated to the order
+  /// The exact ZOH model of the plant at the end, truncated to the order; empty when the plant
+  /// is not the simulator (an external plant's true parameters are unknown).
+  std::vector<double> true_parameters;
   std::optional<double> converged_at;   ///< first time the supervisor reported convergence, s
   std::vector<IdentificationEpisode> identification;
   std::vector<StepFigures> steps;
@@ -40,8 +51,11 @@ struct RunSummary {
   double max_p_trace = 0.0;
   double max_abs_estimate = 0.0;
   std::string final_mode;
+  std::optional<RunFault> fault;  ///< set when the plant failed; `samples` counts those completed
 
-  /// The final estimate's relative_parameter_error against the true plant is below `bound`.
+  [[nodiscard]] bool truth_known() const { return !true_parameters.empty(); }
+  /// The final estimate's relative_parameter_error against the true plant is below `bound`
+  /// (false when the truth is unknown).
   [[nodiscard]] bool final_relative_error_below(double bound) const;
 };
 

@@ -196,8 +196,8 @@ int serve_main(ServeArgs args) {
     if (options.max_stream_clients < 1 || options.max_stream_clients > 1000) {
       throw InputError("--max-stream-clients", "--max-stream-clients must be in [1, 1000]");
     }
-    if (options.driver != "sim" && options.driver != "comedi") {
-      throw InputError("--driver", "--driver \"" + options.driver + "\" must be sim or comedi");
+    if (options.driver != "sim" && options.driver != "comedi" && options.driver != "external") {
+      throw InputError("--driver", "--driver \"" + options.driver + "\" must be sim, comedi or external");
     }
     http::Limits limits;
     limits.max_connections = fit_descriptors(std::max<std::size_t>(256, options.max_stream_clients + 64));
@@ -213,6 +213,14 @@ int serve_main(ServeArgs args) {
     json_detail::require_object(config, "--config");
     json plant_part = config.contains("plant") ? config["plant"] : json::object();
     json driver_part = config.contains(options.driver) ? config[options.driver] : json::object();
+    // An external plant is configured where an experiment names it, in "plant".
+    if (names_external_plant(plant_part) != (options.driver == "external")) {
+      throw InputError("plant.external", options.driver == "external"
+                                             ? "--driver external needs plant.external in --config: {\"plant\": "
+                                               "{\"external\": {\"command\": [\"python3\", \"my_plant.py\"]}}}"
+                                             : "plant.external needs --driver external");
+    }
+    if (options.driver == "external") driver_part = plant_part;
     json loop_part = config;
     for (const char* key : {"plant", "comedi", "sim"}) loop_part.erase(key);
     if (!args.period_given && loop_part.contains("sample_time")) {
@@ -225,7 +233,9 @@ int serve_main(ServeArgs args) {
                            detail::format_value(options.period_s) + " must be in [0.0005, 1] s");
     }
     loop_part["sample_time"] = options.period_s;
-    const bool hardware = options.driver != "sim";
+    // The first-run rules of a rig. Not for --driver external: its child may be a model or a
+    // bridge to a motor, which selftune cannot tell apart (docs/external-plant.md).
+    const bool hardware = options.driver == "comedi";
     LoopSettings settings = parse_settings_patch(loop_part, LoopSettings{}, SettingsScope::experiment);
     if (hardware) {
       // A rig starts at 0 V whatever the file says; the controllers wait for commissioning.

@@ -54,6 +54,11 @@ target_link_libraries(test_rig PRIVATE PkgConfig::HTTPLIB nlohmann_json::nlohman
 add_dependencies(test_rig selftune selftune-fakeboard)
 target_compile_definitions(test_rig PRIVATE SELFTUNE_FAKEBOARD_BINARY="$<TARGET_FILE:selftune-fakeboard>")
 
+# An external plant (a Python child process) in `selftune run` and `selftune serve`.
+selftune_test(test_external_plant SERIAL server/test_external_plant.cpp)
+target_link_libraries(test_external_plant PRIVATE selftune_app PkgConfig::HTTPLIB)
+add_dependencies(test_external_plant selftune)
+
 add_subdirectory(drivers)
 add_subdirectory(browser)
 if(EXISTS ${CMAKE_CURRENT_SOURCE_DIR}/fuzz/CMakeLists.txt)
