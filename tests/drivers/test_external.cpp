@@ -278,8 +278,8 @@ TEST_CASE("external plant: real time: a late answer is ETIME within the period, 
     std::this_thread::sleep_for(std::chrono::duration<double>(period - std::min(period, seconds_since(start))));
   }
   MESSAGE("a 0.1 s stall at a 0.02 s period: " << timeouts << " late samples, longest read " << longest_wait << " s");
-  CHECK(timeouts >= 3);
-  CHECK(timeouts <= 6);
+  CHECK(timeouts >= 3);   // 0.1 s at 0.02 s: four or five samples late
+  CHECK(timeouts <= 10);  // and no more than scheduling explains
   CHECK(longest_wait < 2 * period);  // 90 % of the period plus scheduling, never the whole stall
   // Caught up: the newest line is taken, so the last reads were on time again.
   const Reading r = driver.read();

@@ -281,7 +281,7 @@ TEST_CASE("serve --driver external: a late, dead or confused child is a sensor_r
     std::string error;  ///< the errno name, "" for none
   };
   const std::vector<Case> cases = {
-      {{"--fault", "sleep:0.5", "--after", "50"}, "io_error", "ETIME"},  // past the 0.02 s period
+      {{"--fault", "sleep:0.5", "--after", "50"}, "io_error", "ETIME"},  // ten periods
       {{"--fault", "exit", "--after", "50"}, "io_error", "EPIPE"},
       {{"--fault", "garbage", "--after", "50"}, "io_error", "EBADMSG"},
       {{"--fault", "nan", "--after", "50"}, "not_finite", ""},
@@ -289,7 +289,8 @@ TEST_CASE("serve --driver external: a late, dead or confused child is a sensor_r
   for (const auto& c : cases) {
     INFO(c.args[1]);
     const std::string dir = make_temp_dir("selftune-external-fault");
-    auto server = serve_external(dir, ideal_motor(c.args));
+    // 0.05 s: a loaded machine must not make an earlier sample late and fault it first.
+    auto server = serve_external(dir, ideal_motor(c.args), 0.05);
     auto client = server->client();
     const json state = wait_for_state(*client, [](const json& s) { return s["status"]["health"] == "fault"; }, 10);
     MESSAGE(c.args[1] << ": " << state["status"]["fault"].dump());
