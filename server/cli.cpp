@@ -22,7 +22,7 @@
 #include "core/polynomial.hpp"
 #include "core/pole_placement.hpp"
 #include "server/csv_log.hpp"
-#include "server/driver_factory.hpp"
+#include "server/external_plant_settings.hpp"
 #include "server/experiment.hpp"
 #include "server/runner.hpp"
 #include "server/serve.hpp"

@@ -3,7 +3,7 @@
 #include <algorithm>
 #include <cmath>
 
-#include "server/driver_factory.hpp"
+#include "server/external_plant_settings.hpp"
 
 namespace selftune {
 

@@ -16,6 +16,7 @@
 #include "server/cli.hpp"
 #include "server/commissioning_store.hpp"
 #include "server/driver_factory.hpp"
+#include "server/external_plant_settings.hpp"
 #include "server/http_api.hpp"
 #include "server/http_server.hpp"
 
