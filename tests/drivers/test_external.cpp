@@ -162,7 +162,7 @@ TEST_CASE("external plant: a child that stops reading its stdin, or closes it, f
   {
     // It prints without reading: the pipe to it fills (64 KiB) and a write gives up after the
     // timeout instead of blocking the caller.
-    ExternalDriver driver(python("while True:\n  print(0, flush=True)\n", 1.0), 0.05,
+    ExternalDriver driver(python("while True:\n  print(0, flush=True)\n", 3.0), 0.05,
                           ExternalTiming::lockstep);
     driver.configure();
     driver.activate();

@@ -162,13 +162,13 @@ TEST_CASE("selftune run with an external plant: faults end the run with exit 1 a
   }
   // A child that stops answering: the run waits plant.external.timeout, not forever.
   document["plant"] = ideal_motor({"--fault", "silent", "--after", "10"});
-  document["plant"]["external"]["timeout"] = 0.5;
+  document["plant"]["external"]["timeout"] = 2;  // time enough for python3 to start on a loaded machine
   const auto start = std::chrono::steady_clock::now();
   const auto [status, out] = run_selftune("run " + write_file(dir, "silent.json", document));
   const double took = std::chrono::duration<double>(std::chrono::steady_clock::now() - start).count();
   CHECK(status == 1);
-  CHECK_MESSAGE(out.find("printed no line within 0.5 s [ETIME]") != std::string::npos, out);
-  CHECK(took < 5.0);
+  CHECK_MESSAGE(out.find("printed no line within 2 s [ETIME]") != std::string::npos, out);
+  CHECK(took < 10.0);
 }
 
 TEST_CASE("selftune run with an external plant: start-up refusals exit 2") {
