@@ -35,8 +35,11 @@ add_library(selftune_fuzzed STATIC
   ${SELFTUNE_ROOT}/core/prbs.cpp
   ${SELFTUNE_ROOT}/core/settings.cpp
   ${SELFTUNE_ROOT}/drivers/sim/sim_motor.cpp
+  ${SELFTUNE_ROOT}/drivers/external/external_driver.cpp
   ${SELFTUNE_ROOT}/server/json_settings.cpp
   ${SELFTUNE_ROOT}/server/experiment.cpp
+  ${SELFTUNE_ROOT}/server/external_plant_settings.cpp
+  ${SELFTUNE_ROOT}/server/batch_plant.cpp
   ${SELFTUNE_ROOT}/server/runner.cpp)
 target_include_directories(selftune_fuzzed PUBLIC ${SELFTUNE_ROOT})
 target_compile_options(selftune_fuzzed PUBLIC -fsanitize=fuzzer-no-link)

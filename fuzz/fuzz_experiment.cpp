@@ -127,6 +127,14 @@ extern "C" int LLVMFuzzerTestOneInput(const std::uint8_t* data, std::size_t size
   } catch (const InputError&) {
     return 0;
   }
+  if (ex->external) {
+    // An external plant is a program to run: its settings are checked here, it is never started.
+    SELFTUNE_FUZZ_CHECK("model", !ex->external->validate().has_value(), "an accepted plant.external does not validate");
+    for (const auto& event : ex->events) {
+      SELFTUNE_FUZZ_CHECK("events", !event.command.plant, "a plant command accepted for an external plant");
+    }
+    return 0;
+  }
   check_accepted_settings(ex->settings, "experiment settings");
   check_accepted_plant(ex->plant, "experiment plant");
   check_model(document, *ex);
