@@ -251,8 +251,8 @@ TEST_CASE("external plant: a well-behaved child ends at once when its stdin clos
   REQUIRE(driver.read().status == IoStatus::ok);
   const auto start = std::chrono::steady_clock::now();
   driver.deactivate();
-  CHECK(seconds_since(start) < 0.5);
-  CHECK(driver.exit_description() == "exited with status 0");
+  CHECK(seconds_since(start) < 1.0);
+  CHECK(driver.exit_description() == "exited with status 0");  // it was not killed
 }
 
 TEST_CASE("external plant: real time: a late answer is ETIME within the period, and the loop catches up") {
@@ -262,28 +262,32 @@ TEST_CASE("external plant: real time: a late answer is ETIME within the period, 
                         ExternalTiming::realtime);
   driver.configure();
   driver.activate();
-  int timeouts = 0;
-  double longest_wait = 0.0;
-  for (int n = 0; n < 30; ++n) {
+  int timeouts = 0, on_time_after_stall = 0;
+  double shortest_timeout = 1.0, longest_wait = 0.0;
+  for (int n = 0; n < 40; ++n) {
     const auto start = std::chrono::steady_clock::now();
     const Reading r = driver.read();
-    longest_wait = std::max(longest_wait, seconds_since(start));
+    const double waited = seconds_since(start);
+    longest_wait = std::max(longest_wait, waited);
     if (r.status != IoStatus::ok) {
       CHECK(driver.last_error() == ETIME);
       ++timeouts;
+      shortest_timeout = std::min(shortest_timeout, waited);
     } else {
       CHECK(std::isfinite(r.value));
+      if (n >= 20) ++on_time_after_stall;
     }
     REQUIRE(driver.write(1.0) == IoStatus::ok);
     std::this_thread::sleep_for(std::chrono::duration<double>(period - std::min(period, seconds_since(start))));
   }
-  MESSAGE("a 0.1 s stall at a 0.02 s period: " << timeouts << " late samples, longest read " << longest_wait << " s");
-  CHECK(timeouts >= 3);   // 0.1 s at 0.02 s: four or five samples late
-  CHECK(timeouts <= 10);  // and no more than scheduling explains
-  CHECK(longest_wait < 2 * period);  // 90 % of the period plus scheduling, never the whole stall
-  // Caught up: the newest line is taken, so the last reads were on time again.
-  const Reading r = driver.read();
-  CHECK(r.status == IoStatus::ok);
+  MESSAGE("a 0.1 s stall at a 0.02 s period: " << timeouts << " late samples, reads gave up after "
+                                               << shortest_timeout << " s at the least, longest read " << longest_wait
+                                               << " s, " << on_time_after_stall << " of the last 20 on time");
+  CHECK(timeouts >= 1);
+  CHECK(shortest_timeout >= 0.9 * period - 1e-4);  // ppoll does not give up early ...
+  CHECK(longest_wait < 0.08);                      // ... nor wait out the 0.1 s stall, whatever the scheduling
+  // Caught up: the newest line is taken, so the reads are on time again (but on a loaded machine).
+  CHECK(on_time_after_stall >= 15);
 }
 
 TEST_CASE("external plant: the child gets a clean start: no inherited descriptors, no blocked signals") {

@@ -244,7 +244,7 @@ std::unique_ptr<ServerProcess> serve_external(const std::string& dir, const json
 
 }  // namespace
 
-TEST_CASE("serve --driver external: the Python motor is the plant in real time; simulator commands are refused") {
+TEST_CASE("serve --driver external: the Python motor is the plant in real time, simulator commands are refused") {
   const std::string dir = make_temp_dir("selftune-external-serve");
   auto server = serve_external(dir, ideal_motor());
   auto c = server->client();
