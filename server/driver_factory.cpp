@@ -5,6 +5,7 @@
 // comedilib.h defines unprefixed macros (AREF_*, CR_PACK, ...): keep it in this one file.
 #include "drivers/comedi/comedi_driver.hpp"
 #include "drivers/sim/sim_driver.hpp"
+#include "server/external_plant_settings.hpp"
 #include "server/json_settings.hpp"
 
 namespace selftune {
@@ -67,7 +68,10 @@ std::unique_ptr<Driver> make_driver(const std::string& name, const json& section
     return std::make_unique<SimDriver>(*plant, period_s);
   }
   if (name == "comedi") return std::make_unique<ComediDriver>(parse_comedi(section));
-  throw InputError("--driver", "--driver \"" + name + "\" must be sim or comedi");
+  if (name == "external") {
+    return std::make_unique<ExternalDriver>(parse_external_plant(section), period_s, ExternalTiming::realtime);
+  }
+  throw InputError("--driver", "--driver \"" + name + "\" must be sim, comedi or external");
 }
 
 }  // namespace selftune

@@ -12,7 +12,8 @@
 
 namespace selftune {
 
-/// "sim" (the plant settings are required) or "comedi". Throws InputError for bad settings.
+/// "sim" (the plant settings are required), "comedi" or "external" (`section` is then the
+/// config's "plant" section, {"external": {...}}). Throws InputError for bad settings.
 std::unique_ptr<Driver> make_driver(const std::string& name, const nlohmann::json& section,
                                     const std::optional<SimPlantSettings>& plant, double period_s);
 
