@@ -8,6 +8,8 @@
 //   deactivate() output at 0 V, stop                               (not real-time; never throws)
 // Destruction deactivates, so the output is left at 0 V whatever happens.
 
+#include <cstdint>
+#include <optional>
 #include <string>
 
 #include "core/error.hpp"
@@ -30,6 +32,28 @@ struct Reading {
   double value = 0.0;  ///< rad; meaningful only when status is ok
 };
 
+struct SimPlantSettings;
+
+/// Sensor faults the simulator can be told to produce, to test the server's fault handling.
+enum class SensorFault { none, read_error, nan, stuck, out_of_range };
+
+const char* to_string(SensorFault fault);
+std::optional<SensorFault> sensor_fault_from_string(const std::string& text);
+
+/// What a simulated plant offers beyond reads and writes, for the server's plant and inject
+/// commands and its missed deadlines: the loop reaches the simulator through this, never by
+/// knowing its class. All real-time safe.
+class PlantSimulation {
+ public:
+  virtual void set_plant(const SimPlantSettings& plant) = 0;
+  virtual void set_sensor_fault(SensorFault fault) = 0;
+  /// Real time passed without a sample: the plant moves on under the held voltage.
+  virtual void hold_for_periods(std::uint32_t periods) = 0;
+
+ protected:
+  ~PlantSimulation() = default;
+};
+
 class Driver {
  public:
   virtual ~Driver() = default;
@@ -49,6 +73,9 @@ class Driver {
   /// The system error (errno) behind the last read or write that failed, 0 if none is known:
   /// ETIME, EACCES, ENODEV tell a fault report more than io_error alone. Real-time safe.
   [[nodiscard]] virtual int last_error() const noexcept { return 0; }
+
+  /// The simulation behind this driver, or null for hardware (and for an external plant).
+  virtual PlantSimulation* simulation() { return nullptr; }
 
   /// "sim" or "comedi".
   [[nodiscard]] virtual std::string name() const = 0;

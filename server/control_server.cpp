@@ -33,8 +33,7 @@ ControlServer::ControlServer(const ServeOptions& options, const LoopSettings& se
                              std::optional<SimPlantSettings> plant, std::unique_ptr<Driver> driver)
     : options_(options),
       driver_(std::move(driver)),
-      rt_(std::make_unique<RealtimeLoop>(settings, *driver_, dynamic_cast<SimDriver*>(driver_.get()),
-                                         rt_options(options))),
+      rt_(std::make_unique<RealtimeLoop>(settings, *driver_, rt_options(options))),
       settings_(settings, std::move(plant), *rt_, options.require_commissioning),
       hub_(options.max_stream_clients, 200) {
   facts_.period_s = options.period_s;

@@ -45,8 +45,8 @@ timespec to_timespec(std::int64_t ns) {
 
 }  // namespace
 
-RealtimeLoop::RealtimeLoop(const LoopSettings& settings, Driver& driver, SimDriver* sim, const RtOptions& options)
-    : loop_(settings), driver_(driver), sim_(sim), options_(options), ring_(options.ring_capacity) {}
+RealtimeLoop::RealtimeLoop(const LoopSettings& settings, Driver& driver, const RtOptions& options)
+    : loop_(settings), driver_(driver), sim_(driver.simulation()), options_(options), ring_(options.ring_capacity) {}
 
 RealtimeLoop::~RealtimeLoop() { stop(); }
 

@@ -16,7 +16,8 @@
 #include "core/commissioning.hpp"
 #include "core/loop.hpp"
 #include "drivers/driver.hpp"
-#include "drivers/sim/sim_driver.hpp"
+#include "drivers/driver.hpp"
+#include "drivers/sim/sim_motor.hpp"
 #include "server/spsc_ring.hpp"
 
 namespace selftune {
@@ -88,8 +89,8 @@ struct RealtimeStatus {
 
 class RealtimeLoop {
  public:
-  /// `sim` is the driver again when it is the simulator (for plant commands), else null.
-  RealtimeLoop(const LoopSettings& settings, Driver& driver, SimDriver* sim, const RtOptions& options);
+  /// Plant and sensor-fault commands reach the driver's simulation(), if it has one.
+  RealtimeLoop(const LoopSettings& settings, Driver& driver, const RtOptions& options);
   ~RealtimeLoop();
   RealtimeLoop(const RealtimeLoop&) = delete;
   RealtimeLoop& operator=(const RealtimeLoop&) = delete;
@@ -130,7 +131,7 @@ class RealtimeLoop {
 
   AnyLoop loop_;
   Driver& driver_;
-  SimDriver* sim_;
+  PlantSimulation* sim_;  ///< driver_.simulation(): null on hardware
   RtOptions options_;
   SpscRing<LoopRecord> ring_;
 

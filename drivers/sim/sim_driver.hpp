@@ -10,13 +10,7 @@
 
 namespace selftune {
 
-/// Sensor faults the simulator can be told to produce, to test the server's fault handling.
-enum class SensorFault { none, read_error, nan, stuck, out_of_range };
-
-const char* to_string(SensorFault fault);
-std::optional<SensorFault> sensor_fault_from_string(const std::string& text);
-
-class SimDriver final : public Driver {
+class SimDriver final : public Driver, public PlantSimulation {
  public:
   SimDriver(const SimPlantSettings& plant, double sample_time) : motor_(plant, sample_time) {}
   ~SimDriver() override { deactivate(); }
@@ -51,7 +45,7 @@ class SimDriver final : public Driver {
     held_ = 0.0;
   }
   /// Real time passed without a sample (missed deadlines): the plant moves on under the held voltage.
-  void hold_for_periods(std::uint32_t periods) {
+  void hold_for_periods(std::uint32_t periods) override {
     for (std::uint32_t i = 0; i < periods; ++i) motor_.write(held_);
   }
 
@@ -59,10 +53,11 @@ class SimDriver final : public Driver {
   [[nodiscard]] std::string description() const override { return "built-in simulator (exact ZOH of the third-order motor)"; }
 
   /// Runtime plant change (recomputes the matrix exponential: fixed-size, no allocation).
-  void set_plant(const SimPlantSettings& plant) { motor_.set_parameters(plant); }
+  void set_plant(const SimPlantSettings& plant) override { motor_.set_parameters(plant); }
   [[nodiscard]] const SimMotor& motor() const { return motor_; }
   /// Real-time safe.
-  void set_sensor_fault(SensorFault fault) { sensor_fault_ = fault; }
+  void set_sensor_fault(SensorFault fault) override { sensor_fault_ = fault; }
+  PlantSimulation* simulation() override { return this; }
 
  private:
   SimMotor motor_;
