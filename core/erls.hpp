@@ -1,5 +1,5 @@
 #pragma once
-// Exponentially weighted recursive least squares, paper eq 7-11 (ALGORITHMS.md section 3),
+// Exponentially weighted recursive least squares, paper eq 7-11 (docs/algorithms.md section 3),
 // with the covariance-windup guards of section 3.
 
 #include <Eigen/Core>

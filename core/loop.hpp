@@ -1,5 +1,5 @@
 #pragma once
-// SelfTuningLoop: one sample of the whole algorithm (ALGORITHMS.md section 2): ERLS update,
+// SelfTuningLoop: one sample of the whole algorithm (docs/algorithms.md section 2): ERLS update,
 // supervisor, PD or pole-placement control law, PRBS, saturation with anti-windup.
 
 #include <Eigen/Core>

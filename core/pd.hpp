@@ -1,5 +1,5 @@
 #pragma once
-// Fixed digital PD controller, paper eq 14 (ALGORITHMS.md section 5).
+// Fixed digital PD controller, paper eq 14 (docs/algorithms.md section 5).
 
 #include <optional>
 #include <string>

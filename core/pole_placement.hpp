@@ -1,5 +1,5 @@
 #pragma once
-// Pole-placement PID, paper eq 15-22 as corrected in ALGORITHMS.md section 6, generalized to
+// Pole-placement PID, paper eq 15-22 as corrected in docs/algorithms.md section 6, generalized to
 // an ARX model of order N by the Sylvester (Diophantine) solve.
 
 #include <Eigen/Core>

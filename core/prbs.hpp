@@ -1,5 +1,5 @@
 #pragma once
-// Pseudo-random binary sequence from a maximal-length Fibonacci LFSR (ALGORITHMS.md section 4).
+// Pseudo-random binary sequence from a maximal-length Fibonacci LFSR (docs/algorithms.md section 4).
 
 #include <cstdint>
 #include <optional>

@@ -41,7 +41,7 @@ struct EstimatorSettings {
   ErlsConfig erls;
   /// theta(0) = [a1 .. aN, b1 .. bN]; only the first 2N entries are used.
   std::array<double, kMaxParams> theta0{};
-  /// Freeze the update when the input stops exciting the loop (ALGORITHMS.md section 3).
+  /// Freeze the update when the input stops exciting the loop (docs/algorithms.md section 3).
   bool freeze_on_low_excitation = true;
   /// RMS of the regressor's input increment u(n-1) - u(n-2) below which excitation counts as
   /// lost, V. 0 (the default) means a third of the PRBS amplitude, at least 0.01 V: the PRBS

@@ -108,7 +108,7 @@ TEST_CASE("covariance windup: exponential forgetting grows 1/lambda per sample u
   config.trace_bound_factor = 1e300;  // effectively unbounded
   Erls<4> unbounded(config);
   for (int i = 0; i < 1200; ++i) unbounded.update(phi, 1.0);  // 60 s at Ts = 0.05
-  CHECK(unbounded.covariance_trace() > 1e25);  // ALGORITHMS.md: about 1e28 within 60 s
+  CHECK(unbounded.covariance_trace() > 1e25);  // docs/algorithms.md: about 1e28 within 60 s
 }
 
 TEST_CASE("directional forgetting keeps P bounded without excitation and still converges") {

@@ -78,7 +78,7 @@ TEST_CASE("paper scenario matches the independent reference simulation sample by
       CHECK(std::abs(value - expected) <= relative * std::abs(expected) + 1e-12 * scale.at(name));
     }
   }
-  // The checkpoints of ALGORITHMS.md section 7.
+  // The checkpoints of docs/algorithms.md section 7.
   CHECK(samples[100].u == doctest::Approx(0.3000001).epsilon(1e-7));
   CHECK(samples[100].e == doctest::Approx(0.9999994).epsilon(1e-7));
 }
@@ -115,7 +115,7 @@ double convergence_time(const std::vector<Sample>& samples, const double (&truth
 
 }  // namespace
 
-TEST_CASE("paper scenario convergence times for delta = 1e-2, 1e-3, 1e-4 (ALGORITHMS.md table)") {
+TEST_CASE("paper scenario convergence times for delta = 1e-2, 1e-3, 1e-4 (docs/algorithms.md table)") {
   // The table's numbers are reproduced exactly against the paper's printed eq-13 parameters.
   const double eq13[4] = {-1.806, 0.8056, 0.04475, 0.043};
   const DiscreteModel m = zoh_transfer_function(MotorParams{}, 0.05);

@@ -1,4 +1,4 @@
-// ZOH discretization against the table in ALGORITHMS.md and an independent closed form.
+// ZOH discretization against the table in docs/algorithms.md and an independent closed form.
 #include <doctest/doctest.h>
 
 #include <complex>
@@ -81,7 +81,7 @@ void check_against_closed_form(const MotorParams& motor, double Ts) {
 
 }  // namespace
 
-TEST_CASE("ZOH of the paper motor matches the ALGORITHMS.md table") {
+TEST_CASE("ZOH of the paper motor matches the docs/algorithms.md table") {
   const DiscreteModel m = zoh_transfer_function(MotorParams{}, 0.05);
   CHECK(m.num[0] == 0.0);
   CHECK(m.num[1] == doctest::Approx(0.0447534977).epsilon(1e-9));

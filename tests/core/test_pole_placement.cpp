@@ -37,7 +37,7 @@ const std::array<double, 2> kEq13b = {0.04475, 0.043};
 
 }  // namespace
 
-TEST_CASE("reference design of ALGORITHMS.md: eq-13 model, zeta 1, wn 2") {
+TEST_CASE("reference design of docs/algorithms.md: eq-13 model, zeta 1, wn 2") {
   const auto d = desired_polynomial(1.0, 2.0, 0.05);
   const auto r = design_pole_placement<2>(kEq13a, kEq13b, d, 1e-9);
   REQUIRE(r.ok);

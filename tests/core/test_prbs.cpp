@@ -8,7 +8,7 @@
 
 using namespace selftune;
 
-TEST_CASE("5-bit PRBS: the first 31 bits of ALGORITHMS.md section 4") {
+TEST_CASE("5-bit PRBS: the first 31 bits of docs/algorithms.md section 4") {
   Prbs prbs;  // defaults: 5 bits, seed all ones, 0.3 V
   std::string bits;
   for (int i = 0; i < 31; ++i) {

@@ -97,7 +97,7 @@ TEST_CASE("windup-guard: ten minutes without excitation, with noise: bounded, an
   // Estimates stay near the truth: the noise floor of ARX with lambda = 0.95 at 1 mrad.
   CHECK(guarded.final_relative_error_below(0.15));
 
-  // The same run without the guards shows the failure they are for (ALGORITHMS.md section 3).
+  // The same run without the guards shows the failure they are for (docs/algorithms.md section 3).
   Experiment unguarded = ex;
   auto strip = [](LoopSettings& s) {
     s.estimator.freeze_on_low_excitation = false;
