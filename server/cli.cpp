@@ -156,18 +156,23 @@ json events_json(const Experiment& ex) {
 int run_replay(const std::string& log_path, const std::string& config_path, const std::string& csv_path) {
   const RecordedLog log = read_recorded_log(log_path);
   const json patch = config_path.empty() ? json::object() : read_json_file(config_path, "--config");
-  const ReplayResult result = replay_log(log, patch);
+  // The settings are checked before the output file is touched.
+  const LoopSettings settings = patch.empty() ? log.settings
+                                              : parse_settings_patch(patch, log.settings, SettingsScope::experiment);
+  std::unique_ptr<CsvLog> out;
   if (!csv_path.empty()) {
     const std::vector<std::string> comments = {std::string("selftune ") + SELFTUNE_VERSION + " replay " + log_path,
-                                               "settings: " + to_json(result.settings).dump(),
+                                               "settings: " + to_json(settings).dump(),
                                                "units: t s, r y rad, u prbs V, e rad; ident 0 off 1 updating 2 "
                                                "frozen 3 rejected 4 no response"};
-    CsvLog out(csv_path, result.settings.estimator.order, comments, CsvLog::Open::replace);
-    for (const Sample& s : result.samples) out.write(s);
-    if (out.close() != 0) {
-      std::cerr << "selftune replay: " << csv_path << ": " << out.error_text() << "\n";
-      return kExitFailure;
-    }
+    out = std::make_unique<CsvLog>(csv_path, settings.estimator.order, comments, CsvLog::Open::replace);
+  }
+  std::function<void(const Sample&)> on_sample;
+  if (out) on_sample = [&out](const Sample& s) { out->write(s); };
+  const ReplayResult result = replay_log(log, patch, on_sample);
+  if (out && out->close() != 0) {
+    std::cerr << "selftune replay: " << csv_path << ": " << out->error_text() << "\n";
+    return kExitFailure;
   }
   std::cout << to_json(result).dump(2) << "\n";
   return kExitOk;

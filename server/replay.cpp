@@ -66,6 +66,11 @@ RecordedLog read_recorded_log(const std::string& path) {
         log.settings = parse_settings_patch(settings, LoopSettings{}, SettingsScope::experiment, "settings.");
         have_settings = true;
       }
+      static constexpr std::string_view kPlant = "# plant: ";
+      if (line.starts_with(kPlant) && columns.empty()) {
+        const json plant = parse_json_text(line.substr(kPlant.size()), "plant");
+        if (plant.is_object() && !plant.contains("external")) log.plant = plant;
+      }
       static constexpr std::string_view kEvents = "# events: ";
       if (line.starts_with(kEvents) && columns.empty()) {
         log.events = parse_json_text(line.substr(kEvents.size()), "events");
@@ -111,9 +116,7 @@ RecordedLog read_recorded_log(const std::string& path) {
       throw InputError("log", where + " column ident: " + std::string(fields[ident_col]) + " is not 0, 1, 2, 3 or 4");
     }
     log.identified.push_back(ident != 0);
-    std::vector<double> theta;
-    for (const std::size_t col : theta_columns) theta.push_back(number(col));
-    log.theta.push_back(std::move(theta));
+    for (const std::size_t col : theta_columns) log.theta.push_back(number(col));
   }
   if (columns.empty()) throw InputError("log", path + " is not a selftune log: no header");
   if (log.y.empty()) throw InputError("log", path + " has no samples");
@@ -132,7 +135,8 @@ double fit_percent(const std::vector<double>& y, const std::vector<double>& yhat
   return 100.0 * (1.0 - std::sqrt(error) / std::sqrt(spread));
 }
 
-ReplayResult replay_log(const RecordedLog& log, const json& settings_patch) {
+ReplayResult replay_log(const RecordedLog& log, const json& settings_patch,
+                        const std::function<void(const Sample&)>& on_sample) {
   ReplayResult result;
   result.settings = settings_patch.empty()
                         ? log.settings
@@ -143,11 +147,13 @@ ReplayResult replay_log(const RecordedLog& log, const json& settings_patch) {
   }
   const int order = result.settings.estimator.order;
   const bool same_order = order == log.settings.estimator.order;
+  const int logged_order = log.settings.estimator.order;
   AnyLoop loop(result.settings);
-  result.samples.reserve(log.y.size());
   const double Ts = result.settings.sample_time;
   LoopSettings running = result.settings;
-  const SimPlantSettings plant;  // lets plant commands parse; the plant itself is the log
+  // The run's plant, so that its plant events parse as they did; the plant itself is the log.
+  SimPlantSettings plant = log.plant.is_object() ? parse_plant_patch(log.plant, SimPlantSettings{}, "log plant.")
+                                                 : SimPlantSettings{};
   std::size_t next_event = 0;
   for (std::size_t n = 0; n < log.y.size(); ++n) {
     // As the runner does: each event before the first sample at or after its time.
@@ -164,6 +170,7 @@ ReplayResult replay_log(const RecordedLog& log, const json& settings_patch) {
       const ParsedCommand command = parse_command(body, running, &plant, SettingsScope::live, "log " + field + ".");
       loop.apply(command.loop);
       running = command.loop.settings;
+      if (command.plant) plant = *command.plant;
       ++next_event;
     }
     Sample s = loop.replay(log.y[n], log.u[n], log.identified[n]);
@@ -171,15 +178,16 @@ ReplayResult replay_log(const RecordedLog& log, const json& settings_patch) {
     s.r = log.r[n];
     if (s.ident == IdentState::updating) ++result.identified_samples;
     if (same_order) {
+      const double* logged = &log.theta[n * 2 * logged_order];
       for (int k = 0; k < 2 * order; ++k) {
-        result.max_difference_from_log = std::max(result.max_difference_from_log, std::abs(s.theta[k] - log.theta[n][k]));
+        result.max_difference_from_log = std::max(result.max_difference_from_log, std::abs(s.theta[k] - logged[k]));
       }
     }
-    result.samples.push_back(s);
+    if (n + 1 == log.y.size()) result.final_estimates.assign(s.theta.begin(), s.theta.begin() + 2 * order);
+    if (on_sample) on_sample(s);
+    ++result.samples;
   }
-  const Sample& last = result.samples.back();
-  result.final_estimates.assign(last.theta.begin(), last.theta.begin() + 2 * order);
-  if (same_order) result.logged_final_estimates = log.theta.back();
+  if (same_order) result.logged_final_estimates.assign(log.theta.end() - 2 * logged_order, log.theta.end());
 
   // The final model against the whole log: one step ahead from the measured past, and simulated
   // from the recorded input alone (started from the first N measured outputs).
@@ -219,7 +227,7 @@ json to_json(const ReplayResult& r) {
     return out;
   };
   const auto number = [](double v) { return std::isfinite(v) ? json(v) : json(nullptr); };
-  return {{"samples", r.samples.size()},
+  return {{"samples", r.samples},
           {"identified_samples", r.identified_samples},
           {"estimator", to_json(r.settings)["estimator"]},
           {"final_estimates", named(r.final_estimates)},

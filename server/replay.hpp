@@ -4,6 +4,7 @@
 
 #include <nlohmann/json.hpp>
 
+#include <functional>
 #include <string>
 #include <vector>
 
@@ -19,8 +20,10 @@ struct RecordedLog {
   /// A server run's log has none: changes made while it ran are not recorded.
   nlohmann::json events = nlohmann::json::array();
   std::vector<double> t, r, y, u;  ///< r is 0 where the log has no r column
-  std::vector<bool> identified;             ///< ident column not 0 (off)
-  std::vector<std::vector<double>> theta;   ///< the logged estimates, [a1..aN, b1..bN] per row
+  std::vector<bool> identified;  ///< ident column not 0 (off)
+  std::vector<double> theta;     ///< the logged estimates, [a1..aN, b1..bN] row after row
+  /// From "# plant:": the simulator's settings the run started with (null for an external plant).
+  nlohmann::json plant;
 };
 
 /// Reads a log written by `selftune run --csv` or a server run. Throws InputError naming the
@@ -33,7 +36,7 @@ double fit_percent(const std::vector<double>& y, const std::vector<double>& yhat
 
 struct ReplayResult {
   LoopSettings settings;
-  std::vector<Sample> samples;
+  std::int64_t samples = 0;
   int identified_samples = 0;
   std::vector<double> final_estimates;  ///< [a1..aN, b1..bN]
   std::vector<double> logged_final_estimates;
@@ -46,7 +49,9 @@ struct ReplayResult {
 /// --config file; empty: the log's own), applying the log's events at their times as the run
 /// did (their plant changes aside: the plant is the log). Throws InputError for a patch that is
 /// not valid.
-ReplayResult replay_log(const RecordedLog& log, const nlohmann::json& settings_patch);
+/// `on_sample` sees every replayed sample (for --csv); none is kept, so an hour at 1 kHz fits.
+ReplayResult replay_log(const RecordedLog& log, const nlohmann::json& settings_patch,
+                        const std::function<void(const Sample&)>& on_sample = {});
 
 nlohmann::json to_json(const ReplayResult& result);
 

@@ -173,10 +173,13 @@ LogColumns read_y_u(const std::string& path) {
 }  // namespace
 
 TEST_CASE("selftune replay reproduces a run's estimates from its log, exactly, and other settings change them") {
-  for (const std::string name : {"paper-identification", "adaptive-step", "inertia-change", "long-run"}) {
+  // The last: a rig plant whose events change friction relative to the preset, valid only
+  // against the run's own plant (which replay reads from the log).
+  for (const std::string name : {"experiments/paper-identification", "experiments/adaptive-step",
+                                 "experiments/inertia-change", "experiments/long-run", "fuzz/corpus/experiment/rig-plant"}) {
     CAPTURE(name);
-    const std::string csv = temp_path("selftune_replay_" + name + ".csv");
-    const Result run = selftune("run " + std::string(SELFTUNE_SOURCE_DIR) + "/experiments/" + name + ".json --csv " + csv);
+    const std::string csv = temp_path("selftune_replay_" + std::filesystem::path(name).filename().string() + ".csv");
+    const Result run = selftune("run " + std::string(SELFTUNE_SOURCE_DIR) + "/" + name + ".json --csv " + csv);
     REQUIRE(run.status == 0);
     const json summary = json::parse(run.out);
     const Result replay = selftune("replay " + csv);
