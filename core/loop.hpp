@@ -45,6 +45,10 @@ class SelfTuningLoop {
     erls_.configure(settings.estimator.erls, theta0());
     prbs_.configure(settings.prbs.config);
     pd_.set_config(settings.pd);
+    if (settings.prbs.auto_amplitude) {
+      auto_amplitude_ = std::min({settings.prbs.config.amplitude, settings.prbs.max_amplitude, settings.voltage_limit});
+      prbs_.set_amplitude(auto_amplitude_);
+    }
   }
 
   /// Applies a validated command between samples: all of it or, if it tries to change the
@@ -64,6 +68,17 @@ class SelfTuningLoop {
     }
     // Each identification run starts the sequence from its seed, so runs are reproducible.
     if (next.prbs.enabled && !previous.prbs.enabled) prbs_.restart();
+
+    if (next.prbs.auto_amplitude && !previous.prbs.auto_amplitude) {
+      auto_amplitude_ = next.prbs.config.amplitude;
+      prbs_responding_ = false;
+    }
+    if (!next.prbs.auto_amplitude && previous.prbs.auto_amplitude) prbs_.set_amplitude(p1.amplitude);
+    if (next.prbs.enabled && !previous.prbs.enabled) reset_response_window();
+    if (next.prbs.auto_amplitude) {
+      auto_amplitude_ = std::min({auto_amplitude_, next.prbs.max_amplitude, next.voltage_limit});
+      prbs_.set_amplitude(auto_amplitude_);
+    }
 
     erls_.retune(next.estimator.erls, theta0());
     pd_.set_config(next.pd);
@@ -88,6 +103,7 @@ class SelfTuningLoop {
     const bool y_ok = std::isfinite(y);
     const bool identify = settings_.identification && y_ok && !hold_off;
 
+    track_prbs_response(y, prbs_past_);
     identify_sample(y, identify, s);
 
     // Redesign from the current estimate every sample; keep the last good controller.
@@ -149,6 +165,7 @@ class SelfTuningLoop {
     s.u_c = u_c;
     s.u = u;
     s.prbs = prbs;
+    prbs_past_ = prbs;
 
     shift(y_past_, y_ok ? y : y_past_[0]);
     shift(u_past_, u);
@@ -160,6 +177,8 @@ class SelfTuningLoop {
     for (int k = 0; k < N - 1; ++k) s.alpha[k] = controller_.alpha[k];
     s.T = controller_.T;
     s.p_trace = erls_.covariance_trace();
+    s.prbs_amplitude = prbs_.config().amplitude;
+    s.prbs_correlation = prbs_correlation_;
     ++n_;
     return s;
   }
@@ -177,8 +196,9 @@ class SelfTuningLoop {
   /// exactly as step() does it, then the recorded applied voltage u(n) into the histories in
   /// place of a computed one. `identify` is whether the recording identified at this sample; a
   /// start of identification restarts the excitation count, as switching it on does live.
+  /// `prbs` is the recorded PRBS part of u(n), for "amplitude": "auto"'s response test.
   /// Real-time safe, though it is meant for logs.
-  Sample replay(double y, double u, bool identify) {
+  Sample replay(double y, double u, bool identify, double prbs = 0.0) {
     Sample s;
     s.n = n_;
     s.t = static_cast<double>(n_) * settings_.sample_time;
@@ -189,11 +209,15 @@ class SelfTuningLoop {
     const bool y_ok = std::isfinite(y);
     if (identify && !replay_identifying_) low_excitation_count_ = 0;
     replay_identifying_ = identify;
+    track_prbs_response(y, prbs_past_);
     identify_sample(y, identify && y_ok, s);
+    prbs_past_ = std::isfinite(prbs) ? prbs : 0.0;
     shift(y_past_, y_ok ? y : y_past_[0]);
     shift(u_past_, std::isfinite(u) ? u : 0.0);
     for (int k = 0; k < kParams; ++k) s.theta[k] = erls_.theta()(k);
     s.p_trace = erls_.covariance_trace();
+    s.prbs_amplitude = prbs_.config().amplitude;
+    s.prbs_correlation = prbs_correlation_;
     s.converged = converged_;
     ++n_;
     return s;
@@ -232,12 +256,17 @@ class SelfTuningLoop {
       const EstimatorSettings& est = settings_.estimator;
       const bool frozen_before = low_excitation_count_ >= est.freeze_after;
       const double base = est.excitation_threshold > 0.0 ? est.excitation_threshold
-                                                         : std::max(settings_.prbs.config.amplitude / 3.0, 0.01);
+                                                         : std::max(prbs_.config().amplitude / 3.0, 0.01);
       const double threshold = base * (frozen_before ? est.resume_factor : 1.0);
       const bool low = s.excitation < threshold;
       const bool unresponsive = est.freeze_on_no_response && s.response < (frozen_before ? 0.2 : -0.15);
       low_excitation_count_ = (low || unresponsive) ? std::min(low_excitation_count_ + 1, est.freeze_after) : 0;
       const Vector phi = arx_regressor<N>(y_past_, u_past_);
+      if (awaiting_prbs_response()) {  // a model of a motor the PRBS does not move is noise
+        s.ident = IdentState::no_response;
+        s.e = y - erls_.theta().dot(phi);
+        return;
+      }
       const bool freeze = (est.freeze_on_low_excitation && low) || unresponsive;
       if (freeze && low_excitation_count_ >= est.freeze_after) {
         s.ident = low && est.freeze_on_low_excitation ? IdentState::frozen : IdentState::no_response;
@@ -248,6 +277,41 @@ class SelfTuningLoop {
         s.e = erls_.prediction_error();
         if (result == ErlsResult::updated) track_convergence();
       }
+    }
+  }
+
+  /// "amplitude": "auto" is raising the amplitude and the output has not responded yet.
+  [[nodiscard]] bool awaiting_prbs_response() const {
+    return settings_.prbs.enabled && settings_.prbs.auto_amplitude && !prbs_responding_;
+  }
+
+  void reset_response_window() {
+    response_count_ = 0;
+    response_sum_xy_ = 0.0;
+    response_sum_yy_ = 0.0;
+  }
+
+  /// The auto amplitude's response test (docs/algorithms.md section 4): over windows of two
+  /// PRBS periods, the correlation of dy(n) with the sign of the PRBS applied at n-1. A motor
+  /// that moves follows the PRBS through its mechanical lag; sensor noise does not. A window
+  /// without response raises the amplitude a step.
+  void track_prbs_response(double y, double prbs_before) {
+    if (!settings_.prbs.enabled || prbs_before == 0.0 || !std::isfinite(y)) return;
+    const double dy = y - y_past_[0];
+    response_sum_xy_ += prbs_before > 0.0 ? dy : -dy;
+    response_sum_yy_ += dy * dy;
+    const int window = 2 * static_cast<int>(prbs_.period_bits()) * settings_.prbs.config.divider;
+    if (++response_count_ < window) return;
+    prbs_correlation_ =
+        response_sum_yy_ > 0.0 ? response_sum_xy_ / std::sqrt(response_sum_yy_ * response_count_) : 0.0;
+    reset_response_window();
+    if (!settings_.prbs.auto_amplitude) return;
+    prbs_responding_ = prbs_correlation_ >= (prbs_responding_ ? PrbsSettings::kStalledCorrelation
+                                                              : PrbsSettings::kRespondingCorrelation);
+    if (!prbs_responding_) {
+      auto_amplitude_ = std::min({auto_amplitude_ * PrbsSettings::kAutoAmplitudeStep, settings_.prbs.max_amplitude,
+                                  settings_.voltage_limit});
+      prbs_.set_amplitude(auto_amplitude_);
     }
   }
 
@@ -314,6 +378,14 @@ class SelfTuningLoop {
   std::array<double, N> u_c_past_{};  ///< controller output, saturated, (n-1) ..
   std::array<double, N> err_past_{};  ///< r - y at (n-1) ..
 
+  double prbs_past_ = 0.0;  ///< the PRBS part of u(n-1), V
+  double auto_amplitude_ = 0.0;
+  bool prbs_responding_ = false;
+  int response_count_ = 0;
+  double response_sum_xy_ = 0.0;
+  double response_sum_yy_ = 0.0;
+  double prbs_correlation_ = 0.0;
+
   double excitation_ms_ = 0.0;
   int low_excitation_count_ = 0;
   double response_ = 0.0;  ///< exponential average of the increments' agreement
@@ -337,8 +409,8 @@ class AnyLoop {
   Sample step(double y, bool hold_off = false) {
     return std::visit([y, hold_off](auto& loop) { return loop.step(y, hold_off); }, loop_);
   }
-  Sample replay(double y, double u, bool identify) {
-    return std::visit([=](auto& loop) { return loop.replay(y, u, identify); }, loop_);
+  Sample replay(double y, double u, bool identify, double prbs = 0.0) {
+    return std::visit([=](auto& loop) { return loop.replay(y, u, identify, prbs); }, loop_);
   }
   /// Real-time safe.
   bool apply(const LoopCommand& command) {

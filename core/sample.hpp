@@ -49,6 +49,10 @@ struct Sample {
   /// change at all.
   double response = 0.0;
   double rcond = 0.0;          ///< conditioning of the latest design
+  double prbs_amplitude = 0.0; ///< the PRBS amplitude in use, V (raised by "amplitude": "auto")
+  /// Correlation of the output's increment with the PRBS's sign one sample before, over the
+  /// last full window of two PRBS periods (PrbsSettings::auto_amplitude); 0 before one.
+  double prbs_correlation = 0.0;
 };
 
 }  // namespace selftune

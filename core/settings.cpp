@@ -96,6 +96,7 @@ std::optional<ValidationError> LoopSettings::validate() const {
   if (auto e = check_int("estimator.response_window", estimator.response_window, 1, 1000000)) return e;
 
   if (auto e = prbs.config.validate("prbs.")) return e;
+  if (auto e = detail::check_range("prbs.max_amplitude", prbs.max_amplitude, 0.0, 1e3, false, true)) return e;
   if (auto e = pd.validate("pd.")) return e;
   if (auto e = pole_placement.validate(sample_time, "pole_placement.")) return e;
 

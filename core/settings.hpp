@@ -77,6 +77,20 @@ struct EstimatorSettings {
 struct PrbsSettings {
   bool enabled = false;
   PrbsConfig config;
+  /// `"amplitude": "auto"`: start from config.amplitude and raise it by kAutoAmplitudeStep each
+  /// window in which the output does not respond to the PRBS (docs/algorithms.md section 4), up
+  /// to max_amplitude and the voltage limit; identification holds (ident no_response) until it
+  /// does. A motor with static friction or a dead zone does not move below its break-away voltage.
+  bool auto_amplitude = false;
+  double max_amplitude = 3.0;  ///< V, the most "auto" may raise the amplitude to
+  static constexpr double kAutoAmplitudeStep = 1.5;
+  /// The output responds when the correlation of its increment dy(n) with the sign of the
+  /// PRBS at n-1, over a window of two PRBS periods, reaches kRespondingCorrelation, and has
+  /// stopped responding when it falls below kStalledCorrelation. Measured on the lab-servo
+  /// preset under the PD (tests/server/test_scenarios.cpp): 0.46-0.53 while the PRBS moves the
+  /// motor, -0.19 to 0.27 while it does not (white noise alone would give +-0.13, 1/sqrt(62)).
+  static constexpr double kRespondingCorrelation = 0.35;
+  static constexpr double kStalledCorrelation = 0.2;
 };
 
 /// When identification counts as converged (for mode auto and the status).

@@ -180,7 +180,19 @@ void read_prbs(const json& j, PrbsSettings& s, const std::string& prefix) {
   read_object(j, prefix,
               {{"enabled", bool_into(s.enabled)},
                {"bits", int_into(s.config.bits)},
-               {"amplitude", number_into(s.config.amplitude)},
+               {"amplitude",
+                [&](const json& v, const std::string& f) {
+                  if (v.is_string()) {
+                    if (v.get<std::string>() != "auto") {
+                      throw InputError(f, f + " \"" + v.get<std::string>() + "\" must be a number of volts or \"auto\"");
+                    }
+                    s.auto_amplitude = true;  // starts from the amplitude set before
+                  } else {
+                    s.config.amplitude = get_number(v, f);
+                    s.auto_amplitude = false;
+                  }
+                }},
+               {"max_amplitude", number_into(s.max_amplitude)},
                {"seed",
                 [&](const json& v, const std::string& f) {
                   const int seed = get_int(v, f);
@@ -537,7 +549,8 @@ json to_json(const LoopSettings& s) {
       {"prbs",
        {{"enabled", s.prbs.enabled},
         {"bits", s.prbs.config.bits},
-        {"amplitude", s.prbs.config.amplitude},
+        {"amplitude", s.prbs.auto_amplitude ? json("auto") : json(s.prbs.config.amplitude)},
+        {"max_amplitude", s.prbs.max_amplitude},
         {"seed", s.prbs.config.seed},
         {"divider", s.prbs.config.divider}}},
       {"pd", {{"kp", s.pd.kp}, {"kd", s.pd.kd}, {"alpha", s.pd.alpha}}},

@@ -48,7 +48,7 @@ RecordedLog read_recorded_log(const std::string& path) {
   std::map<std::string, std::size_t> index;
   std::vector<std::size_t> theta_columns;
   std::size_t y_col = 0, u_col = 0, t_col = 0, ident_col = 0;
-  std::optional<std::size_t> r_col;
+  std::optional<std::size_t> r_col, prbs_col;
   std::string line;
   std::size_t line_number = 0;
   while (std::getline(in, line)) {
@@ -90,6 +90,7 @@ RecordedLog read_recorded_log(const std::string& path) {
       u_col = index["u"];
       ident_col = index["ident"];
       if (index.contains("r")) r_col = index["r"];
+      if (index.contains("prbs")) prbs_col = index["prbs"];
       const int order = log.settings.estimator.order;
       for (const char part : {'a', 'b'}) {
         for (int k = 1; k <= order; ++k) {
@@ -109,6 +110,7 @@ RecordedLog read_recorded_log(const std::string& path) {
     const auto number = [&](std::size_t col) { return parse_number(fields[col], where + " column " + columns[col]); };
     log.t.push_back(number(t_col));
     log.r.push_back(r_col ? number(*r_col) : 0.0);
+    if (prbs_col) log.prbs.push_back(number(*prbs_col));
     log.y.push_back(number(y_col));
     log.u.push_back(number(u_col));
     const double ident = number(ident_col);
@@ -173,7 +175,7 @@ ReplayResult replay_log(const RecordedLog& log, const json& settings_patch,
       if (command.plant) plant = *command.plant;
       ++next_event;
     }
-    Sample s = loop.replay(log.y[n], log.u[n], log.identified[n]);
+    Sample s = loop.replay(log.y[n], log.u[n], log.identified[n], log.prbs.empty() ? 0.0 : log.prbs[n]);
     s.t = log.t[n];
     s.r = log.r[n];
     if (s.ident == IdentState::updating) ++result.identified_samples;

@@ -20,6 +20,7 @@ struct RecordedLog {
   /// A server run's log has none: changes made while it ran are not recorded.
   nlohmann::json events = nlohmann::json::array();
   std::vector<double> t, r, y, u;  ///< r is 0 where the log has no r column
+  std::vector<double> prbs;  ///< the PRBS part of u; empty where the log has no prbs column
   std::vector<bool> identified;  ///< ident column not 0 (off)
   std::vector<double> theta;     ///< the logged estimates, [a1..aN, b1..bN] row after row
   /// From "# plant:": the simulator's settings the run started with (null for an external plant).

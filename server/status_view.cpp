@@ -131,6 +131,8 @@ json sample_json(const Sample& s) {
           {"controller", controller},
           {"p_trace", json_number(s.p_trace)},
           {"excitation", json_number(s.excitation)},
+          {"prbs_amplitude", json_number(s.prbs_amplitude)},
+          {"prbs_correlation", json_number(s.prbs_correlation)},
           {"rcond", json_number(s.rcond)}};
 }
 

@@ -60,6 +60,20 @@ TEST_CASE("valid commands change exactly what they name") {
   CHECK(c.loop.settings.voltage_limit == 5.0);
 }
 
+TEST_CASE("prbs.amplitude \"auto\" starts from the amplitude set before, and a number turns it off") {
+  const LoopSettings base;
+  const LoopSettings with_auto =
+      parse_settings_patch({{"prbs", {{"amplitude", "auto"}, {"max_amplitude", 2.5}}}}, base, SettingsScope::live, "");
+  CHECK(with_auto.prbs.auto_amplitude);
+  CHECK(with_auto.prbs.config.amplitude == base.prbs.config.amplitude);
+  CHECK(with_auto.prbs.max_amplitude == 2.5);
+  CHECK(to_json(with_auto)["prbs"]["amplitude"] == "auto");
+  const LoopSettings fixed = parse_settings_patch({{"prbs", {{"amplitude", 0.7}}}}, with_auto, SettingsScope::live, "");
+  CHECK_FALSE(fixed.prbs.auto_amplitude);
+  CHECK(fixed.prbs.config.amplitude == 0.7);
+  CHECK(to_json(fixed)["prbs"]["amplitude"] == 0.7);
+}
+
 TEST_CASE("every field rejects out-of-range values, naming the field") {
   CHECK(refused({{"estimator", {{"lambda", 2}}}}, "estimator.lambda") == "estimator.lambda 2 must be in (0, 1]");
   refused({{"estimator", {{"lambda", 0}}}}, "estimator.lambda");
@@ -79,6 +93,10 @@ TEST_CASE("every field rejects out-of-range values, naming the field") {
   refused({{"prbs", {{"seed", 40}}}}, "prbs.seed");
   refused({{"prbs", {{"seed", -1}}}}, "prbs.seed");
   refused({{"prbs", {{"divider", 0}}}}, "prbs.divider");
+  CHECK(refused({{"prbs", {{"amplitude", "loud"}}}}, "prbs.amplitude") ==
+        "prbs.amplitude \"loud\" must be a number of volts or \"auto\"");
+  refused({{"prbs", {{"max_amplitude", 0}}}}, "prbs.max_amplitude");
+  refused({{"prbs", {{"max_amplitude", "auto"}}}}, "prbs.max_amplitude");
   refused({{"prbs", {{"enabled", "yes"}}}}, "prbs.enabled");
   refused({{"pd", {{"alpha", 1}}}}, "pd.alpha");
   refused({{"pd", {{"kp", 1e5}}}}, "pd.kp");

@@ -220,3 +220,54 @@ TEST_CASE("the response measure: -0.27 for white noise alone, near +1 for smooth
   CHECK(mean_noise == doctest::Approx((1.0 - std::sqrt(0.75)) / -0.5).epsilon(0.05));
   CHECK(mean_moving > 0.9);  // -1 for a few samples at each turn of the sine
 }
+
+TEST_CASE("lab-servo-adaptive-step: the auto PRBS amplitude finds the break-away, then auto hands over within 30 s") {
+  // The preset breaks away at 0.505 V (docs/simulator.md); the paper's 0.3 V PRBS does not move it.
+  constexpr double kBreakAway = 0.505;
+  for (std::uint64_t seed = 1; seed <= 10; ++seed) {
+    CAPTURE(seed);
+    Experiment ex = shipped("lab-servo-adaptive-step");
+    ex.plant.seed = seed;
+    std::optional<double> first_update_amplitude, first_update_y, handover;
+    int held_before_update = 0;
+    double max_amplitude = 0.0;
+    const RunSummary s = run_experiment(ex, [&](const Sample& x) {
+      max_amplitude = std::max(max_amplitude, x.prbs_amplitude);
+      if (x.ident == IdentState::updating && !first_update_amplitude) {
+        first_update_amplitude = x.prbs_amplitude;
+        first_update_y = x.y;
+      }
+      if (x.ident == IdentState::no_response && !first_update_amplitude) ++held_before_update;
+      if (x.active == ActiveController::adaptive && !handover) handover = x.t;
+    });
+    REQUIRE(first_update_amplitude);
+    // Raised from 0.3 V at least once, and nothing is fitted before the motor moves (the PD's
+    // own output adds to the PRBS, so it may move just below the break-away voltage).
+    CHECK(*first_update_amplitude > 0.3);
+    CHECK(std::abs(*first_update_y) > 0.05);
+    CHECK(*first_update_amplitude < 1.5 * 1.5 * kBreakAway);  // and the amplitude stops rising once it moves
+    CHECK(held_before_update > 60);  // at least the first window: 0.3 V does not move it
+    CHECK(max_amplitude <= ex.settings.prbs.max_amplitude);
+    REQUIRE(handover);
+    CHECK(*handover <= 30.0);
+    REQUIRE(s.steps.size() == 3);
+    for (std::size_t i = 1; i < s.steps.size(); ++i) CHECK(s.steps[i].overshoot_pct <= 5.0);
+    REQUIRE(s.steps[1].settling_time);
+    CHECK(*s.steps[1].settling_time <= 3.0);  // 0.5 -> 1.5 rad; the way back may stick and hunt (issue 10)
+  }
+}
+
+TEST_CASE("the same lab servo with the paper's fixed 0.3 V PRBS: nothing moves, so nothing is identified") {
+  Experiment ex = shipped("lab-servo-adaptive-step");
+  ex.events[0].command.loop.settings.prbs.auto_amplitude = false;
+  ex.events[0].command.loop.settings.prbs.config.amplitude = 0.3;
+  double y_min = INFINITY, y_max = -INFINITY;
+  run_experiment(ex, [&](const Sample& x) {
+    if (x.t > 5.0 && x.t < 25.0) {
+      y_min = std::min(y_min, x.y);
+      y_max = std::max(y_max, x.y);
+    }
+    if (x.t < 25.0) CHECK(x.prbs_amplitude == 0.3);
+  });
+  CHECK(y_max - y_min < 0.02);  // within noise and one slip: the PRBS alone does not move it
+}
