@@ -56,11 +56,14 @@ void Publisher::round(std::vector<LoopRecord>& batch) {
   // A fault latches a STOP: clearing the fault must not restart the motor by itself. Latched
   // before the state shows the fault, so that no reader sees one without the other.
   for (const auto& r : batch) {
-    if (r.health == LoopHealth::fault && last_health_ != LoopHealth::fault) {
+    if (r.faults_entered != last_faults_entered_) {
       parts_.settings.stop(std::string("fault: ") + to_string(r.fault));
+      last_faults_entered_ = r.faults_entered;
     }
-    last_health_ = r.health;
   }
+  const LoopRecord& newest = batch.back();
+  parts_.settings.set_fault(newest.health == LoopHealth::fault ? std::optional<std::string>(to_string(newest.fault))
+                                                               : std::nullopt);
   parts_.status.update(batch);
   parts_.runs.observe(batch, parts_.settings.snapshot());
   parts_.commissioning.observe(batch);

@@ -61,7 +61,7 @@ class Publisher {
   std::atomic<std::uint64_t> errors_{0};
   std::string last_status_;
   std::uint64_t last_applied_ = 0;
-  LoopHealth last_health_ = LoopHealth::running;
+  std::uint32_t last_faults_entered_ = 0;
 };
 
 }  // namespace selftune

@@ -217,6 +217,7 @@ void RealtimeLoop::drain_commands() {
 
 void RealtimeLoop::enter_fault(FaultReason reason, IoStatus io, int error) {
   if (health_ == LoopHealth::fault) return;  // keep the first reason
+  ++faults_entered_;
   health_ = LoopHealth::fault;
   fault_ = reason;
   fault_io_ = io;
@@ -308,6 +309,7 @@ void RealtimeLoop::run() {
     record.fault = fault_;
     record.io = fault_io_;
     record.io_errno = fault_errno_;
+    record.faults_entered = faults_entered_;
     if (!ring_.push(record)) dropped_records_.fetch_add(1, std::memory_order_relaxed);
   }
   driver_.write(0.0);

@@ -65,6 +65,9 @@ struct LoopRecord {
   IoStatus io = IoStatus::ok;  ///< the driver status behind a sensor or actuator fault
   int io_errno = 0;            ///< and the system error behind it, when the driver knows it
   CommissioningResult commissioning;  ///< the check's state: running, or the last verdict
+  /// Faults entered since the loop started: a fault that comes back in the very sample its
+  /// clear_fault was applied never shows a running record, yet is a new fault to latch.
+  std::uint32_t faults_entered = 0;
 };
 
 struct RtOptions {
@@ -156,6 +159,7 @@ class RealtimeLoop {
   FaultReason fault_ = FaultReason::none;
   IoStatus fault_io_ = IoStatus::ok;
   int fault_errno_ = 0;
+  std::uint32_t faults_entered_ = 0;
   int consecutive_overruns_ = 0;
   double last_y_ = NAN;       ///< the last good reading, for the jump and stuck checks
   std::int64_t stuck_samples_ = 0;

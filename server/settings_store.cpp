@@ -114,6 +114,10 @@ SettingsStore::Parsed SettingsStore::parse_locked(const json& body, Scope scope,
   }
   out.rt.loop.settings = out.result.settings;
   const Mode mode = out.result.settings.mode;
+  if (out.resume && fault_ && !out.rt.clear_fault) {
+    throw BusyError("resume refused: the loop is in fault (" + *fault_ +
+                    "); clear it in the same command, [{\"clear_fault\": true}, {\"resume\": true}], or first");
+  }
   const bool latched = (current_.stopped && !out.resume) || out.stop;
   if (latched && (mode != Mode::off || out.rt.start_commissioning)) {
     const std::string by = current_.stopped ? current_.stopped->by + " at " + current_.stopped->at : "this command";
@@ -173,6 +177,11 @@ SettingsStore::Submitted SettingsStore::stop(const std::string& by) {
   const std::uint64_t seq = queue_locked(parsed);
   if (!was_stopped) current_.stopped = Stopped{by, iso_now()};
   return {seq, current_};
+}
+
+void SettingsStore::set_fault(std::optional<std::string> reason) {
+  std::lock_guard lock(mutex_);
+  fault_ = std::move(reason);
 }
 
 void SettingsStore::set_commissioned(bool passed) {

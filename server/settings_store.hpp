@@ -77,6 +77,10 @@ class SettingsStore {
 
   [[nodiscard]] Snapshot snapshot() const;
   void set_commissioned(bool passed);
+  /// The loop's fault as last published (nullopt: none). While there is one, a resume is
+  /// refused unless the same command clears the fault: a STOP released under a fault would let
+  /// a later clear_fault start the motor by itself.
+  void set_fault(std::optional<std::string> reason);
   [[nodiscard]] bool commissioned() const;
   [[nodiscard]] bool requires_commissioning() const { return require_commissioning_; }
   [[nodiscard]] std::uint64_t last_submitted() const;
@@ -105,6 +109,7 @@ class SettingsStore {
   const bool require_commissioning_;
   mutable std::mutex mutex_;
   bool commissioned_ = false;
+  std::optional<std::string> fault_;
   Snapshot current_;
   std::uint64_t next_seq_ = 1;
   std::uint64_t applied_seq_ = 0;

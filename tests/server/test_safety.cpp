@@ -839,3 +839,39 @@ TEST_CASE("a sample_time in --config keeps to the --period range") {
     CHECK(out.find("sample_time") != std::string::npos);
   }
 }
+
+TEST_CASE("a fault that persists through clear_fault latches STOP again, and no resume is taken under a fault") {
+  // Found by an adversarial session: clear_fault re-faulted within its own sample, the STOP was
+  // not latched again, a resume and a mode were accepted under the fault, and a later
+  // clear_fault started the motor with nobody asking.
+  ServerProcess server({"--period", "0.01", "--no-realtime"});
+  auto c = server.client();
+  REQUIRE(c->Post("/api/commands", R"({"mode": "pd", "setpoint": 1})", "application/json")->status == 200);
+  REQUIRE(c->Post("/api/commands", R"({"inject": {"sensor": "read_error"}})", "application/json")->status == 200);
+  wait_for_state(*c, [](const json& s) { return s["status"]["health"] == "fault" && s["stopped"] != nullptr; }, 3);
+  REQUIRE(c->Post("/api/commands", R"({"clear_fault": true})", "application/json")->status == 200);
+  std::this_thread::sleep_for(std::chrono::milliseconds(200));
+  json state = get_json(*c, "/api/state");
+  CHECK(state["status"]["health"] == "fault");  // the sensor still fails
+  CHECK(state["stopped"] != nullptr);
+  auto resume = c->Post("/api/commands", R"({"resume": true})", "application/json");
+  CHECK(resume->status == 409);
+  CHECK(resume->body.find("resume refused: the loop is in fault (sensor_read)") != std::string::npos);
+  CHECK(c->Post("/api/commands", R"([{"resume": true}, {"mode": "pd"}])", "application/json")->status == 409);
+  // Cleared and resumed in one command while the cause persists: the fault comes back and latches again.
+  REQUIRE(c->Post("/api/commands", R"([{"clear_fault": true}, {"resume": true}, {"mode": "pd"}])", "application/json")->status ==
+          200);
+  state = wait_for_state(*c, [](const json& s) { return s["stopped"] != nullptr && s["settings"]["mode"] == "off"; }, 3);
+  CHECK(state["status"]["health"] == "fault");
+  CHECK(state["sample"]["u"] == 0.0);
+  // The cause goes; clearing the fault alone does not start the motor.
+  REQUIRE(c->Post("/api/commands", R"([{"inject": {"sensor": "none"}}, {"clear_fault": true}])", "application/json")->status ==
+          200);
+  state = wait_for_state(*c, [](const json& s) { return s["status"]["health"] == "running"; }, 3);
+  std::this_thread::sleep_for(std::chrono::milliseconds(200));
+  state = get_json(*c, "/api/state");
+  CHECK(state["status"]["mode"] == "off");
+  CHECK(state["sample"]["u"] == 0.0);
+  CHECK(c->Post("/api/commands", R"({"mode": "pd"})", "application/json")->status == 409);
+  CHECK(c->Post("/api/commands", R"([{"resume": true}, {"mode": "pd"}])", "application/json")->status == 200);
+}
