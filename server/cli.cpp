@@ -7,6 +7,7 @@
 #include <signal.h>
 #include <unistd.h>
 
+#include <atomic>
 #include <cerrno>
 #include <chrono>
 #include <cmath>
@@ -178,8 +179,19 @@ int run_replay(const std::string& log_path, const std::string& config_path, cons
   return kExitOk;
 }
 
+/// The signal that asked `selftune run` to stop, or 0.
+std::atomic<int> g_run_stop_signal{0};
+
+void on_run_stop_signal(int signal_number) { g_run_stop_signal.store(signal_number, std::memory_order_relaxed); }
+
 int run_run(const std::string& path, const std::string& csv_path) {
   const Experiment ex = load_experiment(path);
+  // Ctrl-C, SIGTERM or a closed terminal end the run between samples, like its end: the plant
+  // gets 0 V, the log is flushed and the summary of the samples run is printed.
+  struct sigaction action {};
+  action.sa_handler = on_run_stop_signal;
+  sigemptyset(&action.sa_mask);
+  for (const int signal_number : {SIGINT, SIGTERM, SIGHUP}) sigaction(signal_number, &action, nullptr);
   std::unique_ptr<CsvLog> log;
   if (!csv_path.empty()) {
     std::vector<std::string> comments = {std::string("selftune ") + SELFTUNE_VERSION + " run " + path,
@@ -193,13 +205,18 @@ int run_run(const std::string& path, const std::string& csv_path) {
   }
   std::function<void(const Sample&)> on_sample;
   if (log) on_sample = [&log](const Sample& s) { log->write(s); };
-  const RunSummary summary = run_experiment(ex, on_sample);
+  const RunSummary summary = run_experiment(ex, on_sample, &g_run_stop_signal);
   if (log && log->close() != 0) {
     std::cerr << "selftune run: " << csv_path << ": " << log->error_text() << " (" << log->rows_on_disk()
               << " rows written)\n";
     return kExitFailure;
   }
   std::cout << to_json(summary).dump(2) << "\n";
+  if (summary.interrupted_by != 0) {
+    std::cerr << "selftune run: interrupted by " << strsignal(summary.interrupted_by) << " after " << summary.samples
+              << " samples; the plant is at 0 V\n";
+    return 128 + summary.interrupted_by;
+  }
   if (summary.fault) {
     std::cerr << "selftune run: " << summary.fault->reason << " fault at t = " << summary.fault->t << " s (sample "
               << summary.fault->sample << "): " << summary.fault->detail << "\n";

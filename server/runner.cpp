@@ -2,6 +2,7 @@
 
 #include <algorithm>
 #include <cmath>
+#include <cstring>
 
 #include "core/loop.hpp"
 #include "server/batch_plant.hpp"
@@ -44,7 +45,8 @@ bool RunSummary::final_relative_error_below(double bound) const {
   return truth_known() && relative_parameter_error(final_estimates, true_parameters, order) < bound;
 }
 
-RunSummary run_experiment(const Experiment& ex, const std::function<void(const Sample&)>& on_sample) {
+RunSummary run_experiment(const Experiment& ex, const std::function<void(const Sample&)>& on_sample,
+                          const std::atomic<int>* stop_signal) {
   const double Ts = ex.settings.sample_time;
   AnyLoop loop(ex.settings);
   const std::unique_ptr<BatchPlant> plant = make_batch_plant(ex);
@@ -85,6 +87,12 @@ RunSummary run_experiment(const Experiment& ex, const std::function<void(const S
     summary.fault = RunFault{static_cast<double>(n) * Ts, n, reason, ""};
   };
   for (std::int64_t n = 0; n <= last_n; ++n) {
+    if (stop_signal != nullptr) {
+      if (const int signal_number = stop_signal->load(std::memory_order_relaxed); signal_number != 0) {
+        summary.interrupted_by = signal_number;
+        break;
+      }
+    }
     const double t = static_cast<double>(n) * Ts;
     bool plant_changed = false;
     const bool ident_before = loop.settings().identification;
@@ -196,6 +204,10 @@ json to_json(const RunSummary& s) {
              {"max_p_trace", s.max_p_trace},
              {"max_abs_estimate", s.max_abs_estimate},
              {"final_mode", s.final_mode}};
+  if (s.interrupted_by != 0) {
+    const char* name = sigabbrev_np(s.interrupted_by);
+    out["interrupted"] = {{"signal", name != nullptr ? std::string("SIG") + name : std::to_string(s.interrupted_by)}};
+  }
   if (s.fault) {
     out["fault"] = {{"t", s.fault->t}, {"sample", s.fault->sample}, {"reason", s.fault->reason}, {"detail", s.fault->detail}};
   }

@@ -5,6 +5,7 @@
 
 #include <nlohmann/json.hpp>
 
+#include <atomic>
 #include <functional>
 #include <optional>
 #include <string>
@@ -52,6 +53,7 @@ struct RunSummary {
   double max_abs_estimate = 0.0;
   std::string final_mode;
   std::optional<RunFault> fault;  ///< set when the plant failed; `samples` counts those completed
+  int interrupted_by = 0;  ///< the signal that ended the run early (SIGINT, SIGTERM, SIGHUP), else 0
 
   [[nodiscard]] bool truth_known() const { return !true_parameters.empty(); }
   /// The final estimate's relative_parameter_error against the true plant is below `bound`
@@ -64,7 +66,10 @@ struct RunSummary {
 double relative_parameter_error(const std::vector<double>& estimate, const std::vector<double>& truth, int order);
 
 /// Runs the experiment; every sample is passed to `on_sample` if given (the CSV writer).
-RunSummary run_experiment(const Experiment& experiment, const std::function<void(const Sample&)>& on_sample = {});
+/// `stop_signal`, when given and not 0 before a sample, ends the run there (a signal handler
+/// sets it): the plant gets its last u and then 0 V at finish, as at a normal end.
+RunSummary run_experiment(const Experiment& experiment, const std::function<void(const Sample&)>& on_sample = {},
+                          const std::atomic<int>* stop_signal = nullptr);
 
 nlohmann::json to_json(const RunSummary& summary);
 

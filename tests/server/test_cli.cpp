@@ -176,7 +176,8 @@ TEST_CASE("selftune replay reproduces a run's estimates from its log, exactly, a
   // The last: a rig plant whose events change friction relative to the preset, valid only
   // against the run's own plant (which replay reads from the log).
   for (const std::string name : {"experiments/paper-identification", "experiments/adaptive-step",
-                                 "experiments/inertia-change", "experiments/long-run", "fuzz/corpus/experiment/rig-plant"}) {
+                                 "experiments/inertia-change", "experiments/long-run", "fuzz/corpus/experiment/rig-plant",
+                                 "experiments/lab-servo-adaptive-step"}) {
     CAPTURE(name);
     const std::string csv = temp_path("selftune_replay_" + std::filesystem::path(name).filename().string() + ".csv");
     const Result run = selftune("run " + std::string(SELFTUNE_SOURCE_DIR) + "/" + name + ".json --csv " + csv);
@@ -298,4 +299,56 @@ TEST_CASE("selftune replay refuses what is not a selftune log, naming the line, 
   CHECK(selftune("replay /nonexistent/log.csv").status == 2);
   std::filesystem::remove(config);
   std::filesystem::remove(csv);
+}
+
+TEST_CASE("selftune run ends cleanly on SIGINT and SIGTERM: summary, whole log, 0 V to an external plant") {
+  // Found by an adversarial session: the signal killed the run, the plant kept its last u and
+  // the buffered log rows were lost.
+  const std::string dir = temp_path("selftune_cli_signal");
+  std::filesystem::create_directories(dir);
+  const std::string plant = dir + "/plant.py";
+  {
+    // The ideal motor as a child that also writes every u it receives to a file.
+    std::ofstream out(plant);
+    out << "import os, sys\n"
+           "log = open(os.environ['U_LOG'], 'w')\n"
+           "y = 0.0\n"
+           "print(y, flush=True)\n"
+           "for line in sys.stdin:\n"
+           "    u = float(line)\n"
+           "    log.write(line); log.flush()\n"
+           "    y += 0.001 * u\n"
+           "    print(y, flush=True)\n";
+  }
+  const std::string experiment = dir + "/long.json";
+  {
+    std::ofstream out(experiment);
+    out << R"({"duration": 100000, "mode": "pd", "plant": {"external": {"command": ["python3", ")" << plant
+        << R"("]}}, "events": [{"t": 0, "setpoint": 1}]})";
+  }
+  for (const std::string signal_name : {"INT", "TERM"}) {
+    CAPTURE(signal_name);
+    const std::string csv = dir + "/run.csv", summary = dir + "/summary.json", ulog = dir + "/u.txt";
+    const std::string script = "cd " + dir + " && U_LOG=" + ulog + " " + SELFTUNE_BINARY + " run " + experiment + " --csv " +
+                               csv + " > " + summary + " 2>/dev/null & p=$!; sleep 1; kill -" + signal_name +
+                               " $p; wait $p; echo $? > " + dir + "/rc";
+    REQUIRE(std::system(("sh -c '" + script + "'").c_str()) == 0);
+    std::ifstream rc_in(dir + "/rc");
+    int rc = 0;
+    rc_in >> rc;
+    CHECK(rc == (signal_name == "INT" ? 130 : 143));
+    std::ifstream summary_in(summary);
+    const json j = json::parse(summary_in);
+    CHECK(j["interrupted"]["signal"] == "SIG" + signal_name);
+    const auto samples = j["samples"].get<std::int64_t>();
+    CHECK(samples > 10);
+    std::ifstream csv_in(csv);
+    std::int64_t rows = 0;
+    for (std::string line; std::getline(csv_in, line);) rows += (!line.empty() && line[0] != '#') ? 1 : 0;
+    CHECK(rows == samples + 1);  // the header and every sample run
+    std::ifstream u_in(ulog);
+    std::string last, line;
+    while (std::getline(u_in, line)) last = line;
+    CHECK(last == "0");  // the plant was left at 0 V
+  }
 }
