@@ -155,6 +155,10 @@ json events_json(const Experiment& ex) {
 }
 
 int run_replay(const std::string& log_path, const std::string& config_path, const std::string& csv_path) {
+  std::error_code same_error;
+  if (!csv_path.empty() && std::filesystem::equivalent(log_path, csv_path, same_error)) {
+    throw InputError("--csv", "--csv " + csv_path + " is the log being replayed: it would be replaced; write elsewhere");
+  }
   const RecordedLog log = read_recorded_log(log_path);
   const json patch = config_path.empty() ? json::object() : read_json_file(config_path, "--config");
   // The settings are checked before the output file is touched.

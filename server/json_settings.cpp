@@ -489,12 +489,16 @@ json parse_json_text(const std::string& text, const std::string& field) {
 }
 
 json read_json_file(const std::string& path, const std::string& field) {
-  std::ifstream in(path);
+  std::ifstream in(path, std::ios::binary);
   if (!in) throw InputError(field, "cannot open " + path);
-  std::stringstream buffer;
-  buffer << in.rdbuf();
+  // Bounded: `selftune run /dev/zero` grew without end (found by an adversarial session).
+  constexpr std::size_t kMaxBytes = 64u << 20;
+  std::string text(kMaxBytes + 1, '\0');
+  in.read(text.data(), static_cast<std::streamsize>(text.size()));
+  text.resize(static_cast<std::size_t>(in.gcount()));
+  if (text.size() > kMaxBytes) throw InputError(field, path + " is larger than 64 MiB: not an experiment or settings file");
   try {
-    return parse_json_text(buffer.str(), field);
+    return parse_json_text(text, field);
   } catch (const InputError& e) {
     throw InputError(field, path + ": " + e.what());
   }

@@ -1,5 +1,6 @@
 #include "server/replay.hpp"
 
+#include <array>
 #include <charconv>
 #include <cmath>
 #include <fstream>
@@ -37,6 +38,34 @@ double parse_number(std::string_view text, const std::string& where) {
   return value;
 }
 
+/// std::getline with a bound: a file without newlines (/dev/zero) must not take all memory.
+bool read_bounded_line(std::istream& in, std::string& line, const std::string& path, std::size_t line_number) {
+  constexpr std::size_t kMaxLine = 64u << 20;  // the events line of a long experiment is the longest
+  line.clear();
+  std::array<char, 1 << 16> chunk;
+  bool extracted = false;
+  for (;;) {
+    in.getline(chunk.data(), chunk.size());
+    const auto got = static_cast<std::size_t>(in.gcount());
+    extracted = extracted || got > 0;
+    if (in.eof()) {  // the last line, without a newline (or nothing)
+      line.append(chunk.data(), got);
+      return extracted;
+    }
+    if (in.fail() && got == chunk.size() - 1) {  // the chunk filled before the newline
+      line.append(chunk.data(), got);
+      if (line.size() > kMaxLine) {
+        throw InputError("log", path + " line " + std::to_string(line_number) + " is longer than 64 MiB: not a selftune log");
+      }
+      in.clear();
+      continue;
+    }
+    if (in.fail()) return false;
+    line.append(chunk.data(), got - 1);  // the newline was extracted, not stored
+    return true;
+  }
+}
+
 }  // namespace
 
 RecordedLog read_recorded_log(const std::string& path) {
@@ -51,7 +80,7 @@ RecordedLog read_recorded_log(const std::string& path) {
   std::optional<std::size_t> r_col, prbs_col;
   std::string line;
   std::size_t line_number = 0;
-  while (std::getline(in, line)) {
+  while (read_bounded_line(in, line, path, line_number + 1)) {
     ++line_number;
     const std::string where = path + " line " + std::to_string(line_number);
     if (line.starts_with("#")) {

@@ -352,3 +352,24 @@ TEST_CASE("selftune run ends cleanly on SIGINT and SIGTERM: summary, whole log, 
     CHECK(last == "0");  // the plant was left at 0 V
   }
 }
+
+TEST_CASE("inputs without end are refused, and replay does not write over the log it reads") {
+  // Found by an adversarial session: `run /dev/zero` and `replay /dev/zero` grew without end,
+  // and `replay LOG --csv LOG` replaced the log.
+  const Result run = selftune("run /dev/zero");
+  CHECK(run.status == 2);
+  CHECK(run.out.find("/dev/zero is larger than 64 MiB") != std::string::npos);
+  const Result replay = selftune("replay /dev/zero");
+  CHECK(replay.status == 2);
+  CHECK(replay.out.find("/dev/zero line 1 is longer than 64 MiB") != std::string::npos);
+
+  const std::string csv = temp_path("selftune_replay_onto_itself.csv");
+  REQUIRE(selftune("run " + std::string(SELFTUNE_SOURCE_DIR) + "/experiments/paper-identification.json --csv " + csv).status ==
+          0);
+  const auto size_before = std::filesystem::file_size(csv);
+  const Result onto_itself = selftune("replay " + csv + " --csv " + csv);
+  CHECK(onto_itself.status == 2);
+  CHECK(onto_itself.out.find("is the log being replayed") != std::string::npos);
+  CHECK(std::filesystem::file_size(csv) == size_before);
+  CHECK(selftune("replay " + csv).status == 0);  // still a whole log
+}
