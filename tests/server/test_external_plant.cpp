@@ -332,3 +332,26 @@ TEST_CASE("serve --driver external: start-up refusals exit 2 with the reason") {
   CHECK(status == 2);
   CHECK(out.find("printed no first measurement y(0) within plant.external.timeout = 0.5 s") != std::string::npos);
 }
+
+TEST_CASE("serve --driver external: SIGTERM while it waits for y(0) ends the wait, not the timeout") {
+  // Found by an adversarial session: the signals serve blocks for its signal thread were held
+  // until plant.external.timeout (up to an hour), with no API to send a STOP to.
+  const std::string dir = make_temp_dir("selftune-external-sigterm");
+  json silent = ideal_motor({"--fault", "silent", "--after", "0"});
+  silent["external"]["timeout"] = 60;
+  const std::string path = write_file(dir, "config.json", {{"plant", silent}});
+  const std::string script = std::string(SELFTUNE_BINARY) + " serve --port 0 --no-realtime --log-dir " + dir +
+                             " --driver external --config " + path + " 2> " + dir + "/err & p=$!; sleep 1; kill -TERM $p; " +
+                             "wait $p; echo $? > " + dir + "/rc";
+  const auto start = std::chrono::steady_clock::now();
+  REQUIRE(std::system(("sh -c '" + script + "'").c_str()) == 0);
+  const double seconds = std::chrono::duration<double>(std::chrono::steady_clock::now() - start).count();
+  CHECK(seconds < 10.0);  // 1 s before the signal, the child's 1 s to exit, start-up
+  std::ifstream rc_in(dir + "/rc"), err_in(dir + "/err");
+  int rc = 0;
+  rc_in >> rc;
+  CHECK(rc == 2);
+  const std::string err((std::istreambuf_iterator<char>(err_in)), std::istreambuf_iterator<char>());
+  MESSAGE(err);
+  CHECK(err.find("was not waited for: SIGTERM arrived") != std::string::npos);
+}
