@@ -197,7 +197,17 @@ int run_run(const std::string& path, const std::string& csv_path) {
   sigemptyset(&action.sa_mask);
   for (const int signal_number : {SIGINT, SIGTERM, SIGHUP}) sigaction(signal_number, &action, nullptr);
   std::unique_ptr<CsvLog> log;
+  std::function<void()> open_log;
   if (!csv_path.empty()) {
+    // Checked now, opened at the first sample: a plant that fails to start (an external child
+    // that is not found or prints nothing) must not empty the log of an earlier run.
+    const std::filesystem::path file(csv_path);
+    const std::filesystem::path folder = file.has_parent_path() ? file.parent_path() : std::filesystem::path(".");
+    const bool exists = access(csv_path.c_str(), F_OK) == 0;
+    if (exists ? access(csv_path.c_str(), W_OK) != 0 : access(folder.c_str(), W_OK) != 0) {
+      throw InputError("--csv", "--csv " + csv_path + ": cannot write " + (exists ? file : folder).string() + ": " +
+                                    std::strerror(errno));
+    }
     std::vector<std::string> comments = {std::string("selftune ") + SELFTUNE_VERSION + " run " + path,
                                          "experiment: " + (ex.name.empty() ? std::string("(unnamed)") : ex.name),
                                          "settings: " + to_json(ex.settings).dump(),
@@ -205,11 +215,19 @@ int run_run(const std::string& path, const std::string& csv_path) {
                                          "events: " + events_json(ex).dump(),
                                          "units: t s, r y rad, u prbs V, e rad; ident 0 off 1 updating 2 frozen 3 "
                                          "rejected 4 no response"};
-    log = std::make_unique<CsvLog>(csv_path, ex.settings.estimator.order, comments, CsvLog::Open::replace);
+    open_log = [&log, &csv_path, &ex, comments] {
+      log = std::make_unique<CsvLog>(csv_path, ex.settings.estimator.order, comments, CsvLog::Open::replace);
+    };
   }
   std::function<void(const Sample&)> on_sample;
-  if (log) on_sample = [&log](const Sample& s) { log->write(s); };
+  if (open_log) {
+    on_sample = [&log, &open_log](const Sample& s) {
+      if (!log) open_log();
+      log->write(s);
+    };
+  }
   const RunSummary summary = run_experiment(ex, on_sample, &g_run_stop_signal);
+  if (open_log && !log) open_log();  // the plant started but no sample ran: a log with its header
   if (log && log->close() != 0) {
     std::cerr << "selftune run: " << csv_path << ": " << log->error_text() << " (" << log->rows_on_disk()
               << " rows written)\n";

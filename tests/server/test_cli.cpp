@@ -373,3 +373,19 @@ TEST_CASE("inputs without end are refused, and replay does not write over the lo
   CHECK(std::filesystem::file_size(csv) == size_before);
   CHECK(selftune("replay " + csv).status == 0);  // still a whole log
 }
+
+TEST_CASE("selftune run: a plant that fails to start leaves an earlier run's log as it was") {
+  // Found by an adversarial session: the log was emptied to its header before the plant started.
+  const std::string csv = temp_path("selftune_cli_kept.csv");
+  REQUIRE(selftune("run " + std::string(SELFTUNE_SOURCE_DIR) + "/experiments/paper-identification.json --csv " + csv).status ==
+          0);
+  const auto size_before = std::filesystem::file_size(csv);
+  const std::string bad = temp_path("selftune_cli_no_plant.json");
+  std::ofstream(bad) << R"({"plant": {"external": {"command": ["selftune-no-such-plant-program"]}}})";
+  const Result failed = selftune("run " + bad + " --csv " + csv);
+  CHECK(failed.status == 2);
+  CHECK(std::filesystem::file_size(csv) == size_before);
+  const Result unwritable = selftune("run " + bad + " --csv /proc/selftune-no-such-dir/log.csv");
+  CHECK(unwritable.status == 2);
+  CHECK(unwritable.out.find("--csv /proc/selftune-no-such-dir/log.csv: cannot write") != std::string::npos);
+}
