@@ -329,8 +329,11 @@ TEST_CASE("selftune run ends cleanly on SIGINT and SIGTERM: summary, whole log, 
   for (const std::string signal_name : {"INT", "TERM"}) {
     CAPTURE(signal_name);
     const std::string csv = dir + "/run.csv", summary = dir + "/summary.json", ulog = dir + "/u.txt";
+    std::filesystem::remove(ulog);
+    // The signal once the child answers (python3 may take seconds to start on a loaded machine).
     const std::string script = "cd " + dir + " && U_LOG=" + ulog + " " + SELFTUNE_BINARY + " run " + experiment + " --csv " +
-                               csv + " > " + summary + " 2>/dev/null & p=$!; sleep 1; kill -" + signal_name +
+                               csv + " > " + summary + " 2>/dev/null & p=$!; i=0; while [ ! -s " + ulog +
+                               " ] && [ $i -lt 300 ]; do sleep 0.1; i=$((i+1)); done; sleep 0.3; kill -" + signal_name +
                                " $p; wait $p; echo $? > " + dir + "/rc";
     REQUIRE(std::system(("sh -c '" + script + "'").c_str()) == 0);
     std::ifstream rc_in(dir + "/rc");
