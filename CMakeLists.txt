@@ -28,7 +28,7 @@ target_compile_options(selftune_warnings INTERFACE -Wall -Wextra -Wpedantic -Wsh
                        -Wno-sign-conversion $<$<BOOL:${SELFTUNE_WERROR}>:-Werror>)
 
 # core: the algorithms, Eigen and the standard library only.
-add_library(selftune_core STATIC core/motor.cpp core/prbs.cpp core/settings.cpp)
+add_library(selftune_core STATIC core/motor.cpp core/prbs.cpp core/safety_monitor.cpp core/settings.cpp)
 target_include_directories(selftune_core PUBLIC ${PROJECT_SOURCE_DIR})
 target_link_libraries(selftune_core PUBLIC Eigen3::Eigen PRIVATE selftune_warnings)
 # Eigen's own asserts stay on in Debug; the loop never relies on them.

@@ -33,6 +33,7 @@ add_link_options(${sanitizers})
 add_library(selftune_fuzzed STATIC
   ${SELFTUNE_ROOT}/core/motor.cpp
   ${SELFTUNE_ROOT}/core/prbs.cpp
+  ${SELFTUNE_ROOT}/core/safety_monitor.cpp
   ${SELFTUNE_ROOT}/core/settings.cpp
   ${SELFTUNE_ROOT}/drivers/sim/sim_motor.cpp
   ${SELFTUNE_ROOT}/drivers/external/external_driver.cpp

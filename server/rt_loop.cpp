@@ -15,19 +15,6 @@ namespace selftune {
 
 const char* to_string(LoopHealth health) { return health == LoopHealth::running ? "running" : "fault"; }
 
-const char* to_string(FaultReason reason) {
-  switch (reason) {
-    case FaultReason::none: return "none";
-    case FaultReason::sensor_read: return "sensor_read";
-    case FaultReason::actuator_write: return "actuator_write";
-    case FaultReason::overrun: return "overrun";
-    case FaultReason::soft_limit: return "soft_limit";
-    case FaultReason::sensor_jump: return "sensor_jump";
-    case FaultReason::sensor_stuck: return "sensor_stuck";
-  }
-  return "?";
-}
-
 namespace {
 
 std::int64_t now_ns() {
@@ -46,7 +33,12 @@ timespec to_timespec(std::int64_t ns) {
 }  // namespace
 
 RealtimeLoop::RealtimeLoop(const LoopSettings& settings, Driver& driver, const RtOptions& options)
-    : loop_(settings), driver_(driver), sim_(driver.simulation()), options_(options), ring_(options.ring_capacity) {}
+    : loop_(settings),
+      driver_(driver),
+      sim_(driver.simulation()),
+      options_(options),
+      ring_(options.ring_capacity),
+      safety_(options.period_s) {}
 
 RealtimeLoop::~RealtimeLoop() { stop(); }
 
@@ -166,7 +158,7 @@ void RealtimeLoop::stop_between_samples() {
   // The commands go to the loop now (it steps at the deadline as always); if they leave it
   // off, 0 V goes out now rather than a whole period later.
   drain_commands();
-  if (health_ == LoopHealth::fault || loop_.settings().mode == Mode::off) {
+  if (safety_.faulted() || loop_.settings().mode == Mode::off) {
     driver_.write(0.0);
     early_applied_seq_.store(applied_seq_, std::memory_order_release);
   }
@@ -188,13 +180,10 @@ void RealtimeLoop::drain_commands() {
     if (c.has_sensor_fault && sim_ != nullptr) sim_->set_sensor_fault(c.sensor_fault);
     if (c.stall_ns > 0) stall_ns_.store(c.stall_ns);
     if (c.clear_fault) {
-      health_ = LoopHealth::running;
-      fault_ = FaultReason::none;
+      safety_.clear();  // forgets the last reading too: a jump across the fault is not a new fault
       fault_io_ = IoStatus::ok;
       fault_errno_ = 0;
       consecutive_overruns_ = 0;
-      stuck_samples_ = 0;
-      last_y_ = NAN;  // a jump across the fault is not a new fault
     }
     if (c.start_commissioning) {
       const LoopSettings& settings = loop_.settings();
@@ -215,14 +204,6 @@ void RealtimeLoop::drain_commands() {
   }
 }
 
-void RealtimeLoop::enter_fault(FaultReason reason, IoStatus io, int error) {
-  if (health_ == LoopHealth::fault) return;  // keep the first reason
-  health_ = LoopHealth::fault;
-  fault_ = reason;
-  fault_io_ = io;
-  fault_errno_ = error;
-}
-
 void RealtimeLoop::run() {
   const auto period_ns = static_cast<std::int64_t>(std::llround(options_.period_s * 1e9));
   std::int64_t deadline = now_ns() + period_ns;
@@ -236,37 +217,22 @@ void RealtimeLoop::run() {
     record.wake_latency_ns = woke - deadline;
 
     const Reading reading = driver_.read();
-    double y = reading.value;
-    if (reading.status != IoStatus::ok || !std::isfinite(y)) {
-      enter_fault(FaultReason::sensor_read, reading.status == IoStatus::ok ? IoStatus::not_finite : reading.status,
-                  reading.status == IoStatus::io_error ? driver_.last_error() : 0);
-      if (!std::isfinite(y) || reading.status != IoStatus::ok) y = NAN;
-    }
+    const bool read_ok = reading.status == IoStatus::ok && std::isfinite(reading.value);
+    const double y = read_ok ? reading.value : NAN;
     const SafetyConfig& safety = loop_.settings().safety;
-    if (std::isfinite(y)) {
-      if (y < safety.position_min || y > safety.position_max) enter_fault(FaultReason::soft_limit, IoStatus::ok);
-      // Real time since the last reading: one period, plus any deadlines missed in between.
-      const double elapsed = options_.period_s * static_cast<double>(1 + missed_since_last_y_);
-      if (safety.max_rate > 0.0 && std::isfinite(last_y_) && std::abs(y - last_y_) > safety.max_rate * elapsed) {
-        enter_fault(FaultReason::sensor_jump, IoStatus::ok);
-      }
+    if (safety_.check_reading(y, safety) == FaultReason::sensor_read) {
+      fault_io_ = reading.status == IoStatus::ok ? IoStatus::not_finite : reading.status;
+      fault_errno_ = reading.status == IoStatus::io_error ? driver_.last_error() : 0;
     }
-    if (health_ == LoopHealth::fault) check_.abort();
+    if (safety_.faulted()) check_.abort();
     const bool checking = check_.running();
-    record.sample = loop_.step(y, health_ == LoopHealth::fault || checking);
-    if (safety.stuck_after > 0.0 && health_ == LoopHealth::running) {
-      stuck_samples_ = (record.sample.saturated && y == last_y_) ? stuck_samples_ + 1 : 0;
-      if (static_cast<double>(stuck_samples_) * options_.period_s >= safety.stuck_after) {
-        enter_fault(FaultReason::sensor_stuck, IoStatus::ok);
-        record.sample.held = true;  // this sample already goes out at 0 V (below)
-      }
+    record.sample = loop_.step(y, safety_.faulted() || checking);
+    if (safety_.check_output(record.sample.saturated, safety)) {
+      record.sample.held = true;  // a stuck fault: this sample already goes out at 0 V (below)
     }
-    if (std::isfinite(y)) {
-      last_y_ = y;
-      missed_since_last_y_ = 0;
-    }
-    double u = health_ == LoopHealth::fault ? 0.0 : record.sample.u;
-    if (checking && health_ != LoopHealth::fault) {
+    const bool faulted = safety_.faulted();
+    double u = faulted ? 0.0 : record.sample.u;
+    if (checking && !faulted) {
       u = check_.step(y);  // y is finite: a bad reading is a fault, which aborted the check
       record.sample.commissioning = true;
       record.sample.held = false;
@@ -274,7 +240,10 @@ void RealtimeLoop::run() {
     record.sample.u = u;
     const IoStatus written = driver_.write(u);
     if (written != IoStatus::ok) {
-      enter_fault(FaultReason::actuator_write, written, written == IoStatus::io_error ? driver_.last_error() : 0);
+      if (safety_.trip(FaultReason::actuator_write)) {
+        fault_io_ = written;
+        fault_errno_ = written == IoStatus::io_error ? driver_.last_error() : 0;
+      }
       driver_.write(0.0);
     }
 
@@ -293,19 +262,19 @@ void RealtimeLoop::run() {
       ++missed;
     }
     record.missed_deadlines = missed;
-    missed_since_last_y_ += missed;
+    safety_.add_missed_periods(missed);
     if (sim_ != nullptr && missed > 0) sim_->hold_for_periods(missed);
     consecutive_overruns_ = missed > 0 ? consecutive_overruns_ + 1 : 0;
     if (consecutive_overruns_ >= options_.max_consecutive_overruns ||
         missed >= static_cast<std::uint32_t>(options_.max_consecutive_overruns)) {
-      enter_fault(FaultReason::overrun, IoStatus::ok);
+      safety_.trip(FaultReason::overrun);
       driver_.write(0.0);
     }
 
     record.commissioning = check_.result();
     record.applied_seq = applied_seq_;
-    record.health = health_;
-    record.fault = fault_;
+    record.health = safety_.faulted() ? LoopHealth::fault : LoopHealth::running;
+    record.fault = safety_.reason();
     record.io = fault_io_;
     record.io_errno = fault_errno_;
     if (!ring_.push(record)) dropped_records_.fetch_add(1, std::memory_order_relaxed);

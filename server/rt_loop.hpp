@@ -15,6 +15,7 @@
 
 #include "core/commissioning.hpp"
 #include "core/loop.hpp"
+#include "core/safety_monitor.hpp"
 #include "drivers/driver.hpp"
 #include "drivers/driver.hpp"
 #include "drivers/sim/sim_motor.hpp"
@@ -39,18 +40,7 @@ struct RtCommand {
 
 enum class LoopHealth : std::uint8_t { running, fault };
 
-enum class FaultReason : std::uint8_t {
-  none,
-  sensor_read,     ///< the driver's read failed or was out of range
-  actuator_write,  ///< the driver's write failed
-  overrun,         ///< the loop missed several deadlines in a row
-  soft_limit,      ///< the position left [safety.position_min, safety.position_max]
-  sensor_jump,     ///< the reading jumped faster than safety.max_rate
-  sensor_stuck,    ///< saturated output, unchanging reading: stuck sensor or stalled motor
-};
-
 const char* to_string(LoopHealth health);
-const char* to_string(FaultReason reason);
 
 /// What the real-time thread reports for every sample.
 struct LoopRecord {
@@ -127,7 +117,6 @@ class RealtimeLoop {
   void sleep_until(std::int64_t deadline_ns);
   void stop_between_samples();
   void drain_commands();
-  void enter_fault(FaultReason reason, IoStatus io, int error = 0);
 
   AnyLoop loop_;
   Driver& driver_;
@@ -152,14 +141,10 @@ class RealtimeLoop {
 
   // Real-time thread state.
   std::uint64_t applied_seq_ = 0;
-  LoopHealth health_ = LoopHealth::running;
-  FaultReason fault_ = FaultReason::none;
-  IoStatus fault_io_ = IoStatus::ok;
+  SafetyMonitor safety_;  ///< the safety checks and the fault latch, as `selftune run` has them
+  IoStatus fault_io_ = IoStatus::ok;  ///< the driver status behind a sensor_read or actuator_write fault
   int fault_errno_ = 0;
   int consecutive_overruns_ = 0;
-  double last_y_ = NAN;       ///< the last good reading, for the jump and stuck checks
-  std::int64_t stuck_samples_ = 0;
-  std::uint32_t missed_since_last_y_ = 0;
   CommissioningCheck check_;
 };
 

@@ -8,10 +8,12 @@
 #include <doctest/doctest.h>
 
 #include <atomic>
+#include <cmath>
 #include <cstdlib>
 #include <new>
 
 #include "core/loop.hpp"
+#include "core/safety_monitor.hpp"
 #include "drivers/sim/sim_motor.hpp"
 
 #include "tests/allocation_counter.hpp"
@@ -122,4 +124,18 @@ TEST_CASE("the rig plant (friction, backlash, substeps) and turning it on at run
   ideal.write(1.0);
   CHECK(g_allocations.load() == 0);
   CHECK(std::isfinite(ideal.read()));
+}
+
+TEST_CASE("the safety monitor's checks, trip and clear allocate nothing") {
+  const SafetyConfig config{-1.0, 1.0, 20.0, 0.1};
+  SafetyMonitor monitor(0.01);
+  NoAllocationScope scope;
+  for (int n = 0; n < 1000; ++n) {
+    monitor.check_reading(n % 100 == 99 ? NAN : 0.5 * std::sin(0.01 * n), config);
+    monitor.check_output(n % 7 != 0, config);
+    if (n % 50 == 0) monitor.add_missed_periods(1);
+    if (n % 100 == 50) monitor.trip(FaultReason::overrun);
+    if (monitor.faulted()) monitor.clear();
+  }
+  CHECK(g_allocations.load() == 0);
 }

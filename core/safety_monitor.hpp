@@ -1,0 +1,112 @@
+#pragma once
+// The safety checks of every sample (docs/algorithms.md section 8): soft position limits, the
+// largest believable speed and the stuck sensor of SafetyConfig, and the fault latch they share.
+// One implementation for the server's real-time thread and the headless runner, so that
+// `selftune run` faults where `selftune serve` would.
+
+#include <cmath>
+#include <cstdint>
+
+#include "core/settings.hpp"
+
+namespace selftune {
+
+/// Why the loop is in its fault state (output at 0 V until the fault is cleared).
+enum class FaultReason : std::uint8_t {
+  none,
+  sensor_read,     ///< the driver's read failed or was out of range
+  actuator_write,  ///< the driver's write failed
+  overrun,         ///< the loop missed several deadlines in a row
+  soft_limit,      ///< the position left [safety.position_min, safety.position_max]
+  sensor_jump,     ///< the reading jumped faster than safety.max_rate
+  sensor_stuck,    ///< saturated output, unchanging reading: stuck sensor or stalled motor
+};
+
+const char* to_string(FaultReason reason);
+
+/// Checks each reading and each output against SafetyConfig and latches the first fault,
+/// whichever check or caller found it, until clear(). Once per sample, in this order:
+///   check_reading(y)          before the loop's step; in fault, step with hold_off (0 V)
+///   check_output(saturated)   after the step; true: a stuck fault holds this same sample at 0 V
+///   add_missed_periods(k)     when deadlines passed after the sample (the server only)
+/// Faults only the caller can see (a failed write, overruns) go through trip(). Real-time safe:
+/// no allocation, no I/O; the config is passed in every sample because commands change it.
+class SafetyMonitor {
+ public:
+  /// `period_s`: the sample period Ts, s.
+  explicit SafetyMonitor(double period_s) : period_s_(period_s) {}
+
+  /// The reading y(n), rad, NaN when the read failed. Returns the fault this reading entered:
+  /// sensor_read, soft_limit or sensor_jump, in that order of precedence, or none (also when
+  /// the loop was in fault already: the first reason is kept). Real-time safe.
+  FaultReason check_reading(double y, const SafetyConfig& config) {
+    y_ = y;
+    if (!std::isfinite(y)) return enter(FaultReason::sensor_read);
+    FaultReason entered = FaultReason::none;
+    if (y < config.position_min || y > config.position_max) entered = enter(FaultReason::soft_limit);
+    // Real time since the last reading: one period, plus any deadlines missed in between.
+    const double elapsed = period_s_ * static_cast<double>(1 + missed_since_last_y_);
+    if (config.max_rate > 0.0 && std::isfinite(last_y_) && std::abs(y - last_y_) > config.max_rate * elapsed) {
+      if (entered == FaultReason::none) entered = enter(FaultReason::sensor_jump);
+    }
+    return entered;
+  }
+
+  /// After the loop's step on this sample's reading: `saturated` is the step's. Returns true
+  /// when the stuck check entered the fault now; the sample has not gone out yet, so it goes
+  /// out at 0 V too. Counts only while running, so a fault's held samples never add up to one.
+  /// Real-time safe.
+  bool check_output(bool saturated, const SafetyConfig& config) {
+    bool entered = false;
+    if (config.stuck_after > 0.0 && !faulted()) {
+      stuck_samples_ = (saturated && y_ == last_y_) ? stuck_samples_ + 1 : 0;
+      if (static_cast<double>(stuck_samples_) * period_s_ >= config.stuck_after) {
+        entered = enter(FaultReason::sensor_stuck) != FaultReason::none;
+      }
+    }
+    if (std::isfinite(y_)) {
+      last_y_ = y_;
+      missed_since_last_y_ = 0;
+    }
+    return entered;
+  }
+
+  /// Deadlines missed after this sample: the next reading may have moved for that many more
+  /// periods. Real-time safe.
+  void add_missed_periods(std::uint32_t periods) { missed_since_last_y_ += periods; }
+
+  /// A fault the caller found (actuator_write, overrun). False when the loop was in fault
+  /// already: the first reason is kept. Real-time safe.
+  bool trip(FaultReason reason) { return enter(reason) != FaultReason::none; }
+
+  /// Back to running. Forgets the last reading, so that a jump across the fault is not a new
+  /// fault; a cause that persists faults again at the next sample. Real-time safe.
+  void clear() {
+    reason_ = FaultReason::none;
+    stuck_samples_ = 0;
+    last_y_ = NAN;
+  }
+
+  [[nodiscard]] bool faulted() const { return reason_ != FaultReason::none; }
+  /// The first fault since the last clear(); none while running.
+  [[nodiscard]] FaultReason reason() const { return reason_; }
+  /// The last finite reading that check_output() took, rad (NaN: none since the start or the
+  /// last clear()). Between check_reading() and check_output() it is the one before y(n).
+  [[nodiscard]] double last_y() const { return last_y_; }
+
+ private:
+  FaultReason enter(FaultReason reason) {
+    if (faulted()) return FaultReason::none;
+    reason_ = reason;
+    return reason;
+  }
+
+  double period_s_;
+  FaultReason reason_ = FaultReason::none;
+  double y_ = NAN;       ///< this sample's reading, between the two checks
+  double last_y_ = NAN;  ///< the last good reading, for the jump and stuck checks
+  std::int64_t stuck_samples_ = 0;
+  std::uint32_t missed_since_last_y_ = 0;
+};
+
+}  // namespace selftune
