@@ -68,7 +68,12 @@ void check_model(const json& document, const Experiment& ex) {
     check_accepted_settings(s, "experiment event");
     SELFTUNE_FUZZ_CHECK("events", s.sample_time == ex.settings.sample_time && s.estimator.order == ex.settings.estimator.order,
                         "an event changes sample_time or estimator.order: " + show(event.source));
-    const ExpectedCommand expected_event = expected_command(event.source, running, plant);
+    // clear_fault is the experiment's own key (the server's action); the rest is a command.
+    json command_part = event.source;
+    const bool clear_fault = command_part.contains("clear_fault") && command_part["clear_fault"] == true;
+    command_part.erase("clear_fault");
+    SELFTUNE_FUZZ_CHECK("model", event.clear_fault == clear_fault, "clear_fault differs: " + show(event.source));
+    const ExpectedCommand expected_event = expected_command(command_part, running, plant);
     SELFTUNE_FUZZ_CHECK("model", same(expected_event.settings, to_json(s)),
                         "event settings differ from the event merged onto the settings before it:\n     event    " +
                             show(event.source) + "\n     expected " + show(expected_event.settings) + "\n     actual   " +

@@ -30,7 +30,7 @@ inline constexpr std::array kVocabulary{
     "theta0", "freeze_on_low_excitation", "excitation_threshold", "excitation_window", "freeze_after",
     "resume_factor", "enabled", "bits", "amplitude", "seed", "divider", "kp", "kd", "alpha", "zeta", "wn", "form",
     "min_rcond", "gain_sign", "converge_window", "converge_tolerance", "position_min", "position_max", "max_rate",
-    "stuck_after", "reset_estimator", "plant", "motor", "La", "Ra", "Jm", "Bm", "Kb", "Km", "noise_std",
+    "stuck_after", "reset_estimator", "clear_fault", "plant", "motor", "La", "Ra", "Jm", "Bm", "Kb", "Km", "noise_std",
     "quantization", "load_torque", "initial_angle", "name", "description", "duration", "events", "t", "off", "pd",
     "adaptive", "auto", "exponential", "directional", "paper", "2dof", "friction", "coulomb", "static",
     "stribeck_speed", "dead_zone", "backlash", "sensor_bias", "sensor_dead_band", "substep", "preset", "lab-servo",

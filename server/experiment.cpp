@@ -72,7 +72,16 @@ Experiment parse_experiment(const json& document) {
         throw InputError(field + ".plant", field + ".plant: plant commands change the simulator, and this "
                                            "experiment's plant is external (plant.external)");
       }
-      event.command = parse_command(body, running, ex.external ? nullptr : &plant, SettingsScope::live, field + ".");
+      // The server's action, not a setting: taken out before the command parser sees the rest,
+      // as server/settings_store.cpp does.
+      const bool has_clear_fault = body.contains("clear_fault");
+      if (has_clear_fault) {
+        event.clear_fault = get_bool(body["clear_fault"], field + ".clear_fault");
+        body.erase("clear_fault");
+      }
+      event.command = has_clear_fault && body.empty()
+                          ? ParsedCommand{LoopCommand{running, false}, std::nullopt}
+                          : parse_command(body, running, ex.external ? nullptr : &plant, SettingsScope::live, field + ".");
       running = event.command.loop.settings;
       if (event.command.plant) plant = *event.command.plant;
       ex.events.push_back(std::move(event));

@@ -167,11 +167,13 @@ ReplayResult replay_log(const RecordedLog& log, const json& settings_patch,
       if (event["t"].get<double>() > t + 1e-9 * Ts) break;
       json body = event;
       body.erase("t");
+      const bool clear_fault_only = body.erase("clear_fault") > 0 && body.empty();  // the log's u holds its effect
+      ++next_event;
+      if (clear_fault_only) continue;
       const ParsedCommand command = parse_command(body, running, &plant, SettingsScope::live, "log " + field + ".");
       loop.apply(command.loop);
       running = command.loop.settings;
       if (command.plant) plant = *command.plant;
-      ++next_event;
     }
     Sample s = loop.replay(log.y[n], log.u[n], log.identified[n]);
     s.t = log.t[n];

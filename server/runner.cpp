@@ -4,6 +4,7 @@
 #include <cmath>
 
 #include "core/loop.hpp"
+#include "core/safety_monitor.hpp"
 #include "server/batch_plant.hpp"
 #include "server/step_metrics.hpp"
 
@@ -22,6 +23,23 @@ std::vector<double> truth_for_order(const BatchPlant& plant, int order) {
   for (int k = 1; k <= order; ++k) truth.push_back(model.den[k]);
   for (int k = 1; k <= order; ++k) truth.push_back(model.num[k]);
   return truth;
+}
+
+/// What tripped a safety check, for the summary: the reading and the limit it broke.
+std::string describe_safety_fault(FaultReason reason, double y, double last_y, const SafetyConfig& limits, double Ts) {
+  using detail::format_value;
+  switch (reason) {
+    case FaultReason::soft_limit:
+      return "y = " + format_value(y) + " rad is outside safety.position_min .. safety.position_max [" +
+             format_value(limits.position_min) + ", " + format_value(limits.position_max) + "]";
+    case FaultReason::sensor_jump:
+      return "y jumped from " + format_value(last_y) + " to " + format_value(y) + " rad in one sample (" + format_value(Ts) +
+             " s), faster than safety.max_rate " + format_value(limits.max_rate) + " rad/s";
+    case FaultReason::sensor_stuck:
+      return "y stayed at " + format_value(y) + " rad with the output saturated for safety.stuck_after " +
+             format_value(limits.stuck_after) + " s";
+    default: return "";
+  }
 }
 
 }  // namespace
@@ -81,21 +99,27 @@ RunSummary run_experiment(const Experiment& ex, const std::function<void(const S
   double last_error = 0.0;
   Sample s;
   std::int64_t completed = 0;
-  auto fault = [&](std::int64_t n, const char* reason) {
-    summary.fault = RunFault{static_cast<double>(n) * Ts, n, reason, ""};
+  // The server's checks, sample for sample: a fault holds the output at 0 V, as serve does,
+  // until an event clears it. The summary keeps the first fault.
+  SafetyMonitor safety(Ts);
+  std::optional<RunFault> plant_failure;  // what ended the run, if the plant did
+  auto fault_at = [&](std::int64_t n, const char* reason, std::string detail) {
+    return RunFault{static_cast<double>(n) * Ts, n, reason, std::move(detail)};
   };
   for (std::int64_t n = 0; n <= last_n; ++n) {
     const double t = static_cast<double>(n) * Ts;
     bool plant_changed = false;
     const bool ident_before = loop.settings().identification;
     while (next_event < ex.events.size() && ex.events[next_event].t <= t + 1e-9 * Ts) {
-      const ParsedCommand& command = ex.events[next_event].command;
+      const ExperimentEvent& event = ex.events[next_event];
+      const ParsedCommand& command = event.command;
       loop.apply(command.loop);
       if (command.plant) {
         plant->set_parameters(*command.plant);
         truth = truth_for_order(*plant, order);
         plant_changed = true;
       }
+      if (event.clear_fault) safety.clear();
       ++next_event;
     }
     const bool ident_now = loop.settings().identification;
@@ -107,11 +131,25 @@ RunSummary run_experiment(const Experiment& ex, const std::function<void(const S
     }
 
     const Reading y = plant->measure();
-    if (y.status != IoStatus::ok || !std::isfinite(y.value)) {
-      fault(n, "sensor_read");
+    const bool read_ok = y.status == IoStatus::ok && std::isfinite(y.value);
+    const SafetyConfig& limits = loop.settings().safety;
+    const double last_y = safety.last_y();
+    const FaultReason entered = safety.check_reading(read_ok ? y.value : NAN, limits);
+    if (!read_ok) {  // the plant cannot go on: the run ends here
+      plant_failure = fault_at(n, "sensor_read", "");
       break;
     }
-    s = loop.step(y.value);
+    if (entered != FaultReason::none && !summary.fault) {
+      summary.fault = fault_at(n, to_string(entered), describe_safety_fault(entered, y.value, last_y, limits, Ts));
+    }
+    s = loop.step(y.value, safety.faulted());
+    if (safety.check_output(s.saturated, limits)) {
+      s.held = true;  // the stuck check runs after the step: this sample goes out at 0 V too
+      if (!summary.fault) {
+        summary.fault = fault_at(n, "sensor_stuck", describe_safety_fault(FaultReason::sensor_stuck, y.value, last_y, limits, Ts));
+      }
+    }
+    if (safety.faulted()) s.u = 0.0;  // what the server writes in fault
     const IoStatus written = plant->advance(s.u);
 
     if (episode && !truth.empty()) {
@@ -129,12 +167,20 @@ RunSummary run_experiment(const Experiment& ex, const std::function<void(const S
     if (on_sample) on_sample(s);
     completed = n + 1;
     if (written != IoStatus::ok) {
-      fault(n, "actuator_write");
+      plant_failure = fault_at(n, "actuator_write", "");
       break;
     }
   }
-  const std::string fault_detail = plant->finish();
-  if (summary.fault) summary.fault->detail = fault_detail;
+  const std::string plant_detail = plant->finish();
+  if (plant_failure) {
+    plant_failure->detail = plant_detail;
+    if (!summary.fault) {
+      summary.fault = plant_failure;
+    } else {  // after a safety fault: that one is the first, and the end is said beside it
+      summary.fault->detail += "; then a " + plant_failure->reason + " fault at sample " +
+                               std::to_string(plant_failure->sample) + " ended the run: " + plant_detail;
+    }
+  }
   close_episode(static_cast<double>(std::max<std::int64_t>(completed - 1, 0)) * Ts, last_error);
   steps.finish();
 

@@ -26,12 +26,14 @@ struct IdentificationEpisode {
   double final_relative_error = 0.0;  ///< these three only when the true plant is known
 };
 
-/// A plant that failed to answer: the run ends there.
+/// The run's first fault. A safety check's (soft_limit, sensor_jump, sensor_stuck: core/
+/// safety_monitor.hpp) holds the output at 0 V, as the server does, until an event clears it;
+/// a plant that failed to answer (sensor_read, actuator_write) ends the run there.
 struct RunFault {
-  double t = 0.0;            ///< s, the sample that failed
+  double t = 0.0;            ///< s, the sample that faulted
   std::int64_t sample = 0;
-  std::string reason;        ///< "sensor_read" or "actuator_write", as the server names them
-  std::string detail;        ///< what the plant did ("... printed \"abc\": not a number")
+  std::string reason;        ///< as the server names it (to_string(FaultReason))
+  std::string detail;        ///< the reading and the limit, or what the plant did ("... printed \"abc\": not a number")
 };
 
 struct RunSummary {
@@ -51,7 +53,7 @@ struct RunSummary {
   double max_p_trace = 0.0;
   double max_abs_estimate = 0.0;
   std::string final_mode;
-  std::optional<RunFault> fault;  ///< set when the plant failed; `samples` counts those completed
+  std::optional<RunFault> fault;  ///< the first fault, if any; `samples` counts those completed
 
   [[nodiscard]] bool truth_known() const { return !true_parameters.empty(); }
   /// The final estimate's relative_parameter_error against the true plant is below `bound`

@@ -11,6 +11,7 @@
 #include <fstream>
 #include <functional>
 #include <sstream>
+#include <string>
 #include <vector>
 
 using nlohmann::json;
@@ -298,4 +299,124 @@ TEST_CASE("selftune replay refuses what is not a selftune log, naming the line, 
   CHECK(selftune("replay /nonexistent/log.csv").status == 2);
   std::filesystem::remove(config);
   std::filesystem::remove(csv);
+}
+
+namespace {
+
+/// The named columns of a selftune CSV log, as the text written (compared exactly).
+std::vector<std::vector<std::string>> read_columns(const std::string& path, const std::vector<std::string>& names) {
+  std::ifstream in(path);
+  std::vector<std::vector<std::string>> rows;
+  std::vector<std::size_t> index;
+  for (std::string line; std::getline(in, line);) {
+    if (line.rfind("#", 0) == 0) continue;
+    std::vector<std::string> fields;
+    std::stringstream split(line);
+    for (std::string field; std::getline(split, field, ',');) fields.push_back(field);
+    if (index.empty()) {
+      for (const auto& name : names) {
+        const auto at = std::find(fields.begin(), fields.end(), name);
+        REQUIRE_MESSAGE(at != fields.end(), "no column " << name);
+        index.push_back(static_cast<std::size_t>(at - fields.begin()));
+      }
+      continue;
+    }
+    std::vector<std::string> row;
+    for (std::size_t i : index) row.push_back(fields.at(i));
+    rows.push_back(row);
+  }
+  return rows;
+}
+
+}  // namespace
+
+TEST_CASE("selftune run applies the server's safety checks: a runaway faults at the soft limit, held at 0 V") {
+  // A PD of the wrong sign is positive feedback: the motor runs away from r = 1 rad, downwards.
+  const json runaway = {{"name", "runaway"},
+                        {"duration", 5},
+                        {"setpoint", 1},
+                        {"pd", {{"kp", -0.5}, {"kd", -2.5}, {"alpha", 0.1}}}};
+  const std::string file = temp_path("selftune_cli_runaway.json");
+  const std::string free_csv = temp_path("selftune_cli_runaway_free.csv");
+  const std::string csv = temp_path("selftune_cli_runaway.csv");
+  const auto run = [&](const json& experiment, const std::string& log) {
+    std::ofstream(file) << experiment.dump();
+    return selftune("run " + file + " --csv " + log);
+  };
+  const auto summary_of = [](const Result& r) { return json::parse(r.out.substr(0, r.out.rfind("selftune run:"))); };
+
+  // Without safety settings (the default limits are +-1e4 rad) nothing faults.
+  const Result free = run(runaway, free_csv);
+  REQUIRE_MESSAGE(free.status == 0, free.out);
+  CHECK_FALSE(json::parse(free.out).contains("fault"));
+  const auto free_rows = read_columns(free_csv, {"y", "u", "mode"});
+  REQUIRE(free_rows.size() == 101);
+  std::size_t crossing = 0;  // the first sample below -5 rad, found in the free run
+  while (crossing < free_rows.size() && std::stod(free_rows[crossing][0]) >= -5.0) ++crossing;
+  REQUIRE(crossing > 1);
+  REQUIRE(crossing < 50);
+
+  // With safety.position_min = -5: a soft_limit fault on that very sample, and 0 V from it on
+  // for the rest of the run, as serve would hold it.
+  json limited = runaway;
+  limited["safety"] = {{"position_min", -5}};
+  const Result faulted = run(limited, csv);
+  CHECK(faulted.status == 1);
+  const json summary = summary_of(faulted);
+  REQUIRE(summary.contains("fault"));
+  CHECK(summary["fault"]["reason"] == "soft_limit");
+  CHECK(summary["fault"]["sample"] == crossing);
+  CHECK(summary["fault"]["t"].get<double>() == doctest::Approx(0.05 * static_cast<double>(crossing)));
+  CHECK_MESSAGE(summary["fault"]["detail"].get<std::string>().find("safety.position_min") != std::string::npos, faulted.out);
+  CHECK(summary["samples"] == 101);  // a safety fault holds the output; only a failed plant ends a run
+  CHECK_MESSAGE(faulted.out.find("selftune run: soft_limit fault at t = ") != std::string::npos, faulted.out);
+  const auto rows = read_columns(csv, {"y", "u", "mode"});
+  REQUIRE(rows.size() == 101);
+  for (std::size_t n = 0; n < rows.size(); ++n) {
+    CAPTURE(n);
+    if (n < crossing) {
+      CHECK(rows[n] == free_rows[n]);
+    } else {
+      CHECK(rows[n][1] == "0");
+      CHECK(rows[n][2] == "fault");
+    }
+  }
+  CHECK(rows[crossing][0] == free_rows[crossing][0]);  // the faulting reading itself
+
+  // {"clear_fault": true} in an event clears it as the command does in serve: with the cause
+  // still there (y beyond the limit) the next sample faults again, the summary keeps the first.
+  json persisting = limited;
+  persisting["events"] = json::array({{{"t", 2}, {"clear_fault", true}}});
+  const Result again = run(persisting, csv);
+  CHECK(again.status == 1);
+  CHECK(summary_of(again)["fault"]["sample"] == crossing);
+  const auto again_rows = read_columns(csv, {"y", "u", "mode"});
+  REQUIRE(again_rows.size() == 101);
+  for (std::size_t n = crossing; n < again_rows.size(); ++n) CHECK(again_rows[n][2] == "fault");
+
+  // With the limit widened and the PD's sign right in the same event, the loop drives again
+  // (an experiment has no STOP latch) and brings the motor back to the setpoint.
+  json recovered = limited;
+  recovered["duration"] = 10;
+  recovered["events"] = json::array({{{"t", 2},
+                                      {"clear_fault", true},
+                                      {"safety", {{"position_min", -1e4}}},
+                                      {"pd", {{"kp", 0.5}, {"kd", 2.5}, {"alpha", 0.1}}}}});
+  const Result back = run(recovered, csv);
+  CHECK(back.status == 1);  // it did fault
+  CHECK(summary_of(back)["fault"]["sample"] == crossing);
+  const auto back_rows = read_columns(csv, {"y", "u", "mode"});
+  REQUIRE(back_rows.size() == 201);
+  CHECK(back_rows[39][2] == "fault");
+  for (std::size_t n = 40; n < back_rows.size(); ++n) CHECK(back_rows[n][2] == "pd");
+  CHECK(std::stod(back_rows.back()[0]) == doctest::Approx(1.0).epsilon(1e-3));
+  const Result replayed = selftune("replay " + csv);  // its log's events include the clear_fault
+  REQUIRE_MESSAGE(replayed.status == 0, replayed.out);
+  CHECK(json::parse(replayed.out)["samples"] == 201);
+
+  std::ofstream(file) << R"({"events": [{"t": 1, "clear_fault": "yes"}]})";
+  const Result bad = selftune("run " + file);
+  CHECK(bad.status == 2);
+  CHECK_MESSAGE(bad.out.find("events[0].clear_fault") != std::string::npos, bad.out);
+  for (const auto& path : {file, free_csv, csv}) std::filesystem::remove(path);
 }

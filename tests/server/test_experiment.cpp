@@ -60,6 +60,24 @@ TEST_CASE("the ARCHITECTURE.md example parses, events sorted and validated in or
   CHECK(ex.events[5].command.loop.settings.mode == Mode::adaptive);
 }
 
+TEST_CASE("clear_fault in an event: the server's action, alone or beside settings, the settings carried on") {
+  const Experiment ex = parse_experiment(json::parse(R"({"setpoint": 0.5, "events": [
+      {"t": 1, "clear_fault": true},
+      {"t": 2, "clear_fault": true, "setpoint": 1.5},
+      {"t": 3, "clear_fault": false}]})"));
+  REQUIRE(ex.events.size() == 3);
+  CHECK(ex.events[0].clear_fault);
+  CHECK(ex.events[0].command.loop.settings.setpoint == 0.5);
+  CHECK_FALSE(ex.events[0].command.plant);
+  CHECK(ex.events[0].source == json{{"clear_fault", true}});  // logged as written, for replay
+  CHECK(ex.events[1].clear_fault);
+  CHECK(ex.events[1].command.loop.settings.setpoint == 1.5);
+  CHECK_FALSE(ex.events[2].clear_fault);  // false asks nothing, as in POST /api/commands
+  CHECK(ex.events[2].command.loop.settings.setpoint == 1.5);
+  CHECK(refused(R"({"events": [{"t": 1, "clear_fault": 1}]})") == "events[0].clear_fault");
+  CHECK(refused(R"({"events": [{"t": 1, "clear_fault": true, "setpoint": "x"}]})") == "events[0].setpoint");
+}
+
 TEST_CASE("bad experiments name the field") {
   CHECK(refused(R"({"duraton": 5})") == "duraton");
   CHECK(refused(R"({"duration": -1})") == "duration");

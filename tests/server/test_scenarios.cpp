@@ -3,6 +3,7 @@
 
 #include <cmath>
 #include <random>
+#include <vector>
 
 #include "core/loop.hpp"
 #include "server/experiment.hpp"
@@ -219,4 +220,38 @@ TEST_CASE("the response measure: -0.27 for white noise alone, near +1 for smooth
   // (a, b) = r (cos t, sin t), 2ab / (a^2 + b^2) = sin 2t, whose mean is (1 - sqrt(1 - rho^2)) / rho.
   CHECK(mean_noise == doctest::Approx((1.0 - std::sqrt(0.75)) / -0.5).epsilon(0.05));
   CHECK(mean_moving > 0.9);  // -1 for a few samples at each turn of the sine
+}
+
+TEST_CASE("a stalled motor in a batch run: sensor_stuck after stuck_after s of saturated output, as serve detects it") {
+  // The lab servo breaks away at 0.5 V; a 0.3 V limit saturates the PD and the motor never
+  // moves. Without noise the converter reads the same value every sample.
+  const nlohmann::json document = {{"duration", 3},
+                                   {"setpoint", 1},
+                                   {"voltage_limit", 0.3},
+                                   {"plant", {{"preset", "lab-servo"}, {"noise_std", 0}}},
+                                   {"safety", {{"stuck_after", 1}}}};
+  std::vector<Sample> samples;
+  const RunSummary s = run_experiment(parse_experiment(document), [&](const Sample& x) { samples.push_back(x); });
+  REQUIRE(s.fault);
+  CHECK(s.fault->reason == "sensor_stuck");
+  // Sample 0 has no reading before it; samples 1..20 repeat it: 20 Ts = 1 s.
+  CHECK(s.fault->sample == 20);
+  CHECK(s.samples == 61);
+  REQUIRE(samples.size() == 61);
+  for (const Sample& x : samples) {
+    CAPTURE(x.n);
+    if (x.n < 20) {
+      CHECK(x.u == 0.3);
+      CHECK_FALSE(x.held);
+    } else {
+      CHECK(x.u == 0.0);  // the faulting sample too: the check runs before its output leaves
+      CHECK(x.held);
+    }
+  }
+  CHECK(s.saturated_samples == 21);  // that sample was computed saturated, and sent at 0 V
+
+  // Not saturated (the limit above the break-away voltage, the motor moves): no fault.
+  nlohmann::json moving = document;
+  moving["voltage_limit"] = 10;
+  CHECK_FALSE(run_experiment(parse_experiment(moving)).fault);
 }
