@@ -19,10 +19,10 @@ namespace selftune {
 struct ExperimentEvent {
   double t = 0.0;  ///< s; applied before the first sample at or after t
   ParsedCommand command;
+  nlohmann::json source;  ///< the event as written, without "t"
   /// {"clear_fault": true}: the run leaves a safety fault here, as after that command to the
   /// server (an experiment has no STOP latch: the loop goes on in the mode it is in).
   bool clear_fault = false;
-  nlohmann::json source;  ///< the event as written, without "t"
 };
 
 struct Experiment {
