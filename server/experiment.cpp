@@ -79,9 +79,10 @@ Experiment parse_experiment(const json& document) {
         event.clear_fault = get_bool(body["clear_fault"], field + ".clear_fault");
         body.erase("clear_fault");
       }
+      const SimPlantSettings* simulator = ex.external ? nullptr : &plant;
       event.command = has_clear_fault && body.empty()
                           ? ParsedCommand{LoopCommand{running, false}, std::nullopt}
-                          : parse_command(body, running, ex.external ? nullptr : &plant, SettingsScope::live, field + ".");
+                          : parse_command(body, running, simulator, SettingsScope::live, field + ".");
       running = event.command.loop.settings;
       if (event.command.plant) plant = *event.command.plant;
       ex.events.push_back(std::move(event));

@@ -33,8 +33,8 @@ std::string describe_safety_fault(FaultReason reason, double y, double last_y, c
       return "y = " + format_value(y) + " rad is outside safety.position_min .. safety.position_max [" +
              format_value(limits.position_min) + ", " + format_value(limits.position_max) + "]";
     case FaultReason::sensor_jump:
-      return "y jumped from " + format_value(last_y) + " to " + format_value(y) + " rad in one sample (" + format_value(Ts) +
-             " s), faster than safety.max_rate " + format_value(limits.max_rate) + " rad/s";
+      return "y jumped from " + format_value(last_y) + " to " + format_value(y) + " rad in one sample (" +
+             format_value(Ts) + " s), faster than safety.max_rate " + format_value(limits.max_rate) + " rad/s";
     case FaultReason::sensor_stuck:
       return "y stayed at " + format_value(y) + " rad with the output saturated for safety.stuck_after " +
              format_value(limits.stuck_after) + " s";
@@ -146,7 +146,8 @@ RunSummary run_experiment(const Experiment& ex, const std::function<void(const S
     if (safety.check_output(s.saturated, limits)) {
       s.held = true;  // the stuck check runs after the step: this sample goes out at 0 V too
       if (!summary.fault) {
-        summary.fault = fault_at(n, "sensor_stuck", describe_safety_fault(FaultReason::sensor_stuck, y.value, last_y, limits, Ts));
+        summary.fault =
+            fault_at(n, "sensor_stuck", describe_safety_fault(FaultReason::sensor_stuck, y.value, last_y, limits, Ts));
       }
     }
     if (safety.faulted()) s.u = 0.0;  // what the server writes in fault

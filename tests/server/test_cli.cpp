@@ -367,7 +367,8 @@ TEST_CASE("selftune run applies the server's safety checks: a runaway faults at 
   CHECK(summary["fault"]["reason"] == "soft_limit");
   CHECK(summary["fault"]["sample"] == crossing);
   CHECK(summary["fault"]["t"].get<double>() == doctest::Approx(0.05 * static_cast<double>(crossing)));
-  CHECK_MESSAGE(summary["fault"]["detail"].get<std::string>().find("safety.position_min") != std::string::npos, faulted.out);
+  const std::string detail = summary["fault"]["detail"];
+  CHECK_MESSAGE(detail.find("safety.position_min") != std::string::npos, faulted.out);
   CHECK(summary["samples"] == 101);  // a safety fault holds the output; only a failed plant ends a run
   CHECK_MESSAGE(faulted.out.find("selftune run: soft_limit fault at t = ") != std::string::npos, faulted.out);
   const auto rows = read_columns(csv, {"y", "u", "mode"});
