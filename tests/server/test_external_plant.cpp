@@ -160,6 +160,25 @@ TEST_CASE("selftune run with an external plant: faults end the run with exit 1 a
     CHECK(summary["samples"] == 100);
     CHECK(csv_rows(read_file(dir + "/fault.csv")).size() == 100);  // the CSV holds the samples before the fault
   }
+  // A safety fault first holds the child at 0 V, the run goes on; the child's failure then ends
+  // it, and the summary names both, the safety fault as the first.
+  const json runaway = {{"duration", 10},
+                        {"setpoint", 1},
+                        {"pd", {{"kp", -0.5}, {"kd", -2.5}, {"alpha", 0.1}}},
+                        {"safety", {{"position_min", -5}}},
+                        {"plant", ideal_motor({"--fault", "exit", "--after", "100"})}};
+  {
+    const auto [status, out] = run_selftune("run " + write_file(dir, "runaway.json", runaway));
+    CHECK(status == 1);
+    const json summary = json::parse(out.substr(0, out.rfind("selftune run:")));
+    CHECK(summary["fault"]["reason"] == "soft_limit");
+    CHECK(summary["fault"]["sample"] == 9);  // as on the built-in simulator (tests/server/test_cli.cpp)
+    CHECK(summary["samples"] == 100);
+    const std::string detail = summary["fault"]["detail"];
+    CHECK_MESSAGE(detail.find("; then a sensor_read fault at sample 100 ended the run: ") != std::string::npos, detail);
+    CHECK_MESSAGE(detail.find("[EPIPE]") != std::string::npos, detail);
+  }
+
   // A child that stops answering: the run waits plant.external.timeout, not forever.
   document["plant"] = ideal_motor({"--fault", "silent", "--after", "10"});
   document["plant"]["external"]["timeout"] = 2;  // time enough for python3 to start on a loaded machine
