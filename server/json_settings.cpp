@@ -1,5 +1,6 @@
 #include "server/json_settings.hpp"
 
+#include <array>
 #include <cmath>
 #include <fstream>
 #include <functional>
@@ -493,10 +494,12 @@ json read_json_file(const std::string& path, const std::string& field) {
   if (!in) throw InputError(field, "cannot open " + path);
   // Bounded: `selftune run /dev/zero` grew without end (found by an adversarial session).
   constexpr std::size_t kMaxBytes = 64u << 20;
-  std::string text(kMaxBytes + 1, '\0');
-  in.read(text.data(), static_cast<std::streamsize>(text.size()));
-  text.resize(static_cast<std::size_t>(in.gcount()));
-  if (text.size() > kMaxBytes) throw InputError(field, path + " is larger than 64 MiB: not an experiment or settings file");
+  std::string text;
+  std::array<char, 1 << 16> chunk;
+  while (in.read(chunk.data(), chunk.size()) || in.gcount() > 0) {
+    text.append(chunk.data(), static_cast<std::size_t>(in.gcount()));
+    if (text.size() > kMaxBytes) throw InputError(field, path + " is larger than 64 MiB: not an experiment or settings file");
+  }
   try {
     return parse_json_text(text, field);
   } catch (const InputError& e) {
