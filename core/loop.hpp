@@ -10,7 +10,7 @@
 #include <cstdint>
 #include <variant>
 
-#include "core/erls.hpp"
+#include "core/estimator.hpp"
 #include "core/pd.hpp"
 #include "core/pole_placement.hpp"
 #include "core/prbs.hpp"
@@ -42,7 +42,7 @@ class SelfTuningLoop {
 
   /// `settings` must have passed validate() and have estimator.order == N.
   explicit SelfTuningLoop(const LoopSettings& settings) : settings_(settings) {
-    erls_.configure(settings.estimator.erls, theta0());
+    erls_.configure(settings, theta0());
     prbs_.configure(settings.prbs.config);
     pd_.set_config(settings.pd);
   }
@@ -65,7 +65,7 @@ class SelfTuningLoop {
     // Each identification run starts the sequence from its seed, so runs are reproducible.
     if (next.prbs.enabled && !previous.prbs.enabled) prbs_.restart();
 
-    erls_.retune(next.estimator.erls, theta0());
+    erls_.retune(next, theta0());
     pd_.set_config(next.pd);
     if (next.identification && !previous.identification) low_excitation_count_ = 0;
     if (command.reset_estimator) reset_estimator();
@@ -154,8 +154,10 @@ class SelfTuningLoop {
     shift(u_past_, u);
     shift(u_c_past_, u_c_held);
     shift(err_past_, err);
+    erls_.record_input(s.r, prbs);
 
     for (int k = 0; k < kParams; ++k) s.theta[k] = erls_.theta()(k);
+    copy_theta_std(s);
     for (int k = 0; k <= N; ++k) s.beta[k] = controller_.beta[k];
     for (int k = 0; k < N - 1; ++k) s.alpha[k] = controller_.alpha[k];
     s.T = controller_.T;
@@ -178,7 +180,7 @@ class SelfTuningLoop {
   /// place of a computed one. `identify` is whether the recording identified at this sample; a
   /// start of identification restarts the excitation count, as switching it on does live.
   /// Real-time safe, though it is meant for logs.
-  Sample replay(double y, double u, bool identify) {
+  Sample replay(double y, double u, bool identify, double r = 0.0, double prbs = 0.0) {
     Sample s;
     s.n = n_;
     s.t = static_cast<double>(n_) * settings_.sample_time;
@@ -192,7 +194,9 @@ class SelfTuningLoop {
     identify_sample(y, identify && y_ok, s);
     shift(y_past_, y_ok ? y : y_past_[0]);
     shift(u_past_, std::isfinite(u) ? u : 0.0);
+    erls_.record_input(r, prbs);
     for (int k = 0; k < kParams; ++k) s.theta[k] = erls_.theta()(k);
+    copy_theta_std(s);
     s.p_trace = erls_.covariance_trace();
     s.converged = converged_;
     ++n_;
@@ -200,7 +204,7 @@ class SelfTuningLoop {
   }
 
   [[nodiscard]] const LoopSettings& settings() const { return settings_; }
-  [[nodiscard]] const Erls<kParams>& estimator() const { return erls_; }
+  [[nodiscard]] const Estimator<N>& estimator() const { return erls_; }
   [[nodiscard]] const ControllerCoefficients<N>& controller() const { return controller_; }
   [[nodiscard]] bool has_controller() const { return have_controller_; }
   [[nodiscard]] bool converged() const { return converged_; }
@@ -213,9 +217,16 @@ class SelfTuningLoop {
     return v;
   }
 
+  void copy_theta_std(Sample& s) const {
+    const Vector std = erls_.theta_std();
+    for (int k = 0; k < kParams; ++k) s.theta_std[k] = std(k);
+  }
+
   /// Identification with phi(n) built from the past applied inputs (section 2): the excitation
-  /// measure, the freeze on low excitation and the ERLS update. Shared by step() and replay().
+  /// measure, the freeze on low excitation and the estimator's update. Shared by step() and replay().
   void identify_sample(double y, bool identify, Sample& s) {
+    const Vector phi = arx_regressor<N>(y_past_, u_past_);
+    erls_.begin_sample(phi, y, identify);
     const double du = u_past_[0] - u_past_[1];
     excitation_ms_ += (du * du - excitation_ms_) / settings_.estimator.excitation_window;
     s.excitation = std::sqrt(excitation_ms_);
@@ -237,7 +248,6 @@ class SelfTuningLoop {
       const bool low = s.excitation < threshold;
       const bool unresponsive = est.freeze_on_no_response && s.response < (frozen_before ? 0.2 : -0.15);
       low_excitation_count_ = (low || unresponsive) ? std::min(low_excitation_count_ + 1, est.freeze_after) : 0;
-      const Vector phi = arx_regressor<N>(y_past_, u_past_);
       const bool freeze = (est.freeze_on_low_excitation && low) || unresponsive;
       if (freeze && low_excitation_count_ >= est.freeze_after) {
         s.ident = low && est.freeze_on_low_excitation ? IdentState::frozen : IdentState::no_response;
@@ -280,7 +290,8 @@ class SelfTuningLoop {
   }
 
   /// Converged when two consecutive windows each moved the a- and the b-part of the estimate
-  /// by less than the tolerance, relative to the part's largest magnitude.
+  /// by less than the tolerance, relative to the part's largest magnitude, and, with
+  /// converge_max_std, each estimate's deviation is below that fraction of the same magnitude.
   void track_convergence() {
     const int window = settings_.supervisor.converge_window > 0
                            ? settings_.supervisor.converge_window
@@ -294,14 +305,19 @@ class SelfTuningLoop {
     const double a_change = change.template head<N>().cwiseAbs().maxCoeff();
     const double b_change = change.template tail<N>().cwiseAbs().maxCoeff();
     const double tol = settings_.supervisor.converge_tolerance;
-    const bool steady = a_change < tol * a_scale && b_change < tol * b_scale;
+    bool steady = a_change < tol * a_scale && b_change < tol * b_scale;
+    if (const double max_std = settings_.supervisor.converge_max_std; max_std > 0.0) {
+      const Vector std = erls_.theta_std();
+      // Written so that a NaN deviation (no residuals yet) does not count as small.
+      for (int k = 0; k < kParams; ++k) steady = steady && std(k) < max_std * (k < N ? a_scale : b_scale);
+    }
     converge_good_windows_ = steady ? converge_good_windows_ + 1 : 0;
     if (converge_good_windows_ >= 2) converged_ = true;
     snapshot_ = theta;
   }
 
   LoopSettings settings_;
-  Erls<kParams> erls_;
+  Estimator<N> erls_;  ///< ERLS or IV (estimator.method); the name is the paper's estimator
   Prbs prbs_;
   DigitalPd pd_;
   ControllerCoefficients<N> controller_{};
@@ -337,8 +353,8 @@ class AnyLoop {
   Sample step(double y, bool hold_off = false) {
     return std::visit([y, hold_off](auto& loop) { return loop.step(y, hold_off); }, loop_);
   }
-  Sample replay(double y, double u, bool identify) {
-    return std::visit([=](auto& loop) { return loop.replay(y, u, identify); }, loop_);
+  Sample replay(double y, double u, bool identify, double r = 0.0, double prbs = 0.0) {
+    return std::visit([=](auto& loop) { return loop.replay(y, u, identify, r, prbs); }, loop_);
   }
   /// Real-time safe.
   bool apply(const LoopCommand& command) {

@@ -31,6 +31,9 @@ struct Sample {
   double e = 0.0;      ///< a-priori ERLS prediction error, rad (0 when identification is off)
   int order = 2;
   std::array<double, kMaxParams> theta{};  ///< [a1 .. aN, b1 .. bN]
+  /// Standard deviation of each estimate (docs/algorithms.md section 3.2); NaN before the first
+  /// update.
+  std::array<double, kMaxParams> theta_std{};
   std::array<double, kMaxOrder + 1> beta{};
   std::array<double, kMaxOrder - 1> alpha{};
   double T = 0.0;  ///< reference gain of the 2dof form

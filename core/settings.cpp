@@ -31,6 +31,8 @@ const char* to_string(Forgetting forgetting) {
   return forgetting == Forgetting::exponential ? "exponential" : "directional";
 }
 
+const char* to_string(EstimatorMethod method) { return method == EstimatorMethod::erls ? "erls" : "iv"; }
+
 const char* to_string(IdentState state) {
   switch (state) {
     case IdentState::off: return "off";
@@ -61,6 +63,12 @@ std::optional<Forgetting> forgetting_from_string(const std::string& text) {
   return std::nullopt;
 }
 
+std::optional<EstimatorMethod> method_from_string(const std::string& text) {
+  if (text == "erls") return EstimatorMethod::erls;
+  if (text == "iv") return EstimatorMethod::iv;
+  return std::nullopt;
+}
+
 namespace {
 
 std::optional<ValidationError> check_int(const std::string& field, int v, int lo, int hi) {
@@ -81,6 +89,10 @@ std::optional<ValidationError> LoopSettings::validate() const {
     return ValidationError{"estimator.order", "estimator.order " + std::to_string(estimator.order) + " must be 2 or 3"};
   }
   if (auto e = estimator.erls.validate("estimator.")) return e;
+  if (estimator.method == EstimatorMethod::iv && estimator.erls.forgetting != Forgetting::exponential) {
+    return ValidationError{"estimator.method", "estimator.method \"iv\" needs estimator.forgetting \"exponential\""};
+  }
+  if (auto e = check_range("estimator.iv_prefilter", estimator.iv_prefilter, 0.0, 1e3, true, true)) return e;
   for (int i = 0; i < kMaxParams; ++i) {
     if (auto e = detail::check_range("estimator.theta0[" + std::to_string(i) + "]", estimator.theta0[i], -1e6, 1e6,
                                      true, true)) {
@@ -107,6 +119,7 @@ std::optional<ValidationError> LoopSettings::validate() const {
   if (auto e = check_range("supervisor.converge_tolerance", supervisor.converge_tolerance, 0.0, 1.0, false, true)) {
     return e;
   }
+  if (auto e = check_range("supervisor.converge_max_std", supervisor.converge_max_std, 0.0, 1e3, true, true)) return e;
   if (auto e = check_range("safety.position_min", safety.position_min, -1e4, 1e4, true, true)) return e;
   if (auto e = check_range("safety.position_max", safety.position_max, -1e4, 1e4, true, true)) return e;
   if (!(safety.position_min < safety.position_max)) {

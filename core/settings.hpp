@@ -28,17 +28,31 @@ enum class Mode {
 /// The controller that produced the output of a sample.
 enum class ActiveController { off, pd, adaptive };
 
+/// How the ARX parameters are estimated (docs/algorithms.md section 3).
+enum class EstimatorMethod {
+  erls,  ///< exponentially weighted least squares, paper eq 7-11
+  iv,    ///< recursive instrumental variables: no least-squares bias under sensor noise (section 3.1)
+};
+
 const char* to_string(Mode mode);
 const char* to_string(ActiveController active);
 const char* to_string(ControllerForm form);
 const char* to_string(Forgetting forgetting);
+const char* to_string(EstimatorMethod method);
 std::optional<Mode> mode_from_string(const std::string& text);
 std::optional<ControllerForm> form_from_string(const std::string& text);
 std::optional<Forgetting> forgetting_from_string(const std::string& text);
+std::optional<EstimatorMethod> method_from_string(const std::string& text);
 
 struct EstimatorSettings {
   int order = 2;  ///< ARX order: 2 (eq 13) or 3 (eq 12); fixed once the loop runs
+  EstimatorMethod method = EstimatorMethod::erls;
+  /// lambda, delta, forgetting and the trace bound, for either method (iv: exponential only).
   ErlsConfig erls;
+  /// Time constant of the iv method's prefilter 1 / (1 - c z^-1)^2, c = exp(-Ts / iv_prefilter),
+  /// s; 0: none. It stands in for the refined IV's 1 / A(z) (section 3.1): 0.2 s is near the
+  /// paper motor's mechanical time constant (0.23 s), whose pole A has.
+  double iv_prefilter = 0.2;
   /// theta(0) = [a1 .. aN, b1 .. bN]; only the first 2N entries are used.
   std::array<double, kMaxParams> theta0{};
   /// Freeze the update when the input stops exciting the loop (docs/algorithms.md section 3).
@@ -89,6 +103,9 @@ struct SupervisorConfig {
   /// changed by less than this fraction of their largest magnitude.
   /// 5 %: with lambda = 0.95 and 1 mrad of sensor noise the b estimates move by 2-5 % per window.
   double converge_tolerance = 0.05;
+  /// Converged also requires every estimate's standard deviation (docs/algorithms.md section 3.2)
+  /// below this fraction of the largest magnitude of its part (a or b). 0: not required.
+  double converge_max_std = 0.0;
 };
 
 /// Limits the server checks every sample; crossing one is a fault (0 V until cleared).

@@ -123,3 +123,41 @@ TEST_CASE("the rig plant (friction, backlash, substeps) and turning it on at run
   CHECK(g_allocations.load() == 0);
   CHECK(std::isfinite(ideal.read()));
 }
+
+TEST_CASE("the iv estimator, its deviations and the deviation criterion allocate nothing (orders 2 and 3)") {
+  LoopSettings settings;
+  settings.estimator.method = EstimatorMethod::iv;
+  settings.supervisor.converge_max_std = 0.1;
+  SimPlantSettings plant;
+  plant.noise_std = 0.01;
+  {
+    SelfTuningLoop<2> loop(settings);
+    SimMotor sim(plant, settings.sample_time);
+    CHECK(run_all_modes(loop, sim, settings.sample_time) == 0);
+  }
+  settings.estimator.order = 3;
+  SelfTuningLoop<3> loop(settings);
+  SimMotor sim(plant, settings.sample_time);
+  CHECK(run_all_modes(loop, sim, settings.sample_time) == 0);
+}
+
+TEST_CASE("a live switch from erls to iv, and a replay with iv, allocate nothing") {
+  LoopSettings settings;
+  settings.setpoint = 1.0;
+  settings.identification = true;
+  settings.prbs.enabled = true;
+  AnyLoop loop(settings);
+  SimMotor sim(SimPlantSettings{}, settings.sample_time);
+  LoopSettings iv = settings;
+  iv.estimator.method = EstimatorMethod::iv;
+  const LoopCommand to_iv{iv};
+  AnyLoop replaying(iv);
+  NoAllocationScope scope;
+  for (int n = 0; n < 400; ++n) {
+    if (n == 200) loop.apply(to_iv);
+    const Sample sample = loop.step(sim.read());
+    sim.write(sample.u);
+    replaying.replay(sample.y, sample.u, true, sample.r, sample.prbs);
+  }
+  CHECK(g_allocations.load() == 0);
+}
