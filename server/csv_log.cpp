@@ -20,6 +20,15 @@ std::vector<std::string> csv_columns(int order) {
   if (order == 3) {
     for (const char* extra : {"a3", "b3", "beta3", "alpha2"}) columns.emplace_back(extra);
   }
+  // The estimates' deviations last, so every older column keeps its place.
+  for (const char part : {'a', 'b'}) {
+    for (int k = 1; k <= order; ++k) {
+      std::string name(1, part);  // not a + on a temporary: GCC 12 warns falsely (PR 105329)
+      name += std::to_string(k);
+      name += "_std";
+      columns.push_back(std::move(name));
+    }
+  }
   return columns;
 }
 
@@ -81,6 +90,7 @@ std::size_t format_csv_row(const Sample& s, char* out, std::size_t capacity) {
     w.number(s.beta[3]);
     w.number(s.alpha[1]);
   }
+  for (int k = 0; k < 2 * N; ++k) w.number(s.theta_std[k]);
   return static_cast<std::size_t>(w.p - out);
 }
 

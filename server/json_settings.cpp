@@ -139,6 +139,13 @@ void read_estimator(const json& j, EstimatorSettings& s, SettingsScope scope, co
                   }
                   s.order = order;
                 }},
+               {"method",
+                [&](const json& v, const std::string& f) {
+                  const auto text = get_string(v, f);
+                  const auto parsed = method_from_string(text);
+                  if (!parsed) throw InputError(f, f + " \"" + text + "\" must be \"erls\" or \"iv\"");
+                  s.method = *parsed;
+                }},
                {"lambda", number_into(s.erls.lambda)},
                {"delta", number_into(s.erls.delta)},
                {"forgetting",
@@ -149,6 +156,7 @@ void read_estimator(const json& j, EstimatorSettings& s, SettingsScope scope, co
                   s.erls.forgetting = *parsed;
                 }},
                {"trace_bound_factor", number_into(s.erls.trace_bound_factor)},
+               {"iv_prefilter", number_into(s.iv_prefilter)},
                {"theta0",
                 [&](const json& v, const std::string& f) {
                   if (!v.is_array()) throw InputError(f, f + " must be an array of numbers");
@@ -220,7 +228,8 @@ void read_supervisor(const json& j, SupervisorConfig& s, const std::string& pref
   read_object(j, prefix,
               {{"gain_sign", int_into(s.gain_sign)},
                {"converge_window", int_into(s.converge_window)},
-               {"converge_tolerance", number_into(s.converge_tolerance)}});
+               {"converge_tolerance", number_into(s.converge_tolerance)},
+               {"converge_max_std", number_into(s.converge_max_std)}});
 }
 
 Setter mode_into(Mode& target) {
@@ -522,10 +531,12 @@ json to_json(const LoopSettings& s) {
       {"voltage_limit", s.voltage_limit},
       {"estimator",
        {{"order", s.estimator.order},
+        {"method", to_string(s.estimator.method)},
         {"lambda", s.estimator.erls.lambda},
         {"delta", s.estimator.erls.delta},
         {"forgetting", to_string(s.estimator.erls.forgetting)},
         {"trace_bound_factor", s.estimator.erls.trace_bound_factor},
+        {"iv_prefilter", s.estimator.iv_prefilter},
         {"theta0", theta0},
         {"freeze_on_low_excitation", s.estimator.freeze_on_low_excitation},
         {"excitation_threshold", s.estimator.excitation_threshold},
@@ -549,7 +560,8 @@ json to_json(const LoopSettings& s) {
       {"supervisor",
        {{"gain_sign", s.supervisor.gain_sign},
         {"converge_window", s.supervisor.converge_window},
-        {"converge_tolerance", s.supervisor.converge_tolerance}}},
+        {"converge_tolerance", s.supervisor.converge_tolerance},
+        {"converge_max_std", s.supervisor.converge_max_std}}},
       {"safety",
        {{"position_min", s.safety.position_min},
         {"position_max", s.safety.position_max},

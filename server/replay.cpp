@@ -48,7 +48,7 @@ RecordedLog read_recorded_log(const std::string& path) {
   std::map<std::string, std::size_t> index;
   std::vector<std::size_t> theta_columns;
   std::size_t y_col = 0, u_col = 0, t_col = 0, ident_col = 0;
-  std::optional<std::size_t> r_col;
+  std::optional<std::size_t> r_col, prbs_col;
   std::string line;
   std::size_t line_number = 0;
   while (std::getline(in, line)) {
@@ -90,6 +90,7 @@ RecordedLog read_recorded_log(const std::string& path) {
       u_col = index["u"];
       ident_col = index["ident"];
       if (index.contains("r")) r_col = index["r"];
+      if (index.contains("prbs")) prbs_col = index["prbs"];
       const int order = log.settings.estimator.order;
       for (const char part : {'a', 'b'}) {
         for (int k = 1; k <= order; ++k) {
@@ -111,6 +112,7 @@ RecordedLog read_recorded_log(const std::string& path) {
     log.r.push_back(r_col ? number(*r_col) : 0.0);
     log.y.push_back(number(y_col));
     log.u.push_back(number(u_col));
+    log.prbs.push_back(prbs_col ? number(*prbs_col) : 0.0);
     const double ident = number(ident_col);
     if (ident != 0 && ident != 1 && ident != 2 && ident != 3 && ident != 4) {
       throw InputError("log", where + " column ident: " + std::string(fields[ident_col]) + " is not 0, 1, 2, 3 or 4");
@@ -173,7 +175,7 @@ ReplayResult replay_log(const RecordedLog& log, const json& settings_patch,
       if (command.plant) plant = *command.plant;
       ++next_event;
     }
-    Sample s = loop.replay(log.y[n], log.u[n], log.identified[n]);
+    Sample s = loop.replay(log.y[n], log.u[n], log.identified[n], log.r[n], log.prbs[n]);
     s.t = log.t[n];
     s.r = log.r[n];
     if (s.ident == IdentState::updating) ++result.identified_samples;
@@ -183,7 +185,10 @@ ReplayResult replay_log(const RecordedLog& log, const json& settings_patch,
         result.max_difference_from_log = std::max(result.max_difference_from_log, std::abs(s.theta[k] - logged[k]));
       }
     }
-    if (n + 1 == log.y.size()) result.final_estimates.assign(s.theta.begin(), s.theta.begin() + 2 * order);
+    if (n + 1 == log.y.size()) {
+      result.final_estimates.assign(s.theta.begin(), s.theta.begin() + 2 * order);
+      result.final_estimates_std.assign(s.theta_std.begin(), s.theta_std.begin() + 2 * order);
+    }
     if (on_sample) on_sample(s);
     ++result.samples;
   }
@@ -221,8 +226,8 @@ json to_json(const ReplayResult& r) {
       std::string a = "a", b = "b";
       a += std::to_string(k + 1);
       b += std::to_string(k + 1);
-      out[a] = theta[k];
-      out[b] = theta[order + k];
+      out[a] = std::isfinite(theta[k]) ? json(theta[k]) : json(nullptr);
+      out[b] = std::isfinite(theta[order + k]) ? json(theta[order + k]) : json(nullptr);
     }
     return out;
   };
@@ -231,6 +236,7 @@ json to_json(const ReplayResult& r) {
           {"identified_samples", r.identified_samples},
           {"estimator", to_json(r.settings)["estimator"]},
           {"final_estimates", named(r.final_estimates)},
+          {"final_estimates_std", named(r.final_estimates_std)},
           {"logged_final_estimates", named(r.logged_final_estimates)},
           {"max_difference_from_log", r.logged_final_estimates.empty() ? json(nullptr) : json(r.max_difference_from_log)},
           {"fit_percent", {{"one_step", number(r.one_step_fit_percent)}, {"simulated", number(r.simulated_fit_percent)}}}};

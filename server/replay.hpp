@@ -20,6 +20,7 @@ struct RecordedLog {
   /// A server run's log has none: changes made while it ran are not recorded.
   nlohmann::json events = nlohmann::json::array();
   std::vector<double> t, r, y, u;  ///< r is 0 where the log has no r column
+  std::vector<double> prbs;        ///< the PRBS part of u (iv's instrument); 0 without the column
   std::vector<bool> identified;  ///< ident column not 0 (off)
   std::vector<double> theta;     ///< the logged estimates, [a1..aN, b1..bN] row after row
   /// From "# plant:": the simulator's settings the run started with (null for an external plant).
@@ -39,6 +40,7 @@ struct ReplayResult {
   std::int64_t samples = 0;
   int identified_samples = 0;
   std::vector<double> final_estimates;  ///< [a1..aN, b1..bN]
+  std::vector<double> final_estimates_std;  ///< their standard deviations, NaN if never updated
   std::vector<double> logged_final_estimates;
   double max_difference_from_log = 0.0;  ///< largest difference of any estimate at any sample
   double one_step_fit_percent = 0.0;     ///< one-step-ahead prediction with the final estimates

@@ -140,6 +140,7 @@ RunSummary run_experiment(const Experiment& ex, const std::function<void(const S
 
   summary.samples = completed;
   summary.final_estimates.assign(s.theta.begin(), s.theta.begin() + 2 * order);
+  summary.final_estimates_std.assign(s.theta_std.begin(), s.theta_std.begin() + 2 * order);
   summary.true_parameters = truth;
   summary.steps = steps.steps();
   summary.final_p_trace = s.p_trace;
@@ -175,8 +176,8 @@ json to_json(const RunSummary& s) {
       std::string a = "a", b = "b";  // not "a" + to_string(): GCC 12 warns falsely (PR 105329)
       a += std::to_string(k + 1);
       b += std::to_string(k + 1);
-      out[a] = theta[k];
-      out[b] = theta[N + k];
+      out[a] = std::isfinite(theta[k]) ? json(theta[k]) : json(nullptr);
+      out[b] = std::isfinite(theta[N + k]) ? json(theta[N + k]) : json(nullptr);
     }
     return out;
   };
@@ -184,6 +185,7 @@ json to_json(const RunSummary& s) {
              {"samples", s.samples},
              {"order", s.order},
              {"final_estimates", named(s.final_estimates)},
+             {"final_estimates_std", named(s.final_estimates_std)},
              {"true_parameters", s.truth_known() ? named(s.true_parameters) : json(nullptr)},
              {"final_relative_error", s.truth_known() ? json(relative_parameter_error(s.final_estimates, s.true_parameters, s.order))
                                                       : json(nullptr)},

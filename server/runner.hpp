@@ -39,6 +39,7 @@ struct RunSummary {
   std::int64_t samples = 0;
   int order = 2;
   std::vector<double> final_estimates;  ///< [a1..aN, b1..bN]
+  std::vector<double> final_estimates_std;  ///< their standard deviations, NaN if never updated
   /// The exact ZOH model of the plant at the end, truncated to the order; empty when the plant
   /// is not the simulator (an external plant's true parameters are unknown).
   std::vector<double> true_parameters;

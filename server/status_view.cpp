@@ -110,10 +110,12 @@ json json_number(double v) { return std::isfinite(v) ? json(v) : json(nullptr); 
 
 json sample_json(const Sample& s) {
   const int N = s.order;
-  json theta = json::object(), controller = json::object();
+  json theta = json::object(), theta_std = json::object(), controller = json::object();
   for (int k = 0; k < N; ++k) {
     theta[param_name('a', k)] = json_number(s.theta[k]);
     theta[param_name('b', k)] = json_number(s.theta[N + k]);
+    theta_std[param_name('a', k)] = json_number(s.theta_std[k]);
+    theta_std[param_name('b', k)] = json_number(s.theta_std[N + k]);
   }
   for (int k = 0; k <= N; ++k) controller["beta" + std::to_string(k)] = json_number(s.beta[k]);
   controller["alpha"] = json_number(s.alpha[0]);
@@ -128,6 +130,7 @@ json sample_json(const Sample& s) {
           {"prbs", s.prbs},
           {"e", json_number(s.e)},
           {"estimates", theta},
+          {"estimates_std", theta_std},
           {"controller", controller},
           {"p_trace", json_number(s.p_trace)},
           {"excitation", json_number(s.excitation)},
@@ -208,7 +211,8 @@ std::string samples_json(const std::vector<LoopRecord>& records, std::int64_t mo
   json columns;
   const std::vector<std::string> names = {"t", "r", "y", "u", "u_c", "prbs", "e", "p_trace", "excitation"};
   std::vector<json> values(names.size(), json::array());
-  std::vector<json> theta(2 * static_cast<std::size_t>(N), json::array()), beta(N + 1, json::array()),
+  std::vector<json> theta(2 * static_cast<std::size_t>(N), json::array()),
+      theta_std(2 * static_cast<std::size_t>(N), json::array()), beta(N + 1, json::array()),
       alpha(N - 1, json::array());
   json wall = json::array(), ident = json::array();
   for (const auto& r : records) {
@@ -216,6 +220,7 @@ std::string samples_json(const std::vector<LoopRecord>& records, std::int64_t mo
     const double row[] = {s.t, s.r, s.y, s.u, s.u_c, s.prbs, s.e, s.p_trace, s.excitation};
     for (std::size_t i = 0; i < names.size(); ++i) values[i].push_back(json_number(row[i]));
     for (int k = 0; k < 2 * N; ++k) theta[k].push_back(json_number(s.theta[k]));
+    for (int k = 0; k < 2 * N; ++k) theta_std[k].push_back(json_number(s.theta_std[k]));
     for (int k = 0; k <= N; ++k) beta[k].push_back(json_number(s.beta[k]));
     for (int k = 0; k < N - 1; ++k) alpha[k].push_back(json_number(s.alpha[k]));
     wall.push_back(wall_ms(r, monotonic_to_wall_ns));
@@ -225,6 +230,8 @@ std::string samples_json(const std::vector<LoopRecord>& records, std::int64_t mo
   for (int k = 0; k < N; ++k) {
     columns[param_name('a', k)] = std::move(theta[k]);
     columns[param_name('b', k)] = std::move(theta[N + k]);
+    columns[param_name('a', k) + "_std"] = std::move(theta_std[k]);
+    columns[param_name('b', k) + "_std"] = std::move(theta_std[N + k]);
   }
   for (int k = 0; k <= N; ++k) columns["beta" + std::to_string(k)] = std::move(beta[k]);
   columns["alpha"] = std::move(alpha[0]);

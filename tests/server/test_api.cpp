@@ -270,6 +270,7 @@ TEST_CASE("the stream delivers every sample in order, in batches at about 20 Hz"
     CHECK(data["t"].size() == static_cast<std::size_t>(count));
     CHECK(data["y"].size() == static_cast<std::size_t>(count));
     CHECK(data["b1"].size() == static_cast<std::size_t>(count));
+    CHECK(data["b1_std"].size() == static_cast<std::size_t>(count));
     CHECK(data["wall_ms"].size() == static_cast<std::size_t>(count));
   }
   CHECK(statuses >= 1);  // the first event is the current state
@@ -338,6 +339,7 @@ TEST_CASE("identification with PRBS converges to the simulator's true values, an
   std::this_thread::sleep_for(std::chrono::milliseconds(500));
   json state = get_json(*c, "/api/state");
   CHECK(state["sample"]["estimates"]["b1"] == 0.0);  // identification is off by default
+  CHECK(state["sample"]["estimates_std"]["b1"].is_null());  // no deviation before any update
   REQUIRE(post(*c, "/api/commands", R"({"identification": true, "prbs": {"enabled": true}})")->status == 200);
   const json truth = state["true_parameters"];
   auto close_to_truth = [&truth](const json& s) {
@@ -350,6 +352,7 @@ TEST_CASE("identification with PRBS converges to the simulator's true values, an
   state = wait_for_state(*c, close_to_truth, 15.0);
   REQUIRE(close_to_truth(state));
   CHECK(state["status"]["identification"] != "off");
+  for (const char* k : {"a1", "a2", "b1", "b2"}) CHECK(state["sample"]["estimates_std"][k].get<double>() > 0.0);
   REQUIRE(post(*c, "/api/commands", R"({"identification": false, "prbs": {"enabled": false}})")->status == 200);
   const json frozen = get_json(*c, "/api/state")["sample"]["estimates"];
   REQUIRE(post(*c, "/api/commands", R"({"setpoint": 2.0})")->status == 200);
@@ -357,9 +360,11 @@ TEST_CASE("identification with PRBS converges to the simulator's true values, an
   state = get_json(*c, "/api/state");
   CHECK(state["sample"]["estimates"] == frozen);
   CHECK(state["status"]["identification"] == "off");
-  // And reset puts them back to theta0.
+  // And reset puts them back to theta0, with no deviation.
   REQUIRE(post(*c, "/api/commands", R"({"reset_estimator": true})")->status == 200);
-  CHECK(get_json(*c, "/api/state")["sample"]["estimates"]["b1"] == 0.0);
+  state = get_json(*c, "/api/state");
+  CHECK(state["sample"]["estimates"]["b1"] == 0.0);
+  CHECK(state["sample"]["estimates_std"]["b1"].is_null());
 }
 
 TEST_CASE("a write token: reads are open, writes need Authorization: Bearer") {

@@ -102,7 +102,7 @@ TEST_CASE("selftune run prints the summary and writes the CSV only when asked") 
     else ++rows;
   }
   CHECK(comments >= 3);
-  CHECK(header == "t,r,y,u,prbs,e,a1,a2,b1,b2,beta0,beta1,beta2,alpha,mode,ident,p_trace");
+  CHECK(header == "t,r,y,u,prbs,e,a1,a2,b1,b2,beta0,beta1,beta2,alpha,mode,ident,p_trace,a1_std,a2_std,b1_std,b2_std");
   CHECK(rows == 601);
   std::filesystem::remove(csv);
 }
@@ -196,6 +196,7 @@ TEST_CASE("selftune replay reproduces a run's estimates from its log, exactly, a
   const std::string csv = temp_path("selftune_replay_ident.csv");
   REQUIRE(selftune("run " + std::string(SELFTUNE_SOURCE_DIR) + "/experiments/paper-identification.json --csv " + csv).status == 0);
   const json own = json::parse(selftune("replay " + csv).out);
+  CHECK(own["final_estimates_std"]["b1"].get<double>() > 0.0);
   const std::string config = temp_path("selftune_replay_lambda.json");
   std::ofstream(config) << R"({"estimator": {"lambda": 0.8}})";
   const std::string out_csv = temp_path("selftune_replay_out.csv");
@@ -236,6 +237,52 @@ TEST_CASE("selftune replay reproduces a run's estimates from its log, exactly, a
   std::filesystem::remove(csv);
 }
 
+TEST_CASE("selftune replay: an iv run's log replays exactly (its instrument from the log's r and prbs), and an older log still reads") {
+  const std::string experiment = temp_path("selftune_replay_iv.json");
+  json document = json::parse(std::ifstream(std::string(SELFTUNE_SOURCE_DIR) + "/experiments/adaptive-step.json"));
+  document["plant"] = {{"noise_std", 0.01}, {"seed", 3}};
+  document["estimator"] = {{"method", "iv"}};
+  std::ofstream(experiment) << document.dump();
+  const std::string csv = temp_path("selftune_replay_iv.csv");
+  const Result run = selftune("run " + experiment + " --csv " + csv);
+  REQUIRE(run.status == 0);
+  const json summary = json::parse(run.out);
+  const json replay = json::parse(selftune("replay " + csv).out);
+  CHECK(replay["estimator"]["method"] == "iv");
+  CHECK(replay["max_difference_from_log"].get<double>() <= 1e-12);
+  CHECK(replay["final_estimates"] == summary["final_estimates"]);
+  CHECK(replay["final_estimates_std"] == summary["final_estimates_std"]);
+  CHECK(summary["final_estimates_std"]["b1"].get<double>() > 0.0);
+
+  // A log from before the deviations: no *_std columns, no method in its settings.
+  std::ifstream in(csv);
+  const std::string old_csv = temp_path("selftune_replay_old.csv");
+  std::ofstream out(old_csv);
+  bool header = true;
+  for (std::string line; std::getline(in, line);) {
+    if (line.rfind("# settings: ", 0) == 0) {
+      json settings = json::parse(line.substr(12));
+      settings["estimator"].erase("method");
+      settings["estimator"].erase("iv_prefilter");
+      settings["supervisor"].erase("converge_max_std");
+      line = "# settings: " + settings.dump();
+    } else if (line.rfind("#", 0) != 0) {
+      for (int k = 0; k < 4; ++k) line = line.substr(0, line.rfind(','));  // the four *_std
+      if (header) CHECK(line == "t,r,y,u,prbs,e,a1,a2,b1,b2,beta0,beta1,beta2,alpha,mode,ident,p_trace");
+      header = false;
+    }
+    out << line << "\n";
+  }
+  out.close();
+  const Result old = selftune("replay " + old_csv);
+  REQUIRE_MESSAGE(old.status == 0, old.out);
+  const json j = json::parse(old.out);
+  CHECK(j["estimator"]["method"] == "erls");  // an old log was ERLS's
+  CHECK(j["samples"] == summary["samples"]);
+  CHECK(j["max_difference_from_log"].get<double>() > 1e-3);  // its estimates were IV's: ERLS differs
+  for (const auto& path : {experiment, csv, old_csv}) std::filesystem::remove(path);
+}
+
 TEST_CASE("selftune replay refuses what is not a selftune log, naming the line, with exit status 2") {
   const std::string csv = temp_path("selftune_replay_good.csv");
   REQUIRE(selftune("run " + std::string(SELFTUNE_SOURCE_DIR) + "/experiments/paper-identification.json --csv " + csv).status == 0);
@@ -259,7 +306,7 @@ TEST_CASE("selftune replay refuses what is not a selftune log, naming the line, 
     std::string file, expected;
     std::function<void(std::vector<std::string>&)> change;
   } cases[] = {
-      {"selftune_replay_short.csv", "line 20: 16 fields, the header has 17",
+      {"selftune_replay_short.csv", "line 20: 20 fields, the header has 21",
        [](auto& l) { l[19] = l[19].substr(0, l[19].rfind(',')); }},
       {"selftune_replay_number.csv", "line 10 column y: \"x\" is not a number",
        [](auto& l) {

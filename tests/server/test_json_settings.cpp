@@ -51,6 +51,13 @@ TEST_CASE("valid commands change exactly what they name") {
   c = parse_command(json::parse(R"({"plant": {"motor": {"Kb": 0.2}}})"), current, &plant);
   CHECK(c.plant->motor.Kb == 0.2);
 
+  c = parse_command(json::parse(R"({"estimator": {"method": "iv", "iv_prefilter": 0.1}, "supervisor": {"converge_max_std": 0.05}})"),
+                    current, &plant);
+  CHECK(c.loop.settings.estimator.method == EstimatorMethod::iv);
+  CHECK(c.loop.settings.estimator.iv_prefilter == 0.1);
+  CHECK(c.loop.settings.supervisor.converge_max_std == 0.05);
+  CHECK(current.estimator.method == EstimatorMethod::erls);  // the paper's, by default
+
   c = parse_command(json::parse(R"({"estimator": {"lambda": 0.98, "forgetting": "directional"}, "identification": true,
                                     "pd": {"kp": 1, "kd": 2, "alpha": 0.2}, "voltage_limit": 5})"),
                     current, &plant);
@@ -73,6 +80,14 @@ TEST_CASE("every field rejects out-of-range values, naming the field") {
   refused({{"estimator", {{"theta0", {1, 2, 3, 1e7}}}}}, "estimator.theta0[3]");
   refused({{"estimator", {{"forgetting", "sometimes"}}}}, "estimator.forgetting");
   refused({{"estimator", {{"freeze_on_low_excitation", 1}}}}, "estimator.freeze_on_low_excitation");
+  CHECK(refused({{"estimator", {{"method", "ls"}}}}, "estimator.method") ==
+        "estimator.method \"ls\" must be \"erls\" or \"iv\"");
+  refused({{"estimator", {{"method", 1}}}}, "estimator.method");
+  CHECK(refused({{"estimator", {{"method", "iv"}, {"forgetting", "directional"}}}}, "estimator.method") ==
+        "estimator.method \"iv\" needs estimator.forgetting \"exponential\"");
+  refused({{"estimator", {{"iv_prefilter", -0.1}}}}, "estimator.iv_prefilter");
+  refused({{"estimator", {{"iv_prefilter", 1e4}}}}, "estimator.iv_prefilter");
+  refused({{"estimator", {{"iv_prefilter", "0.2"}}}}, "estimator.iv_prefilter");
   refused({{"prbs", {{"bits", 1}}}}, "prbs.bits");
   refused({{"prbs", {{"bits", 17}}}}, "prbs.bits");
   refused({{"prbs", {{"amplitude", -0.3}}}}, "prbs.amplitude");
@@ -91,6 +106,9 @@ TEST_CASE("every field rejects out-of-range values, naming the field") {
   refused({{"supervisor", {{"gain_sign", 0}}}}, "supervisor.gain_sign");
   refused({{"supervisor", {{"converge_window", -1}}}}, "supervisor.converge_window");
   refused({{"supervisor", {{"converge_tolerance", 0}}}}, "supervisor.converge_tolerance");
+  CHECK(refused({{"supervisor", {{"converge_max_std", -0.05}}}}, "supervisor.converge_max_std") ==
+        "supervisor.converge_max_std -0.05 must be in [0, 1000]");
+  refused({{"supervisor", {{"converge_max_std", true}}}}, "supervisor.converge_max_std");
   refused({{"setpoint", 1e5}}, "setpoint");
   refused({{"voltage_limit", 0}}, "voltage_limit");
   refused({{"mode", "manual"}}, "mode");
