@@ -1,7 +1,9 @@
 // The shipped experiments, run through the headless runner: what each one is there to show.
 #include <doctest/doctest.h>
 
+#include <algorithm>
 #include <cmath>
+#include <fstream>
 #include <random>
 
 #include "core/loop.hpp"
@@ -219,4 +221,129 @@ TEST_CASE("the response measure: -0.27 for white noise alone, near +1 for smooth
   // (a, b) = r (cos t, sin t), 2ab / (a^2 + b^2) = sin 2t, whose mean is (1 - sqrt(1 - rho^2)) / rho.
   CHECK(mean_noise == doctest::Approx((1.0 - std::sqrt(0.75)) / -0.5).epsilon(0.05));
   CHECK(mean_moving > 0.9);  // -1 for a few samples at each turn of the sine
+}
+
+namespace {
+
+/// adaptive-step with white sensor noise of 10 mrad (plant seed `seed`) and the given estimator
+/// settings, as `selftune run` runs the file with {"plant": {"noise_std": 0.01, "seed": seed},
+/// "estimator": estimator} added. `quiet_handover`: the noise and the identification stop at the
+/// hand-over (t = 30 s), so that the steps show the controller designed from the estimate
+/// identified under noise, and not the noise that controller passes on to the motor.
+struct NoisyAdaptiveStep {
+  RunSummary summary;
+  std::vector<Sample> samples;
+  double window_error = 0.0;  ///< mean relative parameter error over 5 s <= t < 25 s (the PRBS)
+};
+
+NoisyAdaptiveStep noisy_adaptive_step(std::uint64_t seed, const nlohmann::json& estimator, bool quiet_handover = false) {
+  nlohmann::json document =
+      nlohmann::json::parse(std::ifstream(std::string(SELFTUNE_SOURCE_DIR) + "/experiments/adaptive-step.json"));
+  document["plant"] = {{"noise_std", 0.01}, {"seed", seed}};
+  document["estimator"] = estimator;
+  if (quiet_handover) {
+    for (auto& event : document["events"]) {
+      if (event["t"] == 30) {
+        event["plant"] = {{"noise_std", 0.0}};
+        event["identification"] = false;
+      }
+    }
+  }
+  NoisyAdaptiveStep out;
+  out.summary = run_experiment(parse_experiment(document), [&](const Sample& s) { out.samples.push_back(s); });
+  int window = 0;
+  for (const Sample& s : out.samples) {
+    if (s.t < 5.0 - 1e-9 || s.t >= 25.0 - 1e-9) continue;
+    out.window_error += relative_parameter_error({s.theta.begin(), s.theta.begin() + 4}, out.summary.true_parameters, 2);
+    ++window;
+  }
+  out.window_error /= window;
+  return out;
+}
+
+double median(std::vector<double> v) {
+  std::sort(v.begin(), v.end());
+  return v.size() % 2 ? v[v.size() / 2] : 0.5 * (v[v.size() / 2 - 1] + v[v.size() / 2]);
+}
+
+}  // namespace
+
+TEST_CASE("adaptive-step with 10 mrad of sensor noise: iv halves the ERLS parameter error, the adaptive steps settle") {
+  std::vector<double> erls_error, iv_error;
+  for (std::uint64_t seed = 1; seed <= 10; ++seed) {
+    CAPTURE(seed);
+    const NoisyAdaptiveStep erls = noisy_adaptive_step(seed, {{"method", "erls"}});
+    const NoisyAdaptiveStep iv = noisy_adaptive_step(seed, {{"method", "iv"}});
+    erls_error.push_back(erls.window_error);
+    iv_error.push_back(iv.window_error);
+    // The identification is over at 25 s: the quiet hand-over changes nothing before 30 s.
+    const NoisyAdaptiveStep erls_quiet = noisy_adaptive_step(seed, {{"method", "erls"}}, true);
+    const NoisyAdaptiveStep iv_quiet = noisy_adaptive_step(seed, {{"method", "iv"}}, true);
+    CHECK(iv_quiet.window_error == iv.window_error);
+    REQUIRE(iv_quiet.summary.steps.size() == 3);
+    const auto settling = [](const RunSummary& s, int i) { return s.steps[i].settling_time.value_or(INFINITY); };
+    MESSAGE("seed " << seed << ": window error erls " << erls.window_error << ", iv " << iv.window_error
+                    << "; adaptive steps settle in erls " << settling(erls_quiet.summary, 1) << ", "
+                    << settling(erls_quiet.summary, 2) << " s, iv " << settling(iv_quiet.summary, 1) << ", "
+                    << settling(iv_quiet.summary, 2) << " s (with the noise on, on the reading: erls "
+                    << settling(erls.summary, 1) << ", " << settling(erls.summary, 2) << " s, iv "
+                    << settling(iv.summary, 1) << ", " << settling(iv.summary, 2) << " s)");
+    for (int i : {1, 2}) {
+      CHECK(settling(iv_quiet.summary, i) <= 3.0);
+      CHECK(iv_quiet.summary.steps[i].overshoot_pct < 1.0);
+    }
+  }
+  MESSAGE("median window error: erls " << median(erls_error) << ", iv " << median(iv_error) << ", ratio "
+                                       << median(iv_error) / median(erls_error));
+  CHECK(median(iv_error) < 0.5 * median(erls_error));
+}
+
+TEST_CASE("the estimates' deviations match their spread over 100 noisy runs, for erls and iv") {
+  // adaptive-step with 10 mrad of noise, seeds 1..100: the estimate and its predicted deviation
+  // at t = 25 s, the end of the PRBS.
+  for (const std::string method : {"erls", "iv"}) {
+    constexpr int kRuns = 100;
+    std::array<std::vector<double>, 4> estimates;
+    std::array<double, 4> predicted_square{};
+    for (std::uint64_t seed = 1; seed <= kRuns; ++seed) {
+      const NoisyAdaptiveStep run = noisy_adaptive_step(seed, {{"method", method}});
+      const Sample& end = run.samples[static_cast<std::size_t>(25.0 / 0.05)];
+      for (int i = 0; i < 4; ++i) {
+        estimates[i].push_back(end.theta[i]);
+        predicted_square[i] += end.theta_std[i] * end.theta_std[i] / kRuns;
+      }
+    }
+    for (int i = 0; i < 4; ++i) {
+      double mean = 0.0, square = 0.0;
+      for (double v : estimates[i]) mean += v / kRuns;
+      for (double v : estimates[i]) square += (v - mean) * (v - mean) / (kRuns - 1);
+      const double ratio = std::sqrt(predicted_square[i]) / std::sqrt(square);
+      MESSAGE(method << " parameter " << i << ": predicted deviation " << std::sqrt(predicted_square[i])
+                     << ", spread over the runs " << std::sqrt(square) << ", ratio " << ratio);
+      CHECK(ratio > 0.8);
+      CHECK(ratio < 1.6);
+    }
+  }
+}
+
+TEST_CASE("supervisor.converge_max_std: converged also needs every deviation below the fraction; 0 is the old test") {
+  const auto with_max_std = [](const std::string& name, double max_std) {
+    Experiment ex = shipped(name);
+    ex.settings.supervisor.converge_max_std = max_std;
+    for (auto& event : ex.events) event.command.loop.settings.supervisor.converge_max_std = max_std;
+    return run_experiment(ex);
+  };
+  const RunSummary paper = run_experiment(shipped("paper-identification"));
+  REQUIRE(paper.converged_at);
+  // 5 %: the paper scenario's estimate is that well known when it stops moving.
+  CHECK(with_max_std("paper-identification", 0.05).converged_at == paper.converged_at);
+  // 0.5 %: the early residuals, forgotten at lambda^n, keep sigma^2 up for another 4.65 s.
+  const RunSummary strict = with_max_std("paper-identification", 0.005);
+  REQUIRE(strict.converged_at);
+  CHECK(*strict.converged_at == doctest::Approx(*paper.converged_at + 4.65));
+  // With 1 mrad of noise the b's stay uncertain by more than 2 %: mode auto never hands over.
+  CHECK(run_experiment(shipped("windup-guard")).final_mode == "adaptive");
+  const RunSummary noisy = with_max_std("windup-guard", 0.02);
+  CHECK_FALSE(noisy.converged_at);
+  CHECK(noisy.final_mode == "pd");
 }
