@@ -17,7 +17,9 @@ function result(run) {
     const st = s.step;
     parts.push(`overshoot ${fmt(st.overshoot_pct, '%', 3)}, settling ${fmt(st.settling_time, 's', 3)}, error ${fmt(st.steady_state_error, 'rad', 3)}`);
   } else if (s.final_sample && s.final_sample.estimates) {
-    parts.push(Object.entries(s.final_sample.estimates).map(([k, v]) => `${k} ${fmt(v, '', 4)}`).join(', '));
+    const std = s.final_sample.estimates_std || {};
+    parts.push(Object.entries(s.final_sample.estimates).map(([k, v]) =>
+      `${k} ${fmt(v, '', 4)}${Number.isFinite(std[k]) ? ` ± ${fmt(std[k], '', 2)}` : ''}`).join(', '));
   }
   if (Array.isArray(s.faults) && s.faults.length) {
     const f = s.faults[0];

@@ -125,7 +125,7 @@ export class StatusPanel {
     if (this.estimateRows !== names.join()) {
       this.estimateRows = names.join();
       tbody.innerHTML = names.map((n) =>
-        `<tr data-param="${n}"><th scope="row">${n}</th><td class="est"></td><td class="true"></td><td class="err"></td></tr>`).join('');
+        `<tr data-param="${n}"><th scope="row">${n}</th><td class="est"></td><td class="true"></td><td class="err"></td><td class="std"></td></tr>`).join('');
     }
     for (const row of tbody.rows) {
       const n = row.dataset.param;
@@ -140,6 +140,7 @@ export class StatusPanel {
       const rel = typeof tru === 'number' && scale > 0 ? (est - tru) / scale : NaN;
       row.cells[3].textContent = Number.isFinite(rel) ? `${(Math.abs(rel) < 5e-5 ? 0 : rel * 100).toFixed(2)} %` : '–';
       row.cells[3].dataset.state = Number.isFinite(rel) ? (Math.abs(rel) < 0.02 ? 'ok' : 'warn') : '';
+      row.cells[4].textContent = fmt(v(`${n}_std`), '', 2);  // '–' before the first update
     }
   }
 }
