@@ -249,6 +249,11 @@ inline void check_sample(const Sample& s, double voltage_limit, const char* wher
   for (double v : s.theta) theta_finite = theta_finite && std::isfinite(v);
   SELFTUNE_FUZZ_CHECK("loop_estimate", theta_finite && std::isfinite(s.p_trace),
                       std::string(where) + ": n " + std::to_string(s.n) + " estimate or P trace not finite");
+  // A deviation is NaN before the first update, never negative (sqrt of the diagonal of P M P').
+  bool std_sane = true;
+  for (double v : s.theta_std) std_sane = std_sane && !(v < 0.0);
+  SELFTUNE_FUZZ_CHECK("loop_deviation", std_sane,
+                      std::string(where) + ": n " + std::to_string(s.n) + " a negative estimate deviation");
 }
 
 }  // namespace selftune::fuzz

@@ -34,7 +34,8 @@ inline constexpr std::array kVocabulary{
     "quantization", "load_torque", "initial_angle", "name", "description", "duration", "events", "t", "off", "pd",
     "adaptive", "auto", "exponential", "directional", "paper", "2dof", "friction", "coulomb", "static",
     "stribeck_speed", "dead_zone", "backlash", "sensor_bias", "sensor_dead_band", "substep", "preset", "lab-servo",
-    "ideal", "freeze_on_no_response", "response_window"};
+    "ideal", "freeze_on_no_response", "response_window", "method", "erls", "iv", "iv_prefilter",
+    "converge_max_std"};
 
 inline nlohmann::json edge_number(std::minstd_rand& rng) {
   using nlohmann::json;
