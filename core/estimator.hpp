@@ -69,6 +69,15 @@ class Estimator {
     }
   }
 
+  /// The input increment the low-excitation freeze measures, given the regressor's u(n-1) - u(n-2):
+  /// under iv, while its auxiliary loop runs, that loop's ux(n-1) - ux(n-2) instead. The IV
+  /// learns only from what the setpoint and the PRBS put into its instrument: without them the
+  /// instrument is constant, P grows in every other direction and the update would follow the
+  /// noise, however much of it the feedback puts into u. Call after begin_sample().
+  [[nodiscard]] double excitation_increment(double u_increment) const {
+    return iv_on() && auxiliary_running_ ? instrument_.input_increment() : u_increment;
+  }
+
   /// One update with phi(n) and y(n): ERLS, and with iv the IV too. Returns the result of the
   /// estimator whose estimate is reported.
   ErlsResult update(const Vector& phi, double y) {

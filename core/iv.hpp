@@ -136,6 +136,8 @@ class IvInstrument {
     return phi;
   }
   [[nodiscard]] double output() const { return yf_[0]; }
+  /// ux(n-1) - ux(n-2), the instrument's input increment.
+  [[nodiscard]] double input_increment() const { return ux_[0] - ux_[1]; }
   /// zeta(n) = [-x_f(n-1) .., ux_f(n-1) ..].
   [[nodiscard]] Vector instrument() const {
     Vector zeta;

@@ -227,7 +227,8 @@ class SelfTuningLoop {
   void identify_sample(double y, bool identify, Sample& s) {
     const Vector phi = arx_regressor<N>(y_past_, u_past_);
     erls_.begin_sample(phi, y, identify);
-    const double du = u_past_[0] - u_past_[1];
+    // u(n-1) - u(n-2), or under iv its instrument's input increment: what its update learns from.
+    const double du = erls_.excitation_increment(u_past_[0] - u_past_[1]);
     excitation_ms_ += (du * du - excitation_ms_) / settings_.estimator.excitation_window;
     s.excitation = std::sqrt(excitation_ms_);
     // The output's response (EstimatorSettings::freeze_on_no_response): the average of

@@ -46,7 +46,7 @@ struct Sample {
   bool held = false;           ///< the output was held at 0 V (the server's fault state)
   bool commissioning = false;  ///< the output came from the commissioning check, not a controller
   double p_trace = 0.0;        ///< trace of the ERLS covariance
-  double excitation = 0.0;     ///< RMS of the regressor's input increment, V
+  double excitation = 0.0;     ///< RMS of the regressor's input increment (iv: its instrument's), V
   /// How consecutive increments of the output agree, averaged (EstimatorSettings): about +1
   /// while the output moves, -0.27 when it carries white sensor noise only, -1 when it does not
   /// change at all.
