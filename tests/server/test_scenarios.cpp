@@ -347,3 +347,25 @@ TEST_CASE("supervisor.converge_max_std: converged also needs every deviation bel
   CHECK_FALSE(noisy.converged_at);
   CHECK(noisy.final_mode == "pd");
 }
+
+TEST_CASE("iv without external excitation: its freeze measures the instrument's input, so noise alone does not move it") {
+  // The instrument's loop is driven by the setpoint and the PRBS only: once both are still it
+  // carries nothing, and an update would follow the noise the feedback puts into u. windup-guard
+  // (10 minutes, 1 mrad) and long-run (an hour at 1 kHz, 10 urad) with method iv.
+  for (const std::string name : {"windup-guard", "long-run"}) {
+    CAPTURE(name);
+    Experiment ex = shipped(name);
+    ex.settings.estimator.method = EstimatorMethod::iv;
+    for (auto& event : ex.events) event.command.loop.settings.estimator.method = EstimatorMethod::iv;
+    const RunSummary s = run_experiment(ex);
+    MESSAGE(name << " with iv: final relative error " << relative_parameter_error(s.final_estimates, s.true_parameters, 2)
+                 << ", max P trace " << s.max_p_trace << ", final mode " << s.final_mode);
+    CHECK(s.max_p_trace <= 4000.0 * (1 + 1e-12));  // never above P(0)
+    CHECK(s.final_mode == "adaptive");
+    for (std::size_t i = 1; i < s.steps.size(); ++i) {
+      REQUIRE(s.steps[i].settling_time);
+      CHECK(*s.steps[i].settling_time < 2.0);
+      CHECK(s.steps[i].overshoot_pct < 1.0);
+    }
+  }
+}
