@@ -179,7 +179,8 @@ class SelfTuningLoop {
   /// exactly as step() does it, then the recorded applied voltage u(n) into the histories in
   /// place of a computed one. `identify` is whether the recording identified at this sample; a
   /// start of identification restarts the excitation count, as switching it on does live.
-  /// Real-time safe, though it is meant for logs.
+  /// `r` and `prbs` are the recorded setpoint and PRBS part, which drive the iv method's
+  /// instrument. Real-time safe, though it is meant for logs.
   Sample replay(double y, double u, bool identify, double r = 0.0, double prbs = 0.0) {
     Sample s;
     s.n = n_;
@@ -218,8 +219,8 @@ class SelfTuningLoop {
   }
 
   void copy_theta_std(Sample& s) const {
-    const Vector std = erls_.theta_std();
-    for (int k = 0; k < kParams; ++k) s.theta_std[k] = std(k);
+    const Vector deviation = erls_.theta_std();
+    for (int k = 0; k < kParams; ++k) s.theta_std[k] = deviation(k);
   }
 
   /// Identification with phi(n) built from the past applied inputs (section 2): the excitation
@@ -308,9 +309,9 @@ class SelfTuningLoop {
     const double tol = settings_.supervisor.converge_tolerance;
     bool steady = a_change < tol * a_scale && b_change < tol * b_scale;
     if (const double max_std = settings_.supervisor.converge_max_std; max_std > 0.0) {
-      const Vector std = erls_.theta_std();
+      const Vector deviation = erls_.theta_std();
       // Written so that a NaN deviation (no residuals yet) does not count as small.
-      for (int k = 0; k < kParams; ++k) steady = steady && std(k) < max_std * (k < N ? a_scale : b_scale);
+      for (int k = 0; k < kParams; ++k) steady = steady && deviation(k) < max_std * (k < N ? a_scale : b_scale);
     }
     converge_good_windows_ = steady ? converge_good_windows_ + 1 : 0;
     if (converge_good_windows_ >= 2) converged_ = true;
