@@ -31,6 +31,9 @@ struct Sample {
   double e = 0.0;      ///< a-priori ERLS prediction error, rad (0 when identification is off)
   int order = 2;
   std::array<double, kMaxParams> theta{};  ///< [a1 .. aN, b1 .. bN]
+  /// Standard deviation of each estimate (docs/algorithms.md section 3.2); NaN before the first
+  /// update.
+  std::array<double, kMaxParams> theta_std{};
   std::array<double, kMaxOrder + 1> beta{};
   std::array<double, kMaxOrder - 1> alpha{};
   double T = 0.0;  ///< reference gain of the 2dof form
@@ -43,7 +46,7 @@ struct Sample {
   bool held = false;           ///< the output was held at 0 V (the server's fault state)
   bool commissioning = false;  ///< the output came from the commissioning check, not a controller
   double p_trace = 0.0;        ///< trace of the ERLS covariance
-  double excitation = 0.0;     ///< RMS of the regressor's input increment, V
+  double excitation = 0.0;     ///< RMS of the regressor's input increment (iv: its instrument's), V
   /// How consecutive increments of the output agree, averaged (EstimatorSettings): about +1
   /// while the output moves, -0.27 when it carries white sensor noise only, -1 when it does not
   /// change at all.

@@ -270,6 +270,7 @@ TEST_CASE("the stream delivers every sample in order, in batches at about 20 Hz"
     CHECK(data["t"].size() == static_cast<std::size_t>(count));
     CHECK(data["y"].size() == static_cast<std::size_t>(count));
     CHECK(data["b1"].size() == static_cast<std::size_t>(count));
+    CHECK(data["b1_std"].size() == static_cast<std::size_t>(count));
     CHECK(data["wall_ms"].size() == static_cast<std::size_t>(count));
   }
   CHECK(statuses >= 1);  // the first event is the current state
@@ -305,10 +306,10 @@ TEST_CASE("a step run's log downloads as CSV and shows the position reaching the
   CHECK(res->get_header_value("Content-Type").find("text/csv") == 0);
   const Csv csv = parse_csv(res->body);
   CHECK(csv.comments.size() >= 4);
-  REQUIRE(csv.header.size() == 17);
+  REQUIRE(csv.header.size() == 21);  // 17 and the four deviations
   CHECK(csv.header[0] == "t");
   CHECK(csv.rows.size() == 400);
-  for (const auto& row : csv.rows) REQUIRE(row.size() == 17);
+  for (const auto& row : csv.rows) REQUIRE(row.size() == 21);
   const double final_y = std::stod(csv.rows.back()[column(csv, "y")]);
   CHECK(std::abs(final_y - 1.0) < 0.02);
   // The run's summary is computed from exactly these samples.
@@ -338,6 +339,7 @@ TEST_CASE("identification with PRBS converges to the simulator's true values, an
   std::this_thread::sleep_for(std::chrono::milliseconds(500));
   json state = get_json(*c, "/api/state");
   CHECK(state["sample"]["estimates"]["b1"] == 0.0);  // identification is off by default
+  CHECK(state["sample"]["estimates_std"]["b1"].is_null());  // no deviation before any update
   REQUIRE(post(*c, "/api/commands", R"({"identification": true, "prbs": {"enabled": true}})")->status == 200);
   const json truth = state["true_parameters"];
   auto close_to_truth = [&truth](const json& s) {
@@ -350,6 +352,7 @@ TEST_CASE("identification with PRBS converges to the simulator's true values, an
   state = wait_for_state(*c, close_to_truth, 15.0);
   REQUIRE(close_to_truth(state));
   CHECK(state["status"]["identification"] != "off");
+  for (const char* k : {"a1", "a2", "b1", "b2"}) CHECK(state["sample"]["estimates_std"][k].get<double>() > 0.0);
   REQUIRE(post(*c, "/api/commands", R"({"identification": false, "prbs": {"enabled": false}})")->status == 200);
   const json frozen = get_json(*c, "/api/state")["sample"]["estimates"];
   REQUIRE(post(*c, "/api/commands", R"({"setpoint": 2.0})")->status == 200);
@@ -357,9 +360,11 @@ TEST_CASE("identification with PRBS converges to the simulator's true values, an
   state = get_json(*c, "/api/state");
   CHECK(state["sample"]["estimates"] == frozen);
   CHECK(state["status"]["identification"] == "off");
-  // And reset puts them back to theta0.
+  // And reset puts them back to theta0, with no deviation.
   REQUIRE(post(*c, "/api/commands", R"({"reset_estimator": true})")->status == 200);
-  CHECK(get_json(*c, "/api/state")["sample"]["estimates"]["b1"] == 0.0);
+  state = get_json(*c, "/api/state");
+  CHECK(state["sample"]["estimates"]["b1"] == 0.0);
+  CHECK(state["sample"]["estimates_std"]["b1"].is_null());
 }
 
 TEST_CASE("a write token: reads are open, writes need Authorization: Bearer") {
@@ -618,10 +623,10 @@ TEST_CASE("SIGTERM: exit 0 within a second, the run's log is complete CSV") {
   std::stringstream text;
   text << log_in.rdbuf();
   const Csv csv = parse_csv(text.str());
-  REQUIRE(csv.header.size() == 17);
+  REQUIRE(csv.header.size() == 21);  // 17 and the four deviations
   CHECK(csv.rows.size() >= 200);  // about 300 samples in 1.5 s at 200 Hz
   CHECK(static_cast<std::int64_t>(csv.rows.size()) == meta["samples"].get<std::int64_t>());
-  for (const auto& row : csv.rows) REQUIRE(row.size() == 17);
+  for (const auto& row : csv.rows) REQUIRE(row.size() == 21);
   CHECK(text.str().back() == '\n');
 
   // A new server starts cleanly on the same folder and lists the interrupted run.

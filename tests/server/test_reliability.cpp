@@ -50,14 +50,16 @@ TEST_CASE("more than 100 malformed requests: each a clear 4xx, none changes the 
       {"estimator", {"{\"lambda\": 0}", "{\"lambda\": 1.01}", "{\"lambda\": \"x\"}", "{\"delta\": -1}", "{\"order\": 3}",
                      "{\"forgetting\": \"none\"}", "{\"theta0\": [1]}", "{\"theta0\": \"zero\"}", "{\"theta0\": [1,2,3,null]}",
                      "{\"trace_bound_factor\": 0}", "{\"freeze_after\": 0}", "{\"freeze_after\": 2.5}",
-                     "{\"excitation_window\": -1}", "{\"resume_factor\": 0.5}", "{\"lamda\": 0.9}", "3"}},
+                     "{\"excitation_window\": -1}", "{\"resume_factor\": 0.5}", "{\"lamda\": 0.9}", "3",
+                     "{\"method\": \"ls\"}", "{\"method\": \"iv\", \"forgetting\": \"directional\"}",
+                     "{\"iv_prefilter\": -1}"}},
       {"prbs", {"{\"bits\": 1}", "{\"bits\": 17}", "{\"bits\": 5.5}", "{\"amplitude\": -0.1}", "{\"amplitude\": 1e9}",
                 "{\"seed\": -1}", "{\"seed\": 99999}", "{\"divider\": 0}", "{\"enabled\": 1}", "{\"enable\": true}", "[]"}},
       {"pd", {"{\"kp\": \"a\"}", "{\"kd\": 1e9}", "{\"alpha\": 1}", "{\"alpha\": -0.5}", "{\"ki\": 1}", "null"}},
       {"pole_placement", {"{\"zeta\": 0}", "{\"zeta\": 11}", "{\"wn\": 0}", "{\"wn\": 400}", "{\"form\": \"3dof\"}",
                           "{\"form\": 2}", "{\"min_rcond\": -1}", "{\"poles\": []}"}},
       {"supervisor", {"{\"gain_sign\": 0}", "{\"gain_sign\": \"+\"}", "{\"converge_window\": -5}",
-                      "{\"converge_tolerance\": 0}", "{\"converge_tolerance\": 2}"}},
+                      "{\"converge_tolerance\": 0}", "{\"converge_tolerance\": 2}", "{\"converge_max_std\": -1}"}},
       {"safety", {"{\"position_min\": 5, \"position_max\": 1}", "{\"position_max\": -1}", "{\"max_rate\": -1}",
                   "{\"stuck_after\": -1}", "{\"stuck_after\": 1e9}"}},
       {"plant", {"{\"Jm\": 0}", "{\"Jm\": -1}", "{\"La\": \"1\"}", "{\"motor\": {\"Xx\": 1}}", "{\"noise_std\": -1}",
@@ -397,8 +399,8 @@ TEST_CASE("SIGKILL during a run: the log is valid CSV to the last flush, a new s
   text << in.rdbuf();
   std::vector<std::string> header;
   const auto rows = csv_rows(text.str(), &header);
-  REQUIRE(header.size() == 17);
-  for (const auto& row : rows) REQUIRE(row.size() == 17);  // no torn rows
+  REQUIRE(header.size() == 21);  // 17 and the four deviations
+  for (const auto& row : rows) REQUIRE(row.size() == 21);  // no torn rows
   CHECK(text.str().back() == '\n');
   MESSAGE("SIGKILL: " << rows.size() << " rows on disk, " << samples_at_kill << " counted shortly before the kill");
   CHECK(static_cast<std::int64_t>(rows.size()) >= samples_at_kill - 1000);  // at most a second lost
