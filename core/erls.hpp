@@ -70,6 +70,13 @@ class Erls {
     theta0_ = theta0;
   }
 
+  /// Continues from `theta` with P(0) = I / delta, as from a fresh start; theta0 stays.
+  void start_from(const Vector& theta) {
+    theta_ = theta;
+    P_ = Matrix::Identity() / config_.delta;
+    last_error_ = 0.0;
+  }
+
   /// Back to theta0 and P(0) = I / delta.
   void reset() {
     theta_ = theta0_;

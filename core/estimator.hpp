@@ -5,9 +5,11 @@
 #include <Eigen/Core>
 
 #include <algorithm>
+#include <array>
 #include <cmath>
 
 #include "core/erls.hpp"
+#include "core/friction_model.hpp"
 #include "core/iv.hpp"
 #include "core/settings.hpp"
 #include "core/uncertainty.hpp"
@@ -17,6 +19,8 @@ namespace selftune {
 /// Estimates theta = [a1 .. aN, b1 .. bN] from the loop's samples. With method erls it is the
 /// paper's ERLS alone. With iv, ERLS runs beside the IV: its estimate is the one reported until
 /// the IV has kIvStartUpdates updates, and it drives the IV's auxiliary model until then.
+/// With estimator.friction_model, an ERLS with phi extended by the sign of the measured speed
+/// (and 1, with estimator.offset_model; section 9) runs instead, and theta() is its linear part.
 /// Every function is real-time safe.
 template <int N>
 class Estimator {
@@ -35,16 +39,36 @@ class Estimator {
   void configure(const LoopSettings& settings, const Vector& theta0) {
     erls_.configure(settings.estimator.erls, theta0);
     erls_spread_.reset();
+    coulomb_.configure(settings.estimator.erls, theta0);
+    coulomb_offset_.configure(settings.estimator.erls, theta0);
+    linear_theta_ = theta0;
     take(settings);
     restart_iv();
   }
 
   /// Takes new settings without losing the estimate (theta0 and delta wait for reset()). A
   /// switch to iv starts the IV from the current ERLS estimate.
+  /// A switch of the friction model either way carries the linear estimate over, with P(0).
   void retune(const LoopSettings& settings, const Vector& theta0) {
     const bool iv_before = iv_on();
+    const bool friction_before = friction_on_;
+    const bool offset_before = offset_on_;
+    const Vector current = theta();
     erls_.retune(settings.estimator.erls, theta0);
+    coulomb_.retune(settings.estimator.erls, theta0);
+    coulomb_offset_.retune(settings.estimator.erls, theta0);
     take(settings);
+    if (friction_on_ && (!friction_before || offset_on_ != offset_before)) {
+      if (offset_on_) {
+        coulomb_offset_.start_from(current);
+      } else {
+        coulomb_.start_from(current);
+      }
+      linear_theta_ = current;
+    } else if (!friction_on_ && friction_before) {
+      erls_.start_from(current);
+      erls_spread_.reset();
+    }
     if (iv_on() && !iv_before) restart_iv();
   }
 
@@ -52,8 +76,15 @@ class Estimator {
   void reset() {
     erls_.reset();
     erls_spread_.reset();
+    coulomb_.reset();
+    coulomb_offset_.reset();
+    linear_theta_ = coulomb_.linear();
     restart_iv();
   }
+
+  /// The friction-aware model's sign term for this sample: -1, 0 (at rest) or +1, the sign of
+  /// the measured speed over the last interval. Call before update().
+  void set_motion_sign(double sign) { motion_sign_ = sign; }
 
   /// Every sample, before update(): the iv method's prefilter and auxiliary loop. `phi` is the
   /// raw regressor phi(n), `y` the reading y(n) (a non-finite one stands as y(n-1)), `identify`
@@ -81,6 +112,12 @@ class Estimator {
   /// One update with phi(n) and y(n): ERLS, and with iv the IV too. Returns the result of the
   /// estimator whose estimate is reported.
   ErlsResult update(const Vector& phi, double y) {
+    if (friction_on_) {
+      const ErlsResult result =
+          offset_on_ ? coulomb_offset_.update(phi, motion_sign_, y) : coulomb_.update(phi, motion_sign_, y);
+      if (result == ErlsResult::updated) linear_theta_ = offset_on_ ? coulomb_offset_.linear() : coulomb_.linear();
+      return result;
+    }
     error_ = y - theta().dot(phi);
     const double lambda = erls_.config().lambda;
     const double q = phi.dot(erls_.covariance() * phi);
@@ -114,18 +151,33 @@ class Estimator {
     prbs_previous_ = prbs;
   }
 
-  /// The reported estimate.
-  [[nodiscard]] const Vector& theta() const { return iv_reporting() ? iv_.theta() : erls_.theta(); }
+  /// The reported estimate (with the friction model its linear part).
+  [[nodiscard]] const Vector& theta() const {
+    if (friction_on_) return linear_theta_;
+    return iv_reporting() ? iv_.theta() : erls_.theta();
+  }
   /// Trace of the reported estimator's P (the IV's is that of the prefiltered data).
   [[nodiscard]] double covariance_trace() const {
+    if (friction_on_) return offset_on_ ? coulomb_offset_.covariance_trace() : coulomb_.covariance_trace();
     return iv_reporting() ? iv_.covariance().trace() : erls_.covariance_trace();
   }
   /// The last update's a-priori error y(n) - theta' phi(n), rad.
-  [[nodiscard]] double prediction_error() const { return iv_on() ? error_ : erls_.prediction_error(); }
+  [[nodiscard]] double prediction_error() const {
+    if (friction_on_) return offset_on_ ? coulomb_offset_.prediction_error() : coulomb_.prediction_error();
+    return iv_on() ? error_ : erls_.prediction_error();
+  }
   /// Standard deviation of each reported estimate (section 3.2); NaN before any update.
   [[nodiscard]] Vector theta_std() const {
+    if (friction_on_) return offset_on_ ? coulomb_offset_.linear_std() : coulomb_.linear_std();
     return iv_reporting() ? iv_spread_.deviation(iv_.covariance()) : erls_spread_.deviation(erls_.covariance());
   }
+  /// The friction model's Coulomb friction f and offset u0 as volts of input (section 9); both 0
+  /// without the model, u0 0 without the offset term.
+  [[nodiscard]] std::array<double, 2> friction_volts() const {
+    if (!friction_on_) return {0.0, 0.0};
+    return offset_on_ ? coulomb_offset_.volts() : coulomb_.volts();
+  }
+  [[nodiscard]] bool friction_model() const { return friction_on_; }
   [[nodiscard]] EstimatorMethod method() const { return method_; }
   /// True once the IV's estimate is the one reported.
   [[nodiscard]] bool iv_reporting() const { return iv_on() && iv_updates_ >= kIvStartUpdates; }
@@ -135,6 +187,8 @@ class Estimator {
 
   void take(const LoopSettings& settings) {
     method_ = settings.estimator.method;
+    friction_on_ = settings.estimator.friction_model;
+    offset_on_ = settings.estimator.offset_model;
     iv_.retune(settings.estimator.erls);
     const double tau = settings.estimator.iv_prefilter;
     instrument_.configure(tau > 0.0 ? std::exp(-settings.sample_time / tau) : 0.0, settings.pd,
@@ -161,6 +215,13 @@ class Estimator {
   double r_previous_ = 0.0;
   double prbs_previous_ = 0.0;
   double error_ = 0.0;
+
+  bool friction_on_ = false;
+  bool offset_on_ = false;
+  FrictionArx<N, 1> coulomb_;
+  FrictionArx<N, 2> coulomb_offset_;
+  Vector linear_theta_ = Vector::Zero();  ///< the friction model's [a, b]
+  double motion_sign_ = 0.0;
 };
 
 }  // namespace selftune

@@ -148,15 +148,23 @@ class SelfTuningLoop {
 
     // Control law on the error (eq 14 or eq 15) or in the two-degree-of-freedom form.
     const double err = y_ok ? s.r - y : 0.0;
+    update_hold(err, y_ok, active);
     double u_c = 0.0;
+    double u_friction = 0.0;
     if (y_ok && active == ActiveController::pd) {
       u_c = pd_.step(err, err_past_[0]);
+    } else if (holding_) {
+      u_c = u_c_past_[0];  // the recursion stops: nothing integrates against static friction
+      u_friction = held_u_friction_;
+      relax_hold(u_c, u_friction);
     } else if (y_ok && active == ActiveController::adaptive) {
       u_c = pole_placement_law(err, y);
+      u_friction = friction_compensation();
     }
+    held_u_friction_ = u_friction;
     const double limit = settings_.voltage_limit;
     const double prbs = (settings_.prbs.enabled && active != ActiveController::off) ? prbs_.next() : 0.0;
-    double u = u_c + prbs;
+    double u = u_c + u_friction + prbs;
     if (!std::isfinite(u)) u = 0.0;  // never let a NaN reach the motor
     s.saturated = std::abs(u) > limit;
     u = std::clamp(u, -limit, limit);
@@ -165,6 +173,8 @@ class SelfTuningLoop {
     s.u_c = u_c;
     s.u = u;
     s.prbs = prbs;
+    s.u_friction = u_friction;
+    s.holding = holding_;
     prbs_past_ = prbs;
 
     shift(y_past_, y_ok ? y : y_past_[0]);
@@ -181,6 +191,7 @@ class SelfTuningLoop {
     s.p_trace = erls_.covariance_trace();
     s.prbs_amplitude = prbs_.config().amplitude;
     s.prbs_correlation = prbs_correlation_;
+    copy_friction(s);
     ++n_;
     return s;
   }
@@ -222,6 +233,7 @@ class SelfTuningLoop {
     s.p_trace = erls_.covariance_trace();
     s.prbs_amplitude = prbs_.config().amplitude;
     s.prbs_correlation = prbs_correlation_;
+    copy_friction(s);
     s.converged = converged_;
     ++n_;
     return s;
@@ -241,6 +253,84 @@ class SelfTuningLoop {
     return v;
   }
 
+  void copy_friction(Sample& s) const {
+    const auto [friction, offset] = erls_.friction_volts();
+    s.friction = friction;
+    s.offset = offset;
+  }
+
+  /// The hold near the setpoint (PolePlacementConfig::hold_band, docs/algorithms.md section 9),
+  /// decided before the control law from the error filtered over kErrorFilterTime.
+  void update_hold(double err, bool y_ok, ActiveController active) {
+    const PolePlacementConfig& pp = settings_.pole_placement;
+    const double a = std::min(1.0, settings_.sample_time / PolePlacementConfig::kErrorFilterTime);
+    if (y_ok) filtered_error_ += a * (err - filtered_error_);
+    const bool same_setpoint = settings_.setpoint == hold_setpoint_;
+    if (!same_setpoint) relax_at_setpoint_ = true;
+    const bool allowed = pp.hold_band > 0.0 && y_ok && active == ActiveController::adaptive &&
+                         !settings_.prbs.enabled && same_setpoint;
+    hold_setpoint_ = settings_.setpoint;
+    if (!allowed) {
+      holding_ = false;
+      in_band_samples_ = 0;
+      return;
+    }
+    const double magnitude = std::abs(filtered_error_);
+    if (holding_) {
+      holding_ = magnitude <= 2.0 * pp.hold_band;
+      in_band_samples_ = 0;
+      return;
+    }
+    in_band_samples_ = magnitude < pp.hold_band ? in_band_samples_ + 1 : 0;
+    holding_ = in_band_samples_ * settings_.sample_time >= PolePlacementConfig::kHoldTime;
+    if (holding_) {
+      hold_relaxing_ = relax_at_setpoint_;
+      hold_start_error_ = filtered_error_;
+      hold_start_u_c_ = u_c_past_[0];
+      hold_start_u_friction_ = held_u_friction_;
+    }
+  }
+
+  /// f sat(e_f / hold_band) - u0 from the friction model's estimates, each bounded by half the
+  /// voltage limit so that a wild estimate cannot command the full output.
+  double friction_compensation() const {
+    const PolePlacementConfig& pp = settings_.pole_placement;
+    if (!pp.friction_compensation) return 0.0;
+    const auto [friction, offset] = erls_.friction_volts();
+    const double bound = 0.5 * settings_.voltage_limit;
+    const double f = std::clamp(friction, 0.0, bound);
+    const double u0 = std::clamp(offset, -bound, bound);
+    return f * std::clamp(filtered_error_ / pp.hold_band, -1.0, 1.0) - u0;
+  }
+
+  /// Under the hold the output relaxes towards the balance the model knows (its offset, else
+  /// 0 V) over kHoldTime: the output shaft at rest does not mean the motor is, it may still be
+  /// crossing the backlash, and a held push would carry it on. A load beyond static friction
+  /// needs its push, though: once the filtered error has moved by half the band since the hold
+  /// began, the output goes back to what held it then, and later holds at the same setpoint do
+  /// not relax (a load that broke the motor away once would do it again at every hold).
+  void relax_hold(double& u_c, double& u_friction) {
+    const double band = settings_.pole_placement.hold_band;
+    if (!hold_relaxing_) return;
+    if (std::abs(filtered_error_ - hold_start_error_) > 0.5 * band) {
+      hold_relaxing_ = false;
+      relax_at_setpoint_ = false;  // a load: the next hold at this setpoint keeps its push
+      u_c = hold_start_u_c_;
+      u_friction = hold_start_u_friction_;
+      return;
+    }
+    const double k = std::min(1.0, settings_.sample_time / PolePlacementConfig::kHoldTime);
+    u_c *= 1.0 - k;
+    u_friction += k * (rest_compensation() - u_friction);
+  }
+
+  /// The compensation a motor at rest needs: the offset's, without the friction term.
+  double rest_compensation() const {
+    if (!settings_.pole_placement.friction_compensation) return 0.0;
+    const double bound = 0.5 * settings_.voltage_limit;
+    return -std::clamp(erls_.friction_volts()[1], -bound, bound);
+  }
+
   void copy_theta_std(Sample& s) const {
     const Vector deviation = erls_.theta_std();
     for (int k = 0; k < kParams; ++k) s.theta_std[k] = deviation(k);
@@ -251,6 +341,11 @@ class SelfTuningLoop {
   void identify_sample(double y, bool identify, Sample& s) {
     const Vector phi = arx_regressor<N>(y_past_, u_past_);
     erls_.begin_sample(phi, y, identify);
+    if (settings_.estimator.friction_model) {
+      const double dy = y_past_[0] - y_past_[1];
+      const bool moving = std::abs(dy) > settings_.estimator.motion_speed * settings_.sample_time;
+      erls_.set_motion_sign(moving ? (dy > 0.0 ? 1.0 : -1.0) : 0.0);
+    }
     // u(n-1) - u(n-2), or under iv its instrument's input increment: what its update learns from.
     const double du = erls_.excitation_increment(u_past_[0] - u_past_[1]);
     excitation_ms_ += (du * du - excitation_ms_) / settings_.estimator.excitation_window;
@@ -408,6 +503,17 @@ class SelfTuningLoop {
   double response_ = 0.0;  ///< exponential average of the increments' agreement
   double dy_past_ = 0.0;
   bool replay_identifying_ = false;
+
+  double filtered_error_ = 0.0;  ///< r - y filtered over kErrorFilterTime, rad
+  double hold_setpoint_ = 0.0;
+  int in_band_samples_ = 0;
+  bool holding_ = false;
+  bool hold_relaxing_ = false;
+  bool relax_at_setpoint_ = true;
+  double held_u_friction_ = 0.0;
+  double hold_start_error_ = 0.0;
+  double hold_start_u_c_ = 0.0;
+  double hold_start_u_friction_ = 0.0;
 
   bool converged_ = false;
   int converge_count_ = 0;

@@ -33,6 +33,20 @@ struct PolePlacementConfig {
   /// Reciprocal condition number (1-norm) of the Sylvester matrix below which a design is
   /// refused and the last good controller kept: it vanishes on a pole-zero cancellation.
   double min_rcond = 1e-9;
+  /// Adds the friction-aware model's friction and offset estimates to the output
+  /// (docs/algorithms.md section 9): f sat(e / hold_band) - u0. Needs estimator.friction_model
+  /// and hold_band > 0.
+  bool friction_compensation = false;
+  /// > 0: the hold near the setpoint (section 9). Once the filtered error has stayed within
+  /// this band, rad, for kHoldTime, the controller's recursion stops and the output relaxes
+  /// towards the model's offset (0 V without friction compensation), back to its value at the
+  /// start of the hold if that lets the error drift by half the band; the hold ends when the
+  /// filtered error leaves twice the band or the setpoint or mode changes. Static friction holds a
+  /// motor at rest, and integrating a sub-band error against it is what makes the stick-slip
+  /// cycle. Never while the PRBS runs. 0: off (the paper's law).
+  double hold_band = 0.0;
+  static constexpr double kHoldTime = 0.5;         ///< s within the band before the hold
+  static constexpr double kErrorFilterTime = 0.2;  ///< s, time constant of the filtered error
 
   [[nodiscard]] std::optional<ValidationError> validate(double Ts, const std::string& prefix = "pole_placement.") const {
     // Lower bounds: zeta 0.1 already overshoots 73 %, and wn 0.1 rad/s settles in a minute;
@@ -43,6 +57,12 @@ struct PolePlacementConfig {
       return e;
     }
     if (auto e = detail::check_range(prefix + "min_rcond", min_rcond, 0.0, 1e-2, true, true)) return e;
+    if (auto e = detail::check_range(prefix + "hold_band", hold_band, 0.0, 1.0, true, true)) return e;
+    if (friction_compensation && !(hold_band > 0.0)) {
+      return ValidationError{prefix + "friction_compensation",
+                             prefix + "friction_compensation needs " + prefix +
+                                 "hold_band > 0: the band is where the compensation fades out"};
+    }
     return std::nullopt;
   }
 };

@@ -56,6 +56,13 @@ struct Sample {
   /// Correlation of the output's increment with the PRBS's sign one sample before, over the
   /// last full window of two PRBS periods (PrbsSettings::auto_amplitude); 0 before one.
   double prbs_correlation = 0.0;
+  /// The friction-aware model's estimates as volts of input (docs/algorithms.md section 9):
+  /// Coulomb friction and offset; 0 without estimator.friction_model.
+  double friction = 0.0;
+  double offset = 0.0;
+  /// The friction compensation added to u (pole_placement.friction_compensation), V.
+  double u_friction = 0.0;
+  bool holding = false;  ///< the hold near the setpoint holds the output (pole_placement.hold_band)
 };
 
 }  // namespace selftune

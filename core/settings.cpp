@@ -106,11 +106,23 @@ std::optional<ValidationError> LoopSettings::validate() const {
   if (auto e = check_int("estimator.freeze_after", estimator.freeze_after, 1, 1000000)) return e;
   if (auto e = check_range("estimator.resume_factor", estimator.resume_factor, 1.0, 1e3, true, true)) return e;
   if (auto e = check_int("estimator.response_window", estimator.response_window, 1, 1000000)) return e;
+  if (auto e = check_range("estimator.motion_speed", estimator.motion_speed, 0.0, 1e4, true, true)) return e;
+  if (estimator.offset_model && !estimator.friction_model) {
+    return ValidationError{"estimator.offset_model", "estimator.offset_model needs estimator.friction_model"};
+  }
+  if (estimator.friction_model && estimator.method != EstimatorMethod::erls) {
+    return ValidationError{"estimator.friction_model", "estimator.friction_model needs estimator.method \"erls\""};
+  }
 
   if (auto e = prbs.config.validate("prbs.")) return e;
   if (auto e = detail::check_range("prbs.max_amplitude", prbs.max_amplitude, 0.0, 1e3, false, true)) return e;
   if (auto e = pd.validate("pd.")) return e;
   if (auto e = pole_placement.validate(sample_time, "pole_placement.")) return e;
+  if (pole_placement.friction_compensation && !estimator.friction_model) {
+    return ValidationError{"pole_placement.friction_compensation",
+                           "pole_placement.friction_compensation needs estimator.friction_model: it compensates "
+                           "the model's friction estimate"};
+  }
 
   if (supervisor.gain_sign != 1 && supervisor.gain_sign != -1) {
     return ValidationError{"supervisor.gain_sign",

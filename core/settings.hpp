@@ -86,6 +86,19 @@ struct EstimatorSettings {
   bool freeze_on_no_response = false;
   /// Time constant of that average (exponential), samples.
   int response_window = 30;
+  /// The friction-aware model (docs/algorithms.md section 9): one more regressor term, the sign
+  /// of the measured speed, whose estimate is the Coulomb friction as volts of input. The pole
+  /// placement uses the linear part [a, b] only. erls only.
+  bool friction_model = false;
+  /// With friction_model, a constant term too: the offset (a load torque, an amplifier's bias)
+  /// as volts. Off by default: on a position plant held near one angle the constant is nearly
+  /// collinear with A(1) y, and without a load the fit trades the integrator for an offset
+  /// (measured on the lab-servo preset: a1 + a2 = -0.96 instead of -1, offsets of 0.2-0.6 V).
+  bool offset_model = false;
+  /// Below this measured speed, |y(n-1) - y(n-2)| / Ts, rad/s, the motor counts as at rest and
+  /// the sign term is 0: at rest friction is static, not Coulomb, and the sign of sensor noise
+  /// would only add noise to the regression.
+  double motion_speed = 0.2;
 };
 
 struct PrbsSettings {

@@ -182,7 +182,10 @@ void read_estimator(const json& j, EstimatorSettings& s, SettingsScope scope, co
                {"freeze_after", int_into(s.freeze_after)},
                {"resume_factor", number_into(s.resume_factor)},
                {"freeze_on_no_response", bool_into(s.freeze_on_no_response)},
-               {"response_window", int_into(s.response_window)}});
+               {"response_window", int_into(s.response_window)},
+               {"friction_model", bool_into(s.friction_model)},
+               {"offset_model", bool_into(s.offset_model)},
+               {"motion_speed", number_into(s.motion_speed)}});
 }
 
 void read_prbs(const json& j, PrbsSettings& s, const std::string& prefix) {
@@ -226,7 +229,9 @@ void read_pole_placement(const json& j, PolePlacementConfig& s, const std::strin
                   if (!parsed) throw InputError(f, f + " \"" + text + "\" must be \"paper\" or \"2dof\"");
                   s.form = *parsed;
                 }},
-               {"min_rcond", number_into(s.min_rcond)}});
+               {"min_rcond", number_into(s.min_rcond)},
+               {"friction_compensation", bool_into(s.friction_compensation)},
+               {"hold_band", number_into(s.hold_band)}});
 }
 
 void read_safety(const json& j, SafetyConfig& s, const std::string& prefix) {
@@ -563,7 +568,10 @@ json to_json(const LoopSettings& s) {
         {"freeze_after", s.estimator.freeze_after},
         {"resume_factor", s.estimator.resume_factor},
         {"freeze_on_no_response", s.estimator.freeze_on_no_response},
-        {"response_window", s.estimator.response_window}}},
+        {"response_window", s.estimator.response_window},
+        {"friction_model", s.estimator.friction_model},
+        {"offset_model", s.estimator.offset_model},
+        {"motion_speed", s.estimator.motion_speed}}},
       {"prbs",
        {{"enabled", s.prbs.enabled},
         {"bits", s.prbs.config.bits},
@@ -576,7 +584,9 @@ json to_json(const LoopSettings& s) {
        {{"zeta", s.pole_placement.zeta},
         {"wn", s.pole_placement.wn},
         {"form", to_string(s.pole_placement.form)},
-        {"min_rcond", s.pole_placement.min_rcond}}},
+        {"min_rcond", s.pole_placement.min_rcond},
+        {"friction_compensation", s.pole_placement.friction_compensation},
+        {"hold_band", s.pole_placement.hold_band}}},
       {"supervisor",
        {{"gain_sign", s.supervisor.gain_sign},
         {"converge_window", s.supervisor.converge_window},

@@ -171,6 +171,7 @@ RunSummary run_experiment(const Experiment& ex, const std::function<void(const S
     steps.observe(s);
     summary.max_abs_u = std::max(summary.max_abs_u, std::abs(s.u));
     summary.saturated_samples += s.saturated ? 1 : 0;
+    summary.holding_samples += s.holding ? 1 : 0;
     summary.max_p_trace = std::max(summary.max_p_trace, s.p_trace);
     for (int i = 0; i < 2 * order; ++i) summary.max_abs_estimate = std::max(summary.max_abs_estimate, std::abs(s.theta[i]));
     if (on_sample) on_sample(s);
@@ -196,6 +197,9 @@ RunSummary run_experiment(const Experiment& ex, const std::function<void(const S
   summary.samples = completed;
   summary.final_estimates.assign(s.theta.begin(), s.theta.begin() + 2 * order);
   summary.final_estimates_std.assign(s.theta_std.begin(), s.theta_std.begin() + 2 * order);
+  if (loop.settings().estimator.friction_model || s.friction != 0.0 || s.offset != 0.0) {
+    summary.final_friction = std::array<double, 2>{s.friction, s.offset};
+  }
   summary.true_parameters = truth;
   summary.steps = steps.steps();
   summary.final_p_trace = s.p_trace;
@@ -249,6 +253,9 @@ json to_json(const RunSummary& s) {
              {"steps", steps},
              {"max_abs_u", s.max_abs_u},
              {"saturated_samples", s.saturated_samples},
+             {"holding_samples", s.holding_samples},
+             {"final_friction", s.final_friction ? json{{"friction", (*s.final_friction)[0]}, {"offset", (*s.final_friction)[1]}}
+                                                 : json(nullptr)},
              {"final_p_trace", s.final_p_trace},
              {"max_p_trace", s.max_p_trace},
              {"max_abs_estimate", s.max_abs_estimate},

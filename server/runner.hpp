@@ -5,6 +5,7 @@
 
 #include <nlohmann/json.hpp>
 
+#include <array>
 #include <atomic>
 #include <functional>
 #include <optional>
@@ -51,6 +52,9 @@ struct RunSummary {
   std::vector<StepFigures> steps;
   double max_abs_u = 0.0;
   std::int64_t saturated_samples = 0;
+  std::int64_t holding_samples = 0;  ///< samples under the hold near the setpoint (pole_placement.hold_band)
+  /// The friction-aware model's final Coulomb friction and offset, V; unset without the model.
+  std::optional<std::array<double, 2>> final_friction;
   double final_p_trace = 0.0;
   double max_p_trace = 0.0;
   double max_abs_estimate = 0.0;

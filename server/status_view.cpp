@@ -136,6 +136,10 @@ json sample_json(const Sample& s) {
           {"excitation", json_number(s.excitation)},
           {"prbs_amplitude", json_number(s.prbs_amplitude)},
           {"prbs_correlation", json_number(s.prbs_correlation)},
+          {"friction", json_number(s.friction)},
+          {"offset", json_number(s.offset)},
+          {"u_friction", json_number(s.u_friction)},
+          {"holding", s.holding},
           {"rcond", json_number(s.rcond)}};
 }
 

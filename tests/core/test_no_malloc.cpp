@@ -100,6 +100,46 @@ TEST_CASE("the run-time-order wrapper allocates nothing either") {
   CHECK(run_all_modes(loop, sim, settings.sample_time) == 0);
 }
 
+TEST_CASE("the friction-aware model, its compensation and the hold near the setpoint allocate nothing (orders 2 and 3)") {
+  LoopSettings settings;
+  settings.estimator.friction_model = true;
+  settings.pole_placement.hold_band = 0.01;
+  settings.pole_placement.friction_compensation = true;
+  {
+    SelfTuningLoop<2> loop(settings);
+    SimMotor sim(*sim_plant_preset("lab-servo"), settings.sample_time);
+    CHECK(run_all_modes(loop, sim, settings.sample_time) == 0);
+  }
+  settings.estimator.offset_model = true;
+  settings.estimator.order = 3;
+  SelfTuningLoop<3> loop(settings);
+  SimMotor sim(*sim_plant_preset("lab-servo"), settings.sample_time);
+  CHECK(run_all_modes(loop, sim, settings.sample_time) == 0);
+}
+
+TEST_CASE("switching the friction model off and on at run time allocates nothing") {
+  LoopSettings on;
+  on.setpoint = 1.0;
+  on.identification = true;
+  on.prbs.enabled = true;
+  on.estimator.friction_model = true;
+  on.estimator.offset_model = true;
+  LoopSettings off = on;
+  off.estimator.friction_model = false;
+  off.estimator.offset_model = false;
+  AnyLoop loop(on);
+  SimMotor sim(*sim_plant_preset("lab-servo"), on.sample_time);
+  const LoopCommand to_off{off};
+  const LoopCommand to_on{on};
+  NoAllocationScope scope;
+  for (int n = 0; n < 200; ++n) {
+    if (n == 50) loop.apply(to_off);
+    if (n == 100) loop.apply(to_on);
+    sim.write(loop.step(sim.read()).u);
+  }
+  CHECK(g_allocations.load() == 0);
+}
+
 TEST_CASE("a runtime plant change in the simulator allocates nothing (it runs between samples of the RT thread)") {
   SimMotor sim(SimPlantSettings{}, 0.01);
   SimPlantSettings heavier = sim.settings();
