@@ -224,7 +224,7 @@ TEST_CASE("the response measure: -0.27 for white noise alone, near +1 for smooth
   CHECK(mean_moving > 0.9);  // -1 for a few samples at each turn of the sine
 }
 
-TEST_CASE("lab-servo-adaptive-step: the auto PRBS amplitude finds the break-away, then auto hands over within 30 s") {
+TEST_CASE("lab-servo-adaptive-step: the auto PRBS finds the break-away, auto hands over within 30 s, steps settle in 3 s and the hold does not hunt") {
   // The preset breaks away at 0.505 V (docs/simulator.md); the paper's 0.3 V PRBS does not move it.
   constexpr double kBreakAway = 0.505;
   for (std::uint64_t seed = 1; seed <= 10; ++seed) {
@@ -234,6 +234,10 @@ TEST_CASE("lab-servo-adaptive-step: the auto PRBS amplitude finds the break-away
     std::optional<double> first_update_amplitude, first_update_y, handover;
     int held_before_update = 0;
     double max_amplitude = 0.0;
+    // After the last step has settled (50-100 s): the extremes of y averaged over 10 samples
+    // (0.5 s), which is what a cycle shows and 2 mrad of white noise does not (0.6 mrad rms).
+    std::vector<double> window;
+    double hold_min = INFINITY, hold_max = -INFINITY;
     const RunSummary s = run_experiment(ex, [&](const Sample& x) {
       max_amplitude = std::max(max_amplitude, x.prbs_amplitude);
       if (x.ident == IdentState::updating && !first_update_amplitude) {
@@ -242,6 +246,14 @@ TEST_CASE("lab-servo-adaptive-step: the auto PRBS amplitude finds the break-away
       }
       if (x.ident == IdentState::no_response && !first_update_amplitude) ++held_before_update;
       if (x.active == ActiveController::adaptive && !handover) handover = x.t;
+      window.push_back(x.y);
+      if (window.size() > 10) window.erase(window.begin());
+      if (x.t >= 50.0) {
+        double mean = 0.0;
+        for (double v : window) mean += v / static_cast<double>(window.size());
+        hold_min = std::min(hold_min, mean);
+        hold_max = std::max(hold_max, mean);
+      }
     });
     REQUIRE(first_update_amplitude);
     // Raised from 0.3 V at least once, and nothing is fitted before the motor moves (the PD's
@@ -254,9 +266,47 @@ TEST_CASE("lab-servo-adaptive-step: the auto PRBS amplitude finds the break-away
     REQUIRE(handover);
     CHECK(*handover <= 30.0);
     REQUIRE(s.steps.size() == 3);
-    for (std::size_t i = 1; i < s.steps.size(); ++i) CHECK(s.steps[i].overshoot_pct <= 5.0);
-    REQUIRE(s.steps[1].settling_time);
-    CHECK(*s.steps[1].settling_time <= 3.0);  // 0.5 -> 1.5 rad; the way back may stick and hunt (issue 10)
+    for (std::size_t i = 1; i < s.steps.size(); ++i) {
+      CAPTURE(i);
+      CHECK(s.steps[i].overshoot_pct <= 5.0);
+      REQUIRE(s.steps[i].settling_time);
+      CHECK(*s.steps[i].settling_time <= 3.0);  // the 2 % band is 20 mrad: max(2 %, 10 mrad)
+      CHECK(std::abs(s.steps[i].steady_state_error) <= 0.010);
+    }
+    CHECK(hold_max - hold_min <= 0.020);
+    CHECK(s.holding_samples > 0);
+    REQUIRE(s.final_friction);
+    CHECK((*s.final_friction)[0] < 0.5);  // under the break-away: the compensation never pushes past it
+  }
+}
+
+TEST_CASE("lab-servo-adaptive-step without the hold: the integral action hunts against static friction") {
+  // What the hold is there for, on the seeds where the cycle is largest without it.
+  for (std::uint64_t seed : {1, 5}) {
+    CAPTURE(seed);
+    Experiment ex = shipped("lab-servo-adaptive-step");
+    ex.plant.seed = seed;
+    // Every event carries the whole settings it leaves the loop with.
+    const auto without_hold = [](LoopSettings& settings) {
+      settings.pole_placement.hold_band = 0.0;
+      settings.pole_placement.friction_compensation = false;
+      settings.estimator.friction_model = false;
+    };
+    without_hold(ex.settings);
+    for (ExperimentEvent& event : ex.events) without_hold(event.command.loop.settings);
+    std::vector<double> window;
+    double hold_min = INFINITY, hold_max = -INFINITY;
+    run_experiment(ex, [&](const Sample& x) {
+      window.push_back(x.y);
+      if (window.size() > 10) window.erase(window.begin());
+      if (x.t >= 50.0) {
+        double mean = 0.0;
+        for (double v : window) mean += v / static_cast<double>(window.size());
+        hold_min = std::min(hold_min, mean);
+        hold_max = std::max(hold_max, mean);
+      }
+    });
+    CHECK(hold_max - hold_min > 0.020);
   }
 }
 
