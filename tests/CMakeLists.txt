@@ -60,6 +60,10 @@ selftune_test(test_external_plant SERIAL server/test_external_plant.cpp)
 target_link_libraries(test_external_plant PRIVATE selftune_app PkgConfig::HTTPLIB)
 add_dependencies(test_external_plant selftune)
 
+# The lab-servo rig as an external Python plant (tests/plants/lab_servo_plant.py) against the simulator.
+selftune_test(test_external_lab_servo server/test_external_lab_servo.cpp)
+target_link_libraries(test_external_lab_servo PRIVATE selftune_app)
+
 add_subdirectory(drivers)
 add_subdirectory(browser)
 if(EXISTS ${CMAKE_CURRENT_SOURCE_DIR}/fuzz/CMakeLists.txt)
