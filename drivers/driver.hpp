@@ -74,6 +74,10 @@ class Driver {
   /// ETIME, EACCES, ENODEV tell a fault report more than io_error alone. Real-time safe.
   [[nodiscard]] virtual int last_error() const noexcept { return 0; }
 
+  /// A plant that is a child process (the external driver): its waitpid() status once it has
+  /// ended and been reaped, else -1. Real-time safe.
+  [[nodiscard]] virtual int exit_status() const noexcept { return -1; }
+
   /// The simulation behind this driver, or null for hardware (and for an external plant).
   virtual PlantSimulation* simulation() { return nullptr; }
 

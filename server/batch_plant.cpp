@@ -27,7 +27,9 @@ class SimulatedPlant final : public BatchPlant {
 /// The child answers each u with its next y, so advance() sends u and measure() waits for y.
 class ExternalPlant final : public BatchPlant {
  public:
-  ExternalPlant(const ExternalPlantConfig& config, double Ts) : driver_(config, Ts, ExternalTiming::lockstep) {
+  ExternalPlant(const ExternalPlantConfig& config, double Ts, const std::atomic<int>* stop_signal)
+      : driver_(config, Ts, ExternalTiming::lockstep) {
+    driver_.set_interrupt_flag(stop_signal);
     driver_.configure();
     driver_.activate();
   }
@@ -50,9 +52,9 @@ class ExternalPlant final : public BatchPlant {
 
 }  // namespace
 
-std::unique_ptr<BatchPlant> make_batch_plant(const Experiment& experiment) {
+std::unique_ptr<BatchPlant> make_batch_plant(const Experiment& experiment, const std::atomic<int>* stop_signal) {
   const double Ts = experiment.settings.sample_time;
-  if (experiment.external) return std::make_unique<ExternalPlant>(*experiment.external, Ts);
+  if (experiment.external) return std::make_unique<ExternalPlant>(*experiment.external, Ts, stop_signal);
   return std::make_unique<SimulatedPlant>(experiment.plant, Ts);
 }
 

@@ -3,6 +3,7 @@
 // an external child process (drivers/external), behind one interface so that the runner
 // knows neither.
 
+#include <atomic>
 #include <memory>
 #include <optional>
 #include <string>
@@ -36,6 +37,7 @@ class BatchPlant {
 
 /// The experiment's plant: the simulator, or its plant.external child, started (which throws
 /// DriverError when it cannot start or never prints y(0)).
-std::unique_ptr<BatchPlant> make_batch_plant(const Experiment& experiment);
+/// `stop_signal` (may be null): a non-zero value ends an external plant's wait for y(0).
+std::unique_ptr<BatchPlant> make_batch_plant(const Experiment& experiment, const std::atomic<int>* stop_signal = nullptr);
 
 }  // namespace selftune

@@ -277,6 +277,7 @@ void RealtimeLoop::run() {
     record.fault = safety_.reason();
     record.io = fault_io_;
     record.io_errno = fault_errno_;
+    record.plant_exit_status = driver_.exit_status();
     record.faults_entered = safety_.faults_entered();
     if (!ring_.push(record)) dropped_records_.fetch_add(1, std::memory_order_relaxed);
   }

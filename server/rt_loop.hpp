@@ -54,6 +54,7 @@ struct LoopRecord {
   FaultReason fault = FaultReason::none;
   IoStatus io = IoStatus::ok;  ///< the driver status behind a sensor or actuator fault
   int io_errno = 0;            ///< and the system error behind it, when the driver knows it
+  int plant_exit_status = -1;  ///< a child-process plant that has ended: its waitpid() status
   CommissioningResult commissioning;  ///< the check's state: running, or the last verdict
   /// Faults entered since the loop started: a fault that comes back in the very sample its
   /// clear_fault was applied never shows a running record, yet is a new fault to latch.

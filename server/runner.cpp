@@ -67,7 +67,7 @@ RunSummary run_experiment(const Experiment& ex, const std::function<void(const S
                           const std::atomic<int>* stop_signal) {
   const double Ts = ex.settings.sample_time;
   AnyLoop loop(ex.settings);
-  const std::unique_ptr<BatchPlant> plant = make_batch_plant(ex);
+  const std::unique_ptr<BatchPlant> plant = make_batch_plant(ex, stop_signal);
   const int order = ex.settings.estimator.order;
   const auto last_n = static_cast<std::int64_t>(std::llround(ex.duration / Ts));
 

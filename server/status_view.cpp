@@ -6,6 +6,7 @@
 
 #include "core/motor.hpp"
 #include "core/polynomial.hpp"
+#include "drivers/external/external_driver.hpp"
 
 namespace selftune {
 
@@ -103,6 +104,7 @@ json fault_json(const LoopRecord& r) {
     out["errno"] = name ? name : std::to_string(r.io_errno);
     out["detail"] = std::strerror(r.io_errno);
   }
+  if (r.plant_exit_status >= 0) out["plant_exit"] = "the external plant " + describe_wait_status(r.plant_exit_status);
   return out;
 }
 

@@ -100,7 +100,10 @@ TEST_CASE("external plant: what a line may be") {
                                 {"", IoStatus::io_error, EBADMSG},       {"1 2", IoStatus::io_error, EBADMSG},
                                 {"0x10", IoStatus::io_error, EBADMSG},   {"nan", IoStatus::not_finite, 0},
                                 {"-inf", IoStatus::not_finite, 0},       {"1e999", IoStatus::not_finite, 0},
-                                {std::string(200, '1'), IoStatus::io_error, EMSGSIZE}};
+                                {std::string(200, '1'), IoStatus::io_error, EMSGSIZE},
+                                // Found by an adversarial session: an underflow was "not a finite
+                                // number", and a NUL byte cut the quoted line short.
+                                {"1e-400", IoStatus::io_error, ERANGE},  {"1\\x005", IoStatus::io_error, EBADMSG}};
   std::vector<std::string> lines = {"0"};
   for (const auto& b : bad) {
     lines.push_back(b.line);
@@ -117,6 +120,8 @@ TEST_CASE("external plant: what a line may be") {
     CHECK(r.status == b.status);
     if (b.error != 0) CHECK(driver.last_error() == b.error);
     MESSAGE("\"" << b.line.substr(0, 20) << "\": " << std::string(driver.last_fault()));
+    if (b.error == ERANGE) CHECK(std::string(driver.last_fault()).find("too small for a double") != std::string::npos);
+    if (b.line == "1\\x005") CHECK(std::string(driver.last_fault()).find("printed \"1\\x005\": not a number") != std::string::npos);
     REQUIRE(driver.write(0.0) == IoStatus::ok);
     const Reading next = driver.read();
     REQUIRE(next.status == IoStatus::ok);
@@ -212,7 +217,7 @@ TEST_CASE("external plant: start-up refusals say what happened") {
                           ExternalTiming::lockstep);
     const std::string error = configure_error(driver);
     MESSAGE(error);
-    CHECK(error.find("printed \"hello\" as its first measurement y(0): not a finite number") != std::string::npos);
+    CHECK(error.find("printed \"hello\" as its first measurement y(0): not a number") != std::string::npos);
   }
   SUBCASE("invalid settings") {
     ExternalDriver driver({{}, 5.0}, 0.05, ExternalTiming::lockstep);
@@ -236,7 +241,7 @@ TEST_CASE("external plant: a child that ignores the end of its stdin is killed a
   MESSAGE("deactivate() with a child that ignores EOF took " << took << " s: " << driver.exit_description());
   CHECK(took >= 1.0);
   CHECK(took < 1.5);
-  CHECK(driver.exit_description() == "killed by signal 9 (SIGKILL)");
+  CHECK(driver.exit_description() == "was killed by signal 9 (SIGKILL)");
   CHECK(process_gone(pid));  // reaped: not even a zombie
   CHECK(waitpid(pid, nullptr, WNOHANG) == -1);
   driver.deactivate();  // twice is harmless

@@ -5,8 +5,10 @@
 
 #include <signal.h>
 
+#include <chrono>
 #include <cmath>
 #include <fstream>
+#include <thread>
 
 #include "server/experiment.hpp"
 #include "server/runner.hpp"
@@ -373,4 +375,118 @@ TEST_CASE("serve --driver external: SIGTERM while it waits for y(0) ends the wai
   const std::string err((std::istreambuf_iterator<char>(err_in)), std::istreambuf_iterator<char>());
   MESSAGE(err);
   CHECK(err.find("was not waited for: SIGTERM arrived") != std::string::npos);
+}
+
+namespace {
+
+/// A plant that writes its pid (and a grandchild's, if `grandchild`) to `dir`, answers every
+/// u with 0 after `delay` s, and on EOF and SIGTERM either exits or ignores both.
+json pid_writing_plant(const std::string& dir, bool ignore_eof, bool grandchild = false, double delay = 0.0) {
+  std::string program = "import os, signal, sys, time\n";
+  if (ignore_eof) program += "signal.signal(signal.SIGTERM, signal.SIG_IGN)\n";
+  if (grandchild) {
+    program += "g = os.fork()\n"
+               "if g == 0:\n  os.close(0); os.close(1); time.sleep(120); os._exit(0)\n"
+               "open('" + dir + "/grandchild.pid', 'w').write(str(g))\n";
+  }
+  program += "open('" + dir + "/child.pid', 'w').write(str(os.getpid()))\n"
+             "print(0.0, flush=True)\n"
+             "for line in sys.stdin:\n  time.sleep(" + std::to_string(delay) + "); print(0.0, flush=True)\n";
+  if (ignore_eof) program += "while True: time.sleep(10)\n";
+  return {{"external", {{"command", {"python3", "-c", program}}}}};
+}
+
+pid_t read_pid(const std::string& path) {
+  std::ifstream in(path);
+  pid_t pid = -1;
+  in >> pid;
+  return pid;
+}
+
+/// Waits up to `seconds` for `pid` to be gone: not running, not a zombie.
+bool gone_within(pid_t pid, double seconds) {
+  const auto until = std::chrono::steady_clock::now() + std::chrono::duration<double>(seconds);
+  while (std::chrono::steady_clock::now() < until) {
+    if (process_gone(pid)) return true;
+    std::this_thread::sleep_for(std::chrono::milliseconds(20));
+  }
+  return process_gone(pid);
+}
+
+}  // namespace
+
+TEST_CASE("external plant: kill -9 of selftune run or serve: the guard ends a child that ignores EOF 1 s later") {
+  // Found by an adversarial session: such a child stayed forever under init, holding its u.
+  for (const std::string mode : {"run", "serve"}) {
+    INFO(mode);
+    const std::string dir = make_temp_dir("selftune-external-kill9");
+    const json plant = pid_writing_plant(dir, true, false, 0.01);
+    std::string command;
+    if (mode == "run") {
+      command = std::string(SELFTUNE_BINARY) + " run " + write_file(dir, "x.json", {{"duration", 1000}, {"plant", plant}});
+    } else {
+      command = std::string(SELFTUNE_BINARY) + " serve --port 0 --no-realtime --log-dir " + dir +
+                " --driver external --config " + write_file(dir, "config.json", {{"plant", plant}});
+    }
+    // Until the child has written its pid (python3 starts slowly on a loaded machine), then kill -9.
+    const std::string script = command + " > /dev/null 2>&1 & p=$!; i=0; while [ ! -s " + dir +
+                               "/child.pid ] && [ $i -lt 200 ]; do sleep 0.05; i=$((i+1)); done; sleep 0.3; kill -9 $p; wait $p";
+    std::system(("sh -c '" + script + "'").c_str());
+    const pid_t child = read_pid(dir + "/child.pid");
+    REQUIRE(child > 0);
+    const auto killed = std::chrono::steady_clock::now();
+    CHECK(gone_within(child, 5.0));
+    const double took = std::chrono::duration<double>(std::chrono::steady_clock::now() - killed).count();
+    MESSAGE(mode << ": the child ignoring EOF was gone " << took << " s after selftune was killed");
+    CHECK(took >= 0.5);  // the guard gave it the grace first
+    if (!process_gone(child)) kill(child, SIGKILL);
+  }
+}
+
+TEST_CASE("external plant: a grandchild in the child's process group does not outlive selftune run") {
+  const std::string dir = make_temp_dir("selftune-external-grandchild");
+  const json experiment = {{"duration", 0.5}, {"plant", pid_writing_plant(dir, false, true)}};
+  const auto [status, out] = run_selftune("run " + write_file(dir, "g.json", experiment));
+  CHECK_MESSAGE(status == 0, out);
+  const pid_t grandchild = read_pid(dir + "/grandchild.pid");
+  REQUIRE(grandchild > 0);
+  CHECK(gone_within(grandchild, 3.0));  // SIGKILLed with the group; init reaps it
+  if (!process_gone(grandchild)) kill(grandchild, SIGKILL);
+}
+
+TEST_CASE("selftune run: SIGINT while it waits for y(0) ends the wait at once and ends the child") {
+  // Found by an adversarial session: the run waited the whole timeout, or died and left the child.
+  const std::string dir = make_temp_dir("selftune-external-sigint");
+  const std::string program = "import os, time\nopen('" + dir + "/child.pid', 'w').write(str(os.getpid()))\ntime.sleep(120)\n";
+  const json experiment = {{"duration", 5}, {"plant", {{"external", {{"command", {"python3", "-c", program}}, {"timeout", 60}}}}}};
+  const std::string script = std::string(SELFTUNE_BINARY) + " run " + write_file(dir, "s.json", experiment) + " 2> " + dir +
+                             "/err & p=$!; i=0; while [ ! -s " + dir +
+                             "/child.pid ] && [ $i -lt 200 ]; do sleep 0.05; i=$((i+1)); done; kill -INT $p; wait $p; echo $? > " +
+                             dir + "/rc";
+  const auto start = std::chrono::steady_clock::now();
+  REQUIRE(std::system(("sh -c '" + script + "'").c_str()) == 0);
+  const double seconds = std::chrono::duration<double>(std::chrono::steady_clock::now() - start).count();
+  CHECK(seconds < 15.0);  // python3's start, the 1 s grace: not the 60 s timeout
+  CHECK(read_pid(dir + "/rc") == 2);
+  const std::string err = read_file(dir + "/err");
+  MESSAGE(err);
+  CHECK(err.find("was not waited for: SIGINT arrived") != std::string::npos);
+  const pid_t child = read_pid(dir + "/child.pid");
+  REQUIRE(child > 0);
+  CHECK(gone_within(child, 2.0));
+  if (!process_gone(child)) kill(child, SIGKILL);
+}
+
+TEST_CASE("serve --driver external: a child that exits is reaped at once, its exit status in the fault") {
+  // Found by an adversarial session: it stayed a zombie until the server stopped.
+  const std::string dir = make_temp_dir("selftune-external-reap");
+  auto server = serve_external(dir, ideal_motor({"--fault", "exit", "--after", "50"}), 0.05);
+  auto client = server->client();
+  const pid_t child = child_pid(get_json(*client, "/api/health")["driver_description"]);
+  const json state = wait_for_state(*client, [](const json& s) { return s["status"]["fault"].contains("plant_exit"); }, 15);
+  MESSAGE(state["status"]["fault"].dump());
+  CHECK(state["status"]["fault"]["errno"] == "EPIPE");
+  CHECK(state["status"]["fault"]["plant_exit"] == "the external plant exited with status 3");
+  CHECK(process_gone(child));  // reaped while the server runs: no zombie
+  CHECK(server->stop(SIGTERM).first == 0);
 }
