@@ -3,6 +3,7 @@
 #include <algorithm>
 #include <cmath>
 
+#include "drivers/sim/sim_motor.hpp"
 #include "server/external_plant_settings.hpp"
 
 namespace selftune {
@@ -10,9 +11,30 @@ namespace selftune {
 using nlohmann::json;
 using namespace json_detail;
 
+namespace {
+
+/// The simulator's substeps over a whole run: a sample may take up to 100 000 of them, and a
+/// million-second run at that rate would take hours of CPU.
+constexpr double kMaxRunSubsteps = 1e9;  // about a minute at 50 ns a substep
+
+void check_substep_cost(const SimPlantSettings& plant, double Ts, double seconds, const std::string& prefix) {
+  if (!plant.substepped()) return;
+  const double total = static_cast<double>(SimMotor::substeps_for(plant, Ts)) * std::ceil(seconds / Ts);
+  if (total <= kMaxRunSubsteps) return;
+  throw InputError(prefix + "substep", prefix + "substep " + detail::format_value(plant.substep) + " s over " +
+                                           detail::format_value(seconds) + " s at sample_time " + detail::format_value(Ts) +
+                                           " s is " + detail::format_value(total) + " simulator substeps, more than " +
+                                           detail::format_value(kMaxRunSubsteps) +
+                                           " (about a minute of CPU): make substep larger or the run shorter");
+}
+
+}  // namespace
+
 Experiment parse_experiment(const json& document) {
   check_depth(document);
-  require_object(document, "");
+  if (!document.is_object()) {
+    throw InputError("", "an experiment must be a JSON object of settings, not " + std::string(document.type_name()));
+  }
   Experiment ex;
   json settings_part = json::object();
   const json* events = nullptr;
@@ -43,6 +65,10 @@ Experiment parse_experiment(const json& document) {
     throw InputError("duration", "duration " + detail::format_value(ex.duration) + " must be in [sample_time, 1e6] s");
   }
   if (ex.duration / Ts > 5e9) throw InputError("duration", "duration / sample_time must be at most 5e9 samples");
+  if (!ex.external) {
+    check_setpoint_readable(ex.settings.setpoint, ex.plant, "setpoint");
+    check_substep_cost(ex.plant, Ts, ex.duration, "plant.");
+  }
 
   if (events != nullptr) {
     std::vector<std::pair<double, std::size_t>> order;
@@ -84,7 +110,10 @@ Experiment parse_experiment(const json& document) {
                           ? ParsedCommand{LoopCommand{running, false}, std::nullopt}
                           : parse_command(body, running, simulator, SettingsScope::live, field + ".");
       running = event.command.loop.settings;
-      if (event.command.plant) plant = *event.command.plant;
+      if (event.command.plant) {
+        plant = *event.command.plant;
+        check_substep_cost(plant, Ts, ex.duration - t, field + ".plant.");
+      }
       ex.events.push_back(std::move(event));
     }
   }

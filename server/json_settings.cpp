@@ -1,12 +1,17 @@
 #include "server/json_settings.hpp"
 
+#include <algorithm>
 #include <array>
+#include <cerrno>
 #include <cmath>
+#include <cstring>
+#include <filesystem>
 #include <fstream>
 #include <functional>
 #include <sstream>
 #include <limits>
 #include <map>
+#include <numbers>
 #include <optional>
 #include <set>
 
@@ -100,6 +105,18 @@ void check_plant_at(const SimPlantSettings& plant, double Ts, const std::string&
   if (auto error = validate_discretization(plant.motor, Ts / substeps, prefix + "motor.")) {
     throw InputError(error->field, error->message);
   }
+}
+
+void check_setpoint_readable(double setpoint, const SimPlantSettings& plant, const std::string& field) {
+  if (plant.sensor_dead_band <= 0.0) return;
+  const double end = std::numbers::pi - 0.5 * plant.sensor_dead_band;
+  const double low = plant.sensor_bias - end, high = plant.sensor_bias + end;
+  if (setpoint >= low && setpoint <= high) return;
+  throw InputError(field, field + ": setpoint " + detail::format_value(setpoint) +
+                              " rad is outside what the sensor reads: with plant.sensor_dead_band " +
+                              detail::format_value(plant.sensor_dead_band) + " it is a one-turn potentiometer reading [" +
+                              detail::format_value(low) + ", " + detail::format_value(high) +
+                              "] rad (sensor_bias included), so the loop could never reach it");
 }
 
 }  // namespace json_detail
@@ -315,6 +332,12 @@ ParsedCommand parse_command(const json& command, const LoopSettings& current, co
   }
   validate_or_throw(out.loop.settings, prefix);
   if (out.plant) check_plant_at(*out.plant, out.loop.settings.sample_time, prefix + "plant.");
+  if (plant != nullptr) {
+    // A new setpoint against the plant; or a new plant (its sensor's range) against the setpoint.
+    const bool setpoint_changed = out.loop.settings.setpoint != current.setpoint;
+    check_setpoint_readable(out.loop.settings.setpoint, out.plant ? *out.plant : *plant,
+                            prefix + (setpoint_changed || !out.plant ? "setpoint" : "plant.sensor_dead_band"));
+  }
   return out;
 }
 
@@ -382,6 +405,10 @@ SimPlantSettings parse_plant_patch(const json& patch, const SimPlantSettings& cu
                 {{"coulomb", number_into(p.friction.coulomb)},
                  {"static", number_into(p.friction.static_torque)},
                  {"stribeck_speed", number_into(p.friction.stribeck_speed)}});
+    // A coulomb without a static: breaking away takes at least as much as keeping moving.
+    if (v.contains("coulomb") && !v.contains("static")) {
+      p.friction.static_torque = std::max(p.friction.static_torque, p.friction.coulomb);
+    }
   };
   setters["dead_zone"] = number_into(p.dead_zone);
   setters["backlash"] = number_into(p.backlash);
@@ -441,43 +468,75 @@ struct ParsePath {
   }
 };
 
+/// The first pass over a text: depth and duplicate keys, building nothing. A SAX handler, not
+/// nlohmann's parser callback: the callback parser's end_object scans the enclosing array for
+/// discarded values, so an array of n objects took n^2 steps (400 000 events: 50 s).
+class ShapeCheck {
+ public:
+  static constexpr int kMaxDepth = 32;
+  bool too_deep = false;
+  std::optional<std::string> duplicate;  ///< the first repeated key's path
+
+  bool null() { return value(); }
+  bool boolean(bool) { return value(); }
+  bool number_integer(json::number_integer_t) { return value(); }
+  bool number_unsigned(json::number_unsigned_t) { return value(); }
+  bool number_float(json::number_float_t, const json::string_t&) { return value(); }
+  bool string(json::string_t&) { return value(); }
+  bool binary(json::binary_t&) { return value(); }
+  bool start_object(std::size_t) { return start(false); }
+  bool start_array(std::size_t) { return start(true); }
+  bool end_object() { return end(); }
+  bool end_array() { return end(); }
+  bool key(json::string_t& key) {
+    if (!deep_enough()) return false;
+    // A repeated key would silently keep the last value: a form field could then override a
+    // checked one. Refused, naming the key.
+    if (!path_.frames.back().keys.insert(key).second) {
+      duplicate = path_.field(key);
+      return false;
+    }
+    path_.frames.back().key = key;
+    return true;
+  }
+  template <class Exception>
+  bool parse_error(std::size_t, const std::string&, const Exception&) {
+    return false;  // the second pass, which builds the value, reports it
+  }
+
+ private:
+  [[nodiscard]] bool deep_enough() {
+    if (static_cast<int>(path_.frames.size()) > kMaxDepth) too_deep = true;
+    return !too_deep;
+  }
+  bool value() {
+    if (!deep_enough()) return false;
+    path_.value_done();
+    return true;
+  }
+  bool start(bool array) {
+    if (!deep_enough()) return false;
+    path_.frames.push_back({array, 0, {}, {}});
+    return true;
+  }
+  bool end() {
+    path_.frames.pop_back();
+    path_.value_done();
+    return true;
+  }
+  ParsePath path_;
+};
+
 }  // namespace
 
 json parse_json_text(const std::string& text, const std::string& field) {
-  constexpr int kMaxDepth = 32;
-  bool too_deep = false;
-  std::optional<std::string> duplicate;  // the first repeated key's path
-  ParsePath path;
-  const json::parser_callback_t check = [&](int depth, json::parse_event_t event, json& parsed) {
-    if (depth > kMaxDepth) too_deep = true;
-    if (too_deep || duplicate) return false;  // stop keeping values; the result is refused below
-    switch (event) {
-      case json::parse_event_t::object_start:
-      case json::parse_event_t::array_start:
-        path.frames.push_back({event == json::parse_event_t::array_start, 0, {}, {}});
-        break;
-      case json::parse_event_t::key: {
-        // A repeated key would silently keep the last value: a form field could then override
-        // a checked one. Refused, naming the key.
-        const std::string key = parsed.get<std::string>();
-        if (!path.frames.back().keys.insert(key).second) duplicate = path.field(key);
-        path.frames.back().key = key;
-        break;
-      }
-      case json::parse_event_t::object_end:
-      case json::parse_event_t::array_end:
-        path.frames.pop_back();
-        path.value_done();
-        break;
-      case json::parse_event_t::value:
-        path.value_done();
-        break;
-    }
-    return !duplicate;
-  };
+  ShapeCheck shape;
+  json::sax_parse(text, &shape);
+  if (shape.too_deep) throw InputError(field, "input nested deeper than " + std::to_string(ShapeCheck::kMaxDepth) + " levels");
+  if (shape.duplicate) throw InputError(*shape.duplicate, "duplicate key " + *shape.duplicate + ": each key may appear once");
   json value;
   try {
-    value = json::parse(text, check);
+    value = json::parse(text);
   } catch (const json::parse_error& e) {
     // "[json.exception.parse_error.101] parse error at line 1, column 2: ..." without the
     // library's tag, with the byte offset a client can point at.
@@ -493,14 +552,14 @@ json parse_json_text(const std::string& text, const std::string& field) {
     }
     throw InputError(field, "malformed JSON: " + message);
   }
-  if (too_deep) throw InputError(field, "input nested deeper than " + std::to_string(kMaxDepth) + " levels");
-  if (duplicate) throw InputError(*duplicate, "duplicate key " + *duplicate + ": each key may appear once");
   return value;
 }
 
 json read_json_file(const std::string& path, const std::string& field) {
   std::ifstream in(path, std::ios::binary);
-  if (!in) throw InputError(field, "cannot open " + path);
+  if (!in) throw InputError(field, "cannot open " + path + ": " + std::strerror(errno));
+  std::error_code type_error;
+  if (std::filesystem::is_directory(path, type_error)) throw InputError(field, path + " is a directory, not a JSON file");
   // Bounded: `selftune run /dev/zero` grew without end (found by an adversarial session).
   constexpr std::size_t kMaxBytes = 64u << 20;
   std::string text;

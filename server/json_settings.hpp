@@ -74,6 +74,10 @@ void require_object(const nlohmann::json& value, const std::string& field);
 void check_depth(const nlohmann::json& value, std::size_t max_depth = 32);
 /// Fails unless the simulator can discretize `plant` at Ts. Throws InputError.
 void check_plant_at(const SimPlantSettings& plant, double Ts, const std::string& prefix);
+/// With plant.sensor_dead_band > 0 the sensor is a one-turn potentiometer: it reads within
+/// sensor_bias +- (pi - sensor_dead_band / 2) rad. A setpoint outside that is never reached (the
+/// motor would turn on for ever): refused. Throws InputError naming `field`.
+void check_setpoint_readable(double setpoint, const SimPlantSettings& plant, const std::string& field);
 }  // namespace json_detail
 
 }  // namespace selftune

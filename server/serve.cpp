@@ -256,6 +256,7 @@ int serve_main(ServeArgs args) {
     if (options.driver == "sim") {
       plant = parse_plant_patch(plant_part, SimPlantSettings{});
       json_detail::check_plant_at(*plant, options.period_s, "plant.");
+      json_detail::check_setpoint_readable(settings.setpoint, *plant, "setpoint");
     }
 
     std::unique_ptr<Driver> driver = make_driver(options.driver, driver_part, plant, options.period_s);

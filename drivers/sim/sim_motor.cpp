@@ -8,6 +8,13 @@ namespace selftune {
 
 namespace {
 constexpr double kPi = std::numbers::pi;
+
+/// A subnormal or vanishing value (1e-320) is a mistake, not a setting: 0 turns it off.
+std::optional<ValidationError> off_or_at_least(const std::string& field, double value, double least, const char* unit) {
+  if (value == 0.0 || value >= least) return std::nullopt;
+  return ValidationError{field, field + " " + detail::format_value(value) + " must be 0 (off) or at least " +
+                                    detail::format_value(least) + " " + unit};
+}
 }  // namespace
 
 std::optional<ValidationError> FrictionSettings::validate(const std::string& prefix) const {
@@ -20,6 +27,8 @@ std::optional<ValidationError> FrictionSettings::validate(const std::string& pre
                                                   " (breaking away never takes less than keeping moving)"};
   }
   if (auto e = detail::check_range(prefix + "stribeck_speed", stribeck_speed, 1e-6, 1e3, true, true)) return e;
+  if (auto e = off_or_at_least(prefix + "coulomb", coulomb, 1e-12, "N m")) return e;
+  if (auto e = off_or_at_least(prefix + "static", static_torque, 1e-12, "N m")) return e;
   return std::nullopt;
 }
 
@@ -28,10 +37,8 @@ std::optional<ValidationError> SimPlantSettings::validate(const std::string& pre
   if (auto e = detail::check_range(prefix + "noise_std", noise_std, 0.0, 1e3, true, true)) return e;
   if (auto e = detail::check_range(prefix + "quantization", quantization, 0.0, 1e3, true, true)) return e;
   // y / q overflows for a subnormal step (5e-324 gave an infinite reading when fuzzing).
-  if (quantization != 0.0 && quantization < 1e-12) {
-    return ValidationError{prefix + "quantization", prefix + "quantization " + detail::format_value(quantization) +
-                                                        " must be 0 (off) or at least 1e-12 rad"};
-  }
+  if (auto e = off_or_at_least(prefix + "quantization", quantization, 1e-12, "rad")) return e;
+  if (auto e = off_or_at_least(prefix + "noise_std", noise_std, 1e-12, "rad")) return e;
   if (auto e = detail::check_range(prefix + "voltage_limit", voltage_limit, 0.0, 1e3, false, true)) return e;
   if (auto e = detail::check_range(prefix + "load_torque", load_torque, -1e3, 1e3, true, true)) return e;
   if (auto e = detail::check_range(prefix + "initial_angle", initial_angle, -1e4, 1e4, true, true)) return e;
@@ -41,6 +48,14 @@ std::optional<ValidationError> SimPlantSettings::validate(const std::string& pre
   if (auto e = detail::check_range(prefix + "sensor_bias", sensor_bias, -1e3, 1e3, true, true)) return e;
   if (auto e = detail::check_range(prefix + "sensor_dead_band", sensor_dead_band, 0.0, kPi, true, false)) return e;
   if (auto e = detail::check_range(prefix + "substep", substep, 1e-5, 0.01, true, true)) return e;
+  if (auto e = off_or_at_least(prefix + "dead_zone", dead_zone, 1e-12, "V")) return e;
+  if (auto e = off_or_at_least(prefix + "backlash", backlash, 1e-12, "rad")) return e;
+  if (auto e = off_or_at_least(prefix + "sensor_dead_band", sensor_dead_band, 1e-12, "rad")) return e;
+  if (dead_zone >= voltage_limit) {
+    return ValidationError{prefix + "dead_zone", prefix + "dead_zone " + detail::format_value(dead_zone) +
+                                                     " V must be below " + prefix + "voltage_limit " +
+                                                     detail::format_value(voltage_limit) + " V: the motor could never move"};
+  }
   return std::nullopt;
 }
 

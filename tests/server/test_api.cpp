@@ -181,6 +181,9 @@ TEST_CASE("bad input gets a clear 4xx naming the field and changes nothing") {
       {"POST", "/api/commands", R"({"plant": {"Jm": -1}})", 400, "plant.motor.Jm"},
       {"POST", "/api/commands", R"({"clear_fault": "yes"})", 400, "clear_fault"},
       {"POST", "/api/commands", R"([{"setpoint": 2}, {"pd": {"kp": "x"}}])", 400, "[1].pd.kp"},
+      // A setpoint the potentiometer cannot read, and a dead zone the voltage never gets past.
+      {"POST", "/api/commands", R"([{"plant": {"sensor_dead_band": 0.2}}, {"setpoint": 4}])", 400, "[1].setpoint"},
+      {"POST", "/api/commands", R"({"plant": {"dead_zone": 20}})", 400, "plant.dead_zone"},
       {"PATCH", "/api/config", R"({"supervisor": {"gain_sign": 2}})", 400, "supervisor.gain_sign"},
       {"PATCH", "/api/config", R"([1])", 400, ""},
       {"POST", "/api/runs", R"({"kind": "sine"})", 400, "kind"},

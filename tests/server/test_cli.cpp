@@ -122,7 +122,13 @@ TEST_CASE("bad arguments and experiments: a message naming the field, exit statu
   expect_2(selftune("run " + bad), "events[0].prbs.bits");
   std::ofstream(bad) << "{not json";
   expect_2(selftune("run " + bad), "malformed JSON");
-  expect_2(selftune("run /nonexistent.json"), "cannot open");
+  expect_2(selftune("run /nonexistent.json"), "cannot open /nonexistent.json: No such file or directory");
+  // Found by an adversarial session: no reason, the API's word "body", a directory as "no header".
+  expect_2(selftune("run " + std::filesystem::temp_directory_path().string()), "is a directory");
+  std::ofstream(bad) << "[1, 2]";
+  expect_2(selftune("run " + bad), "an experiment must be a JSON object of settings, not array");
+  expect_2(selftune("run " + std::string(SELFTUNE_SOURCE_DIR) + "/experiments/adaptive-step.json --csv /nonexistent/dir/x.csv"),
+           "/nonexistent/dir");
   expect_2(selftune("run"), "experiment");
   expect_2(selftune("frobnicate"), "subcommand");
   expect_2(selftune("model --Jm -1"), "Jm");

@@ -96,6 +96,18 @@ TEST_CASE("bad experiments name the field") {
   CHECK(refused(R"({"events": [3]})") == "events[0]");
   CHECK(refused(R"({"name": 3})") == "name");
   CHECK(refused(R"([1, 2])") == "");
+  // Found by an adversarial session: a setpoint the potentiometer cannot read turned the motor
+  // for ever; a dead zone at the voltage limit never moved it; 1e5 substeps a sample for 1e6 s.
+  CHECK(refused(R"({"plant": {"sensor_dead_band": 0.1}, "setpoint": 4})") == "setpoint");
+  CHECK(refused(R"({"plant": {"preset": "lab-servo"}, "events": [{"t": 1, "setpoint": -3.1}]})") == "events[0].setpoint");
+  CHECK(refused(R"({"setpoint": 4, "events": [{"t": 1, "plant": {"sensor_dead_band": 0.1}}]})") ==
+        "events[0].plant.sensor_dead_band");
+  CHECK(refused(R"({"plant": {"dead_zone": 20}})") == "plant.dead_zone");
+  CHECK(refused(R"({"sample_time": 1, "pole_placement": {"wn": 0.5}, "duration": 1e6,
+                    "plant": {"backlash": 0.01, "substep": 2e-5}})") == "plant.substep");
+  CHECK(refused(R"({"duration": 1e6, "events": [{"t": 1, "plant": {"backlash": 0.01, "substep": 1e-5}}]})") ==
+        "events[0].plant.substep");
+  CHECK_NOTHROW(parse_experiment(json::parse(R"({"duration": 60, "plant": {"backlash": 0.01, "substep": 1e-5}})")));
   // A later event is validated against the state the earlier ones leave: wn = 50 is fine at
   // Ts = 0.05 (Nyquist 62.8) ...
   CHECK_NOTHROW(parse_experiment(json::parse(R"({"events": [{"t": 1, "pole_placement": {"wn": 50}}]})")));

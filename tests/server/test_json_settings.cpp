@@ -1,6 +1,9 @@
 // Every validation error path of the shared command/settings parser.
 #include <doctest/doctest.h>
 
+#include <algorithm>
+#include <chrono>
+
 #include "server/json_settings.hpp"
 
 using namespace selftune;
@@ -271,7 +274,7 @@ TEST_CASE("rig plants: a preset first whatever the key order, then the keys besi
 
   CHECK(refused({{"plant", {{"preset", "quanser"}}}}, "plant.preset").find("ideal or lab-servo") != std::string::npos);
   refused({{"plant", {{"preset", 3}}}}, "plant.preset");
-  refused({{"plant", {{"friction", {{"coulomb", 0.05}}}}}}, "plant.friction.static");
+  refused({{"plant", {{"friction", {{"coulomb", 0.05}, {"static", 0.01}}}}}}, "plant.friction.static");
   refused({{"plant", {{"friction", {{"static", -1}}}}}}, "plant.friction.static");
   refused({{"plant", {{"friction", {{"viscous", 1}}}}}}, "plant.friction.viscous");
   refused({{"plant", {{"friction", 0.1}}}}, "plant.friction");
@@ -290,4 +293,84 @@ TEST_CASE("rig plants: a preset first whatever the key order, then the keys besi
   } catch (const InputError& e) {
     CHECK(e.field() == "plant.substep");
   }
+}
+
+TEST_CASE("rig plants: what an adversarial session found accepted, refused or awkward") {
+  const LoopSettings current;
+  const SimPlantSettings ideal;
+  // friction.coulomb alone: static is raised to it (breaking away takes at least as much).
+  auto parsed = parse_command(json::parse(R"({"plant": {"friction": {"coulomb": 0.01}}})"), current, &ideal);
+  REQUIRE(parsed.plant);
+  CHECK(parsed.plant->friction.coulomb == 0.01);
+  CHECK(parsed.plant->friction.static_torque == 0.01);
+  // ... and a larger static already set (the lab-servo preset's) stays.
+  parsed = parse_command(json::parse(R"({"plant": {"preset": "lab-servo", "friction": {"coulomb": 0.01}}})"), current, &ideal);
+  CHECK(parsed.plant->friction.static_torque == sim_plant_preset("lab-servo")->friction.static_torque);
+  // A dead zone the voltage limit never passes.
+  CHECK(refused({{"plant", {{"dead_zone", 20}}}}, "plant.dead_zone").find("must be below plant.voltage_limit 10 V") !=
+        std::string::npos);
+  refused({{"plant", {{"dead_zone", 10}}}}, "plant.dead_zone");
+  refused({{"plant", {{"dead_zone", 1}, {"voltage_limit", 0.5}}}}, "plant.dead_zone");
+  // Subnormal values are 0 (off) or a mistake.
+  for (const char* field : {"dead_zone", "backlash", "sensor_dead_band", "noise_std", "quantization"}) {
+    CHECK(refused({{"plant", {{field, 1e-320}}}}, std::string("plant.") + field).find("must be 0 (off) or at least 1e-12") !=
+          std::string::npos);
+  }
+  refused({{"plant", {{"friction", {{"coulomb", 1e-320}}}}}}, "plant.friction.coulomb");
+  refused({{"plant", {{"friction", {{"static", 1e-320}}}}}}, "plant.friction.static");
+  // A setpoint outside what a potentiometer reads: the field that made it so is named.
+  refused({{"plant", {{"sensor_dead_band", 0.2}}}, {"setpoint", 3.1}}, "setpoint");
+  CHECK_NOTHROW(parse_command(json::parse(R"({"plant": {"sensor_dead_band": 0.2}, "setpoint": 3.0})"), current, &ideal));
+  CHECK_NOTHROW(parse_command(json::parse(R"({"setpoint": 4})"), current, &ideal));  // no dead band: any angle
+  const SimPlantSettings lab = *sim_plant_preset("lab-servo");
+  try {
+    parse_command(json::parse(R"({"setpoint": -3.1})"), current, &lab);
+    FAIL("accepted a setpoint in the lab-servo potentiometer's gap");
+  } catch (const InputError& e) {
+    CHECK(e.field() == "setpoint");
+    MESSAGE(e.what());
+    CHECK(std::string(e.what()).find("outside what the sensor reads") != std::string::npos);
+  }
+  LoopSettings far = current;
+  far.setpoint = 4.0;
+  try {
+    parse_command(json::parse(R"({"plant": {"preset": "lab-servo"}})"), far, &ideal);
+    FAIL("accepted a potentiometer that cannot read the setpoint");
+  } catch (const InputError& e) {
+    CHECK(e.field() == "plant.sensor_dead_band");
+  }
+  // The bias moves the range with it.
+  CHECK_NOTHROW(parse_command(json::parse(R"({"plant": {"sensor_dead_band": 0.2, "sensor_bias": 1}, "setpoint": 4})"),
+                              current, &ideal));
+}
+
+TEST_CASE("a long array of objects parses in linear time (the event list of a long experiment)") {
+  // Found by an adversarial session: 400 000 events took 50 s, the parser's callback scanning
+  // the array at every object's end. Four times the events must take about four times as long.
+  const auto text_of = [](std::size_t n) {
+    std::string text = "[";
+    for (std::size_t i = 0; i < n; ++i) text += (i ? ",{\"t\":0,\"setpoint\":1}" : "{\"t\":0,\"setpoint\":1}");
+    return text + "]";
+  };
+  const auto seconds = [](const std::string& text) {
+    double best = 1e9;
+    for (int attempt = 0; attempt < 3; ++attempt) {
+      const auto start = std::chrono::steady_clock::now();
+      const json parsed = parse_json_text(text);
+      CHECK(parsed.size() > 0);
+      best = std::min(best, std::chrono::duration<double>(std::chrono::steady_clock::now() - start).count());
+    }
+    return best;
+  };
+  const double small = seconds(text_of(25'000)), large = seconds(text_of(100'000));
+  MESSAGE("25 000 objects: " << small << " s, 100 000: " << large << " s");
+  CHECK(large < 12.0 * small + 0.05);  // quadratic: 16 times
+  // The duplicate-key and depth checks still hold.
+  try {
+    parse_json_text(R"([{"t": 0}, {"t": 1, "t": 2}])");
+    FAIL("accepted a duplicate key");
+  } catch (const InputError& e) {
+    CHECK(e.field() == "[1].t");
+  }
+  CHECK_THROWS_AS(parse_json_text(std::string(40, '[') + std::string(40, ']')), InputError);
 }
