@@ -160,7 +160,12 @@ int run_replay(const std::string& log_path, const std::string& config_path, cons
     throw InputError("--csv", "--csv " + csv_path + " is the log being replayed: it would be replaced; write elsewhere");
   }
   const RecordedLog log = read_recorded_log(log_path);
+  for (const auto& warning : log.warnings) std::cerr << "selftune replay: warning: " << warning << "\n";
   const json patch = config_path.empty() ? json::object() : read_json_file(config_path, "--config");
+  if (!patch.is_object()) {
+    throw InputError("--config", "--config " + config_path + " must hold a JSON object of settings, not " +
+                                     std::string(patch.type_name()));
+  }
   // The settings are checked before the output file is touched.
   const LoopSettings settings = patch.empty() ? log.settings
                                               : parse_settings_patch(patch, log.settings, SettingsScope::experiment);

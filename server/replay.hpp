@@ -4,6 +4,8 @@
 
 #include <nlohmann/json.hpp>
 
+#include <cmath>
+#include <cstdint>
 #include <functional>
 #include <string>
 #include <vector>
@@ -25,11 +27,18 @@ struct RecordedLog {
   std::vector<double> theta;     ///< the logged estimates, [a1..aN, b1..bN] row after row
   /// From "# plant:": the simulator's settings the run started with (null for an external plant).
   nlohmann::json plant;
+  /// Rows whose y is nan: the loop's fault rows (mode "fault"), the only place a non-finite
+  /// value is accepted.
+  std::int64_t fault_samples = 0;
+  /// For stderr: a last line cut in the middle of a row (a crash), which is not replayed.
+  std::vector<std::string> warnings;
 };
 
 /// Reads a log written by `selftune run --csv` or a server run. Throws InputError naming the
 /// line and column for anything else (not a selftune log, a malformed or short row, a number
-/// that does not parse).
+/// that does not parse, a value replay uses that is not finite, except y nan in a fault row, a
+/// second "# settings:" line). Only a last line with no newline may be malformed: a log cut in
+/// the middle of a row; it is left out, with a warning in `warnings`.
 RecordedLog read_recorded_log(const std::string& path);
 
 /// Model fit in percent, as MATLAB's compare reports it: 100 (1 - |y - yhat| / |y - mean(y)|).
@@ -43,8 +52,10 @@ struct ReplayResult {
   std::vector<double> final_estimates_std;  ///< their standard deviations, NaN if never updated
   std::vector<double> logged_final_estimates;
   double max_difference_from_log = 0.0;  ///< largest difference of any estimate at any sample
-  double one_step_fit_percent = 0.0;     ///< one-step-ahead prediction with the final estimates
-  double simulated_fit_percent = 0.0;    ///< the model simulated from u alone
+  double one_step_fit_percent = NAN;     ///< one-step-ahead prediction with the final estimates
+  double simulated_fit_percent = NAN;    ///< the model simulated from u alone
+  std::int64_t fault_samples = 0;        ///< samples with y nan (fault rows), left out of the fit
+  std::string fit_note;                  ///< why a fit is null, empty when both are numbers
 };
 
 /// Replays `log` with its own settings patched by `settings_patch` (a settings object as in a

@@ -344,7 +344,8 @@ TEST_CASE("selftune replay refuses what is not a selftune log, naming the line, 
   for (const auto& [text, field] : std::vector<std::pair<std::string, std::string>>{
            {R"({"sample_time": 0.01})", "sample_time is the log's"},
            {R"({"estimator": {"lambda": 2}})", "estimator.lambda"},
-           {R"({"estimator": {"colour": 1}})", "estimator.colour"}}) {
+           {R"({"estimator": {"colour": 1}})", "estimator.colour"},
+           {R"([1])", "must hold a JSON object of settings, not array"}}) {
     std::ofstream(config) << text;
     const Result r = selftune("replay " + csv + " --config " + config);
     CHECK(r.status == 2);
@@ -566,4 +567,112 @@ TEST_CASE("selftune run applies the server's safety checks: a runaway faults at 
   CHECK(bad.status == 2);
   CHECK_MESSAGE(bad.out.find("events[0].clear_fault") != std::string::npos, bad.out);
   for (const auto& path : {file, free_csv, csv}) std::filesystem::remove(path);
+}
+
+TEST_CASE("selftune replay: one rule for non-finite values, a log cut mid-row, two settings lines") {
+  // Found by an adversarial session: nan and inf gave a silent null fit, a log cut by a crash
+  // was refused whole, and a second "# settings:" line silently won.
+  const std::string csv = temp_path("selftune_replay_finite.csv");
+  REQUIRE(selftune("run " + std::string(SELFTUNE_SOURCE_DIR) + "/experiments/paper-identification.json --csv " + csv).status == 0);
+  std::vector<std::string> lines;
+  {
+    std::ifstream in(csv);
+    for (std::string line; std::getline(in, line);) lines.push_back(line);
+  }
+  const std::size_t header = static_cast<std::size_t>(
+      std::find_if(lines.begin(), lines.end(), [](const std::string& l) { return l.rfind("t,", 0) == 0; }) - lines.begin());
+  const auto columns = [](const std::string& line) {
+    std::vector<std::string> fields;
+    std::stringstream in(line);
+    for (std::string field; std::getline(in, field, ',');) fields.push_back(field);
+    return fields;
+  };
+  const std::vector<std::string> names = columns(lines[header]);
+  const auto column = [&](const std::string& name) {
+    return static_cast<std::size_t>(std::find(names.begin(), names.end(), name) - names.begin());
+  };
+  const auto set = [&](std::vector<std::string>& copy, std::size_t line, const std::string& name, const std::string& value) {
+    std::vector<std::string> fields = columns(copy[line]);
+    fields[column(name)] = value;
+    std::string joined;
+    for (std::size_t i = 0; i < fields.size(); ++i) joined += (i ? "," : "") + fields[i];
+    copy[line] = joined;
+  };
+  const auto write = [&](const std::vector<std::string>& copy, const std::string& name, bool last_newline = true) {
+    const std::string path = temp_path(name);
+    std::ofstream out(path);
+    for (std::size_t i = 0; i < copy.size(); ++i) out << copy[i] << (i + 1 < copy.size() || last_newline ? "\n" : "");
+    return path;
+  };
+  const json whole = json::parse(selftune("replay " + csv).out);
+  const std::size_t rows = lines.size() - header - 1;
+  CHECK(whole["samples"] == rows);
+  CHECK_FALSE(whole.contains("fit_note"));
+
+  // nan or inf where replay uses it: refused with the line and the column.
+  for (const auto& [name, value] : std::vector<std::pair<std::string, std::string>>{
+           {"y", "nan"}, {"y", "inf"}, {"u", "-inf"}, {"u", "nan"}, {"t", "nan"}, {"r", "inf"}}) {
+    CAPTURE(name);
+    CAPTURE(value);
+    std::vector<std::string> copy = lines;
+    set(copy, 206, name, value);
+    const Result r = selftune("replay " + write(copy, "selftune_replay_nonfinite.csv"));
+    CHECK(r.status == 2);
+    CHECK_MESSAGE(r.out.find("line 207 column " + name + ": " + value + " is not a finite number") != std::string::npos, r.out);
+  }
+  // y nan in a fault row is the loop's failed reading: replayed as it ran, left out of the fit.
+  {
+    std::vector<std::string> copy = lines;
+    set(copy, 206, "y", "nan");
+    set(copy, 206, "mode", "fault");
+    const Result r = selftune("replay " + write(copy, "selftune_replay_fault_row.csv"));
+    CHECK_MESSAGE(r.status == 0, r.out);
+    const json j = json::parse(r.out);
+    CHECK(j["fault_samples"] == 1);
+    CHECK(j["fit_percent"]["one_step"].is_number());
+    CHECK(j["fit_percent"]["simulated"].is_number());
+    // Every row a fault row: no fit, and the output says why.
+    for (std::size_t i = header + 1; i < copy.size(); ++i) {
+      set(copy, i, "y", "nan");
+      set(copy, i, "mode", "fault");
+    }
+    const json all = json::parse(selftune("replay " + write(copy, "selftune_replay_fault_rows.csv")).out);
+    CHECK(all["fit_percent"]["one_step"].is_null());
+    CHECK(all["fit_note"].get<std::string>().find("fault rows") != std::string::npos);
+  }
+  // A log cut in the middle of its last row: the whole rows replay, with a warning naming the line.
+  {
+    std::vector<std::string> copy = lines;
+    copy.back() = copy.back().substr(0, copy.back().size() / 2);
+    const std::string path = write(copy, "selftune_replay_cut.csv", false);
+    const Result r = selftune("replay " + path);  // stderr's warning first, then the JSON
+    CHECK_MESSAGE(r.status == 0, r.out);
+    REQUIRE(r.out.find('{') != std::string::npos);
+    CHECK(json::parse(r.out.substr(r.out.find('{')))["samples"] == rows - 1);
+    const std::string err = r.out.substr(0, r.out.find('{'));
+    MESSAGE(err);
+    CHECK(err.find("warning: " + path + " line " + std::to_string(copy.size())) != std::string::npos);
+    CHECK(err.find("the log was cut") != std::string::npos);
+    // The same cut in a middle line is still an error.
+    copy = lines;
+    copy[100] = copy[100].substr(0, copy[100].size() / 2);
+    const Result middle = selftune("replay " + write(copy, "selftune_replay_cut_middle.csv"));
+    CHECK(middle.status == 2);
+    CHECK(middle.out.find("line 101:") != std::string::npos);
+  }
+  // Two "# settings:" lines: which is the log's is unknown.
+  {
+    std::vector<std::string> copy = lines;
+    const auto settings = std::find_if(copy.begin(), copy.end(), [](const std::string& l) { return l.rfind("# settings:", 0) == 0; });
+    copy.insert(settings + 1, *settings);
+    const Result r = selftune("replay " + write(copy, "selftune_replay_two_settings.csv"));
+    CHECK(r.status == 2);
+    CHECK_MESSAGE(r.out.find("a second \"# settings:\" line (the first is line") != std::string::npos, r.out);
+  }
+  // A directory and a missing file say so.
+  const Result directory = selftune("replay " + std::filesystem::temp_directory_path().string());
+  CHECK(directory.status == 2);
+  CHECK(directory.out.find("is a directory") != std::string::npos);
+  const Result missing = selftune("replay /nonexistent/log.csv");
+  CHECK(missing.out.find("cannot read /nonexistent/log.csv: No such file or directory") != std::string::npos);
 }
