@@ -280,6 +280,55 @@ TEST_CASE("lab-servo-adaptive-step: the auto PRBS finds the break-away, auto han
   }
 }
 
+TEST_CASE("lab-servo-identification: under the PD the fit finds the integrator and the gain sign, and converges within 25 s") {
+  for (std::uint64_t seed = 1; seed <= 3; ++seed) {
+    CAPTURE(seed);
+    Experiment ex = shipped("lab-servo-identification");
+    ex.plant.seed = seed;
+    const RunSummary s = run_experiment(ex);
+    REQUIRE(s.converged_at);
+    CHECK(*s.converged_at <= 25.0);
+    const std::vector<double>& t = s.final_estimates;
+    CHECK(std::abs(1.0 + t[0] + t[1]) < 0.005);  // A(1) = 0: the position's integrator
+    CHECK(t[2] + t[3] > 0.0);
+    CHECK(s.final_friction);
+    CHECK_FALSE(s.fault);
+  }
+}
+
+TEST_CASE("lab-servo-load-change: a load beyond static friction is rejected, the steps against it settle, and the hold does not cycle") {
+  for (std::uint64_t seed = 1; seed <= 5; ++seed) {
+    CAPTURE(seed);
+    Experiment ex = shipped("lab-servo-load-change");
+    ex.plant.seed = seed;
+    std::vector<double> window;
+    double tail_min = INFINITY, tail_max = -INFINITY, back_by_60 = INFINITY;
+    const RunSummary s = run_experiment(ex, [&](const Sample& x) {
+      window.push_back(x.y);
+      if (window.size() > 10) window.erase(window.begin());
+      double mean = 0.0;
+      for (double v : window) mean += v / static_cast<double>(window.size());
+      if (x.t >= 59.0 && x.t < 60.0) back_by_60 = std::min(back_by_60, -std::abs(mean - 0.5));
+      if (x.t >= 85.0) {
+        tail_min = std::min(tail_min, mean);
+        tail_max = std::max(tail_max, mean);
+      }
+    });
+    CHECK_FALSE(s.fault);
+    CHECK(s.final_mode == "adaptive");
+    CHECK(-back_by_60 <= 0.02);  // the 0.05 N m load (at 40 s) is rejected before the next step
+    REQUIRE(s.steps.size() == 3);
+    for (std::size_t i = 1; i < s.steps.size(); ++i) {
+      CAPTURE(i);
+      CHECK(s.steps[i].overshoot_pct <= 12.0);
+      REQUIRE(s.steps[i].settling_time);
+      CHECK(*s.steps[i].settling_time <= 10.0);  // 1.4-8.7 s: worse than without the load (issue 10)
+    }
+    CHECK(tail_max - tail_min <= 0.02);
+    CHECK(std::abs(0.5 - tail_max) <= 0.02);
+  }
+}
+
 TEST_CASE("lab-servo-adaptive-step without the hold: the integral action hunts against static friction") {
   // What the hold is there for, on the seeds where the cycle is largest without it.
   for (std::uint64_t seed : {1, 5}) {
