@@ -1,6 +1,8 @@
 #pragma once
 // SelfTuningLoop: one sample of the whole algorithm (docs/algorithms.md section 2): ERLS update,
-// supervisor, PD or pole-placement control law, PRBS, saturation with anti-windup.
+// supervisor (core/supervisor.hpp: the validity of each design, the last good controller, the
+// convergence tracker, the mode switch), PD or pole-placement control law, PRBS, saturation with
+// anti-windup.
 
 #include <Eigen/Core>
 
@@ -16,6 +18,7 @@
 #include "core/prbs.hpp"
 #include "core/sample.hpp"
 #include "core/settings.hpp"
+#include "core/supervisor.hpp"
 
 namespace selftune {
 
@@ -115,35 +118,12 @@ class SelfTuningLoop {
     const auto d = desired_polynomial(settings_.pole_placement.zeta, settings_.pole_placement.wn,
                                       settings_.sample_time);
     const DesignResult<N> design = design_pole_placement<N>(a, b, d, settings_.pole_placement.min_rcond);
-    double gain = 0.0;
-    for (double bk : b) gain += bk;
-    const bool gain_ok = gain * settings_.supervisor.gain_sign > 0.0;
-    s.estimate_valid = design.ok && gain_ok && erls_.theta().allFinite();
+    s.estimate_valid = supervisor_.observe_design(design, erls_.theta(), settings_.supervisor);
     s.rcond = design.rcond;
-    if (s.estimate_valid) {
-      controller_ = design.controller;
-      have_controller_ = true;
-    } else {
-      converged_ = false;
-    }
-    s.converged = converged_;
+    s.converged = supervisor_.converged();
 
-    // Supervisor.
-    ActiveController active = ActiveController::pd;
-    switch (hold_off ? Mode::off : settings_.mode) {
-      case Mode::off: active = ActiveController::off; break;
-      case Mode::pd: active = ActiveController::pd; break;
-      case Mode::adaptive: active = have_controller_ ? ActiveController::adaptive : ActiveController::pd; break;
-      case Mode::automatic:
-        active = (converged_ && s.estimate_valid) ? ActiveController::adaptive : ActiveController::pd;
-        break;
-    }
-    if (active == ActiveController::pd && active_ == ActiveController::adaptive) {
-      pd_.track(u_c_past_[0], err_past_[0]);  // bumpless back to PD
-    } else if (active == ActiveController::pd && active_ == ActiveController::off) {
-      pd_.track(0.0, err_past_[0]);
-    }
-    active_ = active;
+    // Supervisor: the controller for this sample, bumpless hand-overs to the PD.
+    const ActiveController active = supervisor_.choose(settings_.mode, hold_off, pd_, u_c_past_[0], err_past_[0]);
     s.active = active;
 
     // Control law on the error (eq 14 or eq 15) or in the two-degree-of-freedom form.
@@ -185,9 +165,10 @@ class SelfTuningLoop {
 
     for (int k = 0; k < kParams; ++k) s.theta[k] = erls_.theta()(k);
     copy_theta_std(s);
-    for (int k = 0; k <= N; ++k) s.beta[k] = controller_.beta[k];
-    for (int k = 0; k < N - 1; ++k) s.alpha[k] = controller_.alpha[k];
-    s.T = controller_.T;
+    const ControllerCoefficients<N>& controller = supervisor_.controller();
+    for (int k = 0; k <= N; ++k) s.beta[k] = controller.beta[k];
+    for (int k = 0; k < N - 1; ++k) s.alpha[k] = controller.alpha[k];
+    s.T = controller.T;
     s.p_trace = erls_.covariance_trace();
     s.prbs_amplitude = prbs_.config().amplitude;
     s.prbs_correlation = prbs_correlation_;
@@ -199,10 +180,7 @@ class SelfTuningLoop {
   /// Back to theta0 and P(0); identification has to converge again.
   void reset_estimator() {
     erls_.reset();
-    converged_ = false;
-    converge_count_ = 0;
-    converge_good_windows_ = 0;
-    snapshot_ = erls_.theta();
+    supervisor_.reset(erls_.theta());
   }
 
   /// Replays one recorded sample (`selftune replay`): identification from the measured y(n)
@@ -234,16 +212,17 @@ class SelfTuningLoop {
     s.prbs_amplitude = prbs_.config().amplitude;
     s.prbs_correlation = prbs_correlation_;
     copy_friction(s);
-    s.converged = converged_;
+    s.converged = supervisor_.converged();
     ++n_;
     return s;
   }
 
   [[nodiscard]] const LoopSettings& settings() const { return settings_; }
   [[nodiscard]] const Estimator<N>& estimator() const { return erls_; }
-  [[nodiscard]] const ControllerCoefficients<N>& controller() const { return controller_; }
-  [[nodiscard]] bool has_controller() const { return have_controller_; }
-  [[nodiscard]] bool converged() const { return converged_; }
+  [[nodiscard]] const ControllerCoefficients<N>& controller() const { return supervisor_.controller(); }
+  [[nodiscard]] bool has_controller() const { return supervisor_.has_controller(); }
+  [[nodiscard]] bool converged() const { return supervisor_.converged(); }
+  [[nodiscard]] const Supervisor<N>& supervisor() const { return supervisor_; }
   [[nodiscard]] std::int64_t sample_index() const { return n_; }
 
  private:
@@ -381,7 +360,10 @@ class SelfTuningLoop {
         const ErlsResult result = erls_.update(phi, y);
         s.ident = result == ErlsResult::updated ? IdentState::updating : IdentState::rejected;
         s.e = erls_.prediction_error();
-        if (result == ErlsResult::updated) track_convergence();
+        if (result == ErlsResult::updated) {
+          supervisor_.track_convergence(settings_.supervisor, prbs_period_samples(), erls_.theta(),
+                                        [this] { return erls_.theta_std(); });
+        }
       }
     }
   }
@@ -431,7 +413,7 @@ class SelfTuningLoop {
   /// (1 - z^-1) F = 1 + s1 z^-1 + .. + sN z^-N. For N = 2:
   /// u(n) = (1 - alpha) u(n-1) + alpha u(n-2) + beta0 e(n) + beta1 e(n-1) + beta2 e(n-2).
   double pole_placement_law(double err, double y) const {
-    const auto& c = controller_;
+    const auto& c = supervisor_.controller();
     double u = 0.0;
     for (int k = 1; k <= N; ++k) {
       const double fk = k <= N - 1 ? c.alpha[k - 1] : 0.0;
@@ -449,40 +431,16 @@ class SelfTuningLoop {
     return u;
   }
 
-  /// Converged when two consecutive windows each moved the a- and the b-part of the estimate
-  /// by less than the tolerance, relative to the part's largest magnitude, and, with
-  /// converge_max_std, each estimate's deviation is below that fraction of the same magnitude.
-  void track_convergence() {
-    const int window = settings_.supervisor.converge_window > 0
-                           ? settings_.supervisor.converge_window
-                           : static_cast<int>(prbs_.period_bits()) * settings_.prbs.config.divider;
-    if (++converge_count_ < window) return;
-    converge_count_ = 0;
-    const Vector& theta = erls_.theta();
-    const Vector change = theta - snapshot_;
-    const double a_scale = theta.template head<N>().cwiseAbs().maxCoeff();
-    const double b_scale = theta.template tail<N>().cwiseAbs().maxCoeff();
-    const double a_change = change.template head<N>().cwiseAbs().maxCoeff();
-    const double b_change = change.template tail<N>().cwiseAbs().maxCoeff();
-    const double tol = settings_.supervisor.converge_tolerance;
-    bool steady = a_change < tol * a_scale && b_change < tol * b_scale;
-    if (const double max_std = settings_.supervisor.converge_max_std; max_std > 0.0) {
-      const Vector deviation = erls_.theta_std();
-      // Written so that a NaN deviation (no residuals yet) does not count as small.
-      for (int k = 0; k < kParams; ++k) steady = steady && deviation(k) < max_std * (k < N ? a_scale : b_scale);
-    }
-    converge_good_windows_ = steady ? converge_good_windows_ + 1 : 0;
-    if (converge_good_windows_ >= 2) converged_ = true;
-    snapshot_ = theta;
+  /// One PRBS period in samples: the supervisor's default convergence window.
+  [[nodiscard]] int prbs_period_samples() const {
+    return static_cast<int>(prbs_.period_bits()) * settings_.prbs.config.divider;
   }
 
   LoopSettings settings_;
   Estimator<N> erls_;  ///< ERLS or IV (estimator.method); the name is the paper's estimator
   Prbs prbs_;
   DigitalPd pd_;
-  ControllerCoefficients<N> controller_{};
-  bool have_controller_ = false;
-  ActiveController active_ = ActiveController::off;
+  Supervisor<N> supervisor_;  ///< validity, last good controller, convergence, mode switch
 
   std::int64_t n_ = 0;
   std::array<double, N> y_past_{};    ///< y(n-1) ..
@@ -514,11 +472,6 @@ class SelfTuningLoop {
   double hold_start_error_ = 0.0;
   double hold_start_u_c_ = 0.0;
   double hold_start_u_friction_ = 0.0;
-
-  bool converged_ = false;
-  int converge_count_ = 0;
-  int converge_good_windows_ = 0;
-  Vector snapshot_ = Vector::Zero();
 };
 
 /// A loop whose order is chosen at run time (from estimator.order).

@@ -1,0 +1,131 @@
+#pragma once
+// Supervisor: the judgement of each new design, the last good controller, the convergence
+// tracker and the mode switch with its bumpless hand-overs (docs/algorithms.md section 8).
+// SelfTuningLoop (core/loop.hpp) calls it every sample; it holds no settings of its own, the
+// loop passes the current SupervisorConfig, so a command between samples changes it at once.
+
+#include <Eigen/Core>
+
+#include <concepts>
+
+#include "core/pd.hpp"
+#include "core/pole_placement.hpp"
+#include "core/settings.hpp"
+
+namespace selftune {
+
+/// The supervisor of an order-N loop. Real-time safe: fixed-size state, no allocation, no I/O.
+template <int N>
+class Supervisor {
+ public:
+  static constexpr int kParams = 2 * N;
+  using Vector = Eigen::Matrix<double, kParams, 1>;
+
+  /// Judges this sample's design from the estimate theta = [a1 .. aN, b1 .. bN]: valid when the
+  /// design is ok (finite, rcond >= min_rcond: design_pole_placement), the DC gain B(1) has the
+  /// sign config.gain_sign and theta is finite. A valid design becomes the controller; an
+  /// invalid one keeps the last good controller and clears convergence. Returns the judgement,
+  /// which choose() also uses.
+  bool observe_design(const DesignResult<N>& design, const Vector& theta, const SupervisorConfig& config) {
+    double gain = 0.0;
+    for (int k = 0; k < N; ++k) gain += theta(N + k);
+    const bool gain_ok = gain * config.gain_sign > 0.0;
+    valid_ = design.ok && gain_ok && theta.allFinite();
+    if (valid_) {
+      controller_ = design.controller;
+      have_controller_ = true;
+    } else {
+      converged_ = false;
+    }
+    return valid_;
+  }
+
+  /// After each estimator update. Converged when two consecutive windows each moved the a- and
+  /// the b-part of the estimate by less than the tolerance, relative to the part's largest
+  /// magnitude, and, with converge_max_std, each estimate's deviation is below that fraction of
+  /// the same magnitude. The window is config.converge_window, or `default_window` (one PRBS
+  /// period) when that is 0. `theta_std` is called, only at the end of a window and only with
+  /// converge_max_std > 0, for the estimates' standard deviations (a Vector).
+  template <class ThetaStd>
+    requires std::invocable<const ThetaStd&>
+  void track_convergence(const SupervisorConfig& config, int default_window, const Vector& theta,
+                         const ThetaStd& theta_std) {
+    const int window = config.converge_window > 0 ? config.converge_window : default_window;
+    if (++converge_count_ < window) return;
+    converge_count_ = 0;
+    const Vector change = theta - snapshot_;
+    const double a_scale = theta.template head<N>().cwiseAbs().maxCoeff();
+    const double b_scale = theta.template tail<N>().cwiseAbs().maxCoeff();
+    const double a_change = change.template head<N>().cwiseAbs().maxCoeff();
+    const double b_change = change.template tail<N>().cwiseAbs().maxCoeff();
+    const double tol = config.converge_tolerance;
+    bool steady = a_change < tol * a_scale && b_change < tol * b_scale;
+    if (const double max_std = config.converge_max_std; max_std > 0.0) {
+      const Vector deviation = theta_std();
+      // Written so that a NaN deviation (no residuals yet) does not count as small.
+      for (int k = 0; k < kParams; ++k) steady = steady && deviation(k) < max_std * (k < N ? a_scale : b_scale);
+    }
+    converge_good_windows_ = steady ? converge_good_windows_ + 1 : 0;
+    if (converge_good_windows_ >= 2) converged_ = true;
+    snapshot_ = theta;
+  }
+
+  /// The same with the deviations given.
+  void track_convergence(const SupervisorConfig& config, int default_window, const Vector& theta,
+                         const Vector& theta_std) {
+    track_convergence(config, default_window, theta, [&theta_std]() -> const Vector& { return theta_std; });
+  }
+
+  /// The controller for this sample: `hold_off` forces off; off, pd; adaptive once a controller
+  /// exists, else the PD; auto adaptive while converged and the last observe_design() valid,
+  /// else the PD. A hand-over to the PD is bumpless: from the adaptive controller it continues
+  /// from its last output `u_c_previous` and error `err_previous`, from off from 0 V.
+  ActiveController choose(Mode mode, bool hold_off, DigitalPd& pd, double u_c_previous, double err_previous) {
+    ActiveController active = ActiveController::pd;
+    switch (hold_off ? Mode::off : mode) {
+      case Mode::off: active = ActiveController::off; break;
+      case Mode::pd: active = ActiveController::pd; break;
+      case Mode::adaptive: active = have_controller_ ? ActiveController::adaptive : ActiveController::pd; break;
+      case Mode::automatic:
+        active = (converged_ && valid_) ? ActiveController::adaptive : ActiveController::pd;
+        break;
+    }
+    if (active == ActiveController::pd && active_ == ActiveController::adaptive) {
+      pd.track(u_c_previous, err_previous);  // bumpless back to PD
+    } else if (active == ActiveController::pd && active_ == ActiveController::off) {
+      pd.track(0.0, err_previous);
+    }
+    active_ = active;
+    return active;
+  }
+
+  /// The estimator went back to theta0 (`theta`): identification has to converge again. The
+  /// last good controller stays.
+  void reset(const Vector& theta) {
+    converged_ = false;
+    converge_count_ = 0;
+    converge_good_windows_ = 0;
+    snapshot_ = theta;
+  }
+
+  [[nodiscard]] const ControllerCoefficients<N>& controller() const { return controller_; }
+  [[nodiscard]] bool has_controller() const { return have_controller_; }
+  [[nodiscard]] bool converged() const { return converged_; }
+  [[nodiscard]] bool estimate_valid() const { return valid_; }
+  [[nodiscard]] ActiveController active() const { return active_; }
+  /// Consecutive steady windows so far.
+  [[nodiscard]] int steady_windows() const { return converge_good_windows_; }
+
+ private:
+  ControllerCoefficients<N> controller_{};
+  bool have_controller_ = false;
+  bool valid_ = false;
+  ActiveController active_ = ActiveController::off;
+
+  bool converged_ = false;
+  int converge_count_ = 0;
+  int converge_good_windows_ = 0;
+  Vector snapshot_ = Vector::Zero();
+};
+
+}  // namespace selftune

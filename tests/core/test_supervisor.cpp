@@ -1,0 +1,339 @@
+// The Supervisor (core/supervisor.hpp) on its own, with hand-made estimates and designs.
+#include <doctest/doctest.h>
+
+#include <cmath>
+#include <limits>
+
+#include "core/supervisor.hpp"
+
+using namespace selftune;
+
+namespace {
+
+using Sup = Supervisor<2>;
+using Vector = Sup::Vector;
+
+/// theta = [a1, a2, b1, b2].
+Vector theta_of(double a1, double a2, double b1, double b2) {
+  Vector v;
+  v << a1, a2, b1, b2;
+  return v;
+}
+
+/// The paper motor's estimate at t = 25 s (docs/algorithms.md section 7).
+const Vector kPlant = theta_of(-1.805670, 0.805670, 0.0447537, 0.0430352);
+
+DesignResult<2> design_for(const Vector& theta, double min_rcond = 1e-9) {
+  const auto d = desired_polynomial(1.0, 2.0, 0.05);
+  return design_pole_placement<2>({theta(0), theta(1)}, {theta(2), theta(3)}, d, min_rcond);
+}
+
+bool same(const ControllerCoefficients<2>& x, const ControllerCoefficients<2>& y) {
+  return x.beta == y.beta && x.alpha == y.alpha && x.T == y.T;
+}
+
+SupervisorConfig window_of(int samples) {
+  SupervisorConfig config;
+  config.converge_window = samples;
+  return config;
+}
+
+/// Feeds `updates` estimator updates of a constant theta with the deviations `std`.
+void feed(Sup& sup, const SupervisorConfig& config, const Vector& theta, int updates,
+          const Vector& std = Vector::Zero()) {
+  for (int i = 0; i < updates; ++i) sup.track_convergence(config, 1000, theta, std);
+}
+
+/// A supervisor that has converged on kPlant (three windows of 3) and judged its design valid.
+Sup converged_supervisor(const SupervisorConfig& config) {
+  Sup sup;
+  feed(sup, config, kPlant, 9);
+  REQUIRE(sup.converged());
+  REQUIRE(sup.observe_design(design_for(kPlant), kPlant, config));
+  return sup;
+}
+
+}  // namespace
+
+TEST_CASE("supervisor: a valid design becomes the controller") {
+  Sup sup;
+  CHECK_FALSE(sup.has_controller());
+  const auto design = design_for(kPlant);
+  REQUIRE(design.ok);
+  CHECK(sup.observe_design(design, kPlant, SupervisorConfig{}));
+  CHECK(sup.estimate_valid());
+  CHECK(sup.has_controller());
+  CHECK(same(sup.controller(), design.controller));
+}
+
+TEST_CASE("supervisor: a gain of the wrong sign is refused and the last good controller kept") {
+  const SupervisorConfig config = window_of(3);
+  Sup sup = converged_supervisor(config);
+  const auto good = design_for(kPlant).controller;
+
+  const Vector flipped = theta_of(kPlant(0), kPlant(1), -kPlant(2), -kPlant(3));
+  const auto design = design_for(flipped);
+  REQUIRE(design.ok);  // the design itself is fine: only the sign refuses it
+  REQUIRE_FALSE(same(design.controller, good));
+  CHECK_FALSE(sup.observe_design(design, flipped, config));
+  CHECK_FALSE(sup.estimate_valid());
+  CHECK(sup.has_controller());
+  CHECK(same(sup.controller(), good));
+  CHECK_FALSE(sup.converged());  // a refused design clears convergence
+
+  // With gain_sign -1 the same estimate is the expected one, and kPlant's is refused.
+  SupervisorConfig negative = config;
+  negative.gain_sign = -1;
+  CHECK(sup.observe_design(design, flipped, negative));
+  CHECK(same(sup.controller(), design.controller));
+  CHECK_FALSE(sup.observe_design(design_for(kPlant), kPlant, negative));
+  CHECK(same(sup.controller(), design.controller));
+}
+
+TEST_CASE("supervisor: a B(1) of exactly 0 is refused") {
+  Sup sup;
+  const Vector zero_gain = theta_of(kPlant(0), kPlant(1), 0.05, -0.05);
+  CHECK_FALSE(sup.observe_design(design_for(zero_gain), zero_gain, SupervisorConfig{}));
+  CHECK_FALSE(sup.has_controller());
+}
+
+TEST_CASE("supervisor: an ill-conditioned design is refused") {
+  Sup sup;
+  REQUIRE(sup.observe_design(design_for(kPlant), kPlant, SupervisorConfig{}));
+  const auto good = sup.controller();
+
+  // A = (1 - 0.5 z^-1)(1 - 0.9 z^-1) and B = 0.1 z^-1 - (0.05 - 1e-13) z^-2 share a root
+  // but for 1e-13: the Sylvester matrix's rcond is about 1e-15, below min_rcond 1e-9. B(1) > 0.
+  const Vector common = theta_of(-1.4, 0.45, 0.1, -0.05 + 1e-13);
+  const auto design = design_for(common);
+  REQUIRE(std::isfinite(design.rcond));
+  CHECK(design.rcond < 1e-9);
+  CHECK_FALSE(design.ok);
+  CHECK_FALSE(sup.observe_design(design, common, SupervisorConfig{}));
+  CHECK(same(sup.controller(), good));
+
+  // The same estimate with min_rcond 0 passes the design, and then the supervisor takes it.
+  const auto loose = design_for(common, 0.0);
+  REQUIRE(loose.ok);
+  CHECK(sup.observe_design(loose, common, SupervisorConfig{}));
+  CHECK(same(sup.controller(), loose.controller));
+
+  // A hand-made design that is not ok is refused whatever its coefficients.
+  DesignResult<2> refused = design_for(kPlant);
+  refused.ok = false;
+  refused.controller.T = 123.0;
+  CHECK_FALSE(sup.observe_design(refused, kPlant, SupervisorConfig{}));
+  CHECK(sup.controller().T != 123.0);
+}
+
+TEST_CASE("supervisor: a non-finite estimate is refused") {
+  Sup sup;
+  REQUIRE(sup.observe_design(design_for(kPlant), kPlant, SupervisorConfig{}));
+  const auto good = sup.controller();
+  Vector bad = kPlant;
+  bad(1) = std::numeric_limits<double>::quiet_NaN();
+  CHECK_FALSE(sup.observe_design(design_for(kPlant), bad, SupervisorConfig{}));
+  CHECK(same(sup.controller(), good));
+}
+
+TEST_CASE("supervisor: convergence needs two consecutive steady windows") {
+  const SupervisorConfig config = window_of(3);
+  Sup sup;
+  // Window 1 moves from the zero snapshot to kPlant: not steady.
+  feed(sup, config, kPlant, 3);
+  CHECK(sup.steady_windows() == 0);
+  // Window 2 steady: one is not enough.
+  feed(sup, config, kPlant, 3);
+  CHECK(sup.steady_windows() == 1);
+  CHECK_FALSE(sup.converged());
+  // Window 3 steady: converged at its last update, not before.
+  feed(sup, config, kPlant, 2);
+  CHECK_FALSE(sup.converged());
+  feed(sup, config, kPlant, 1);
+  CHECK(sup.steady_windows() == 2);
+  CHECK(sup.converged());
+}
+
+TEST_CASE("supervisor: a moving window in between restarts the count") {
+  const SupervisorConfig config = window_of(3);
+  Sup sup;
+  feed(sup, config, kPlant, 6);  // moved, steady
+  REQUIRE(sup.steady_windows() == 1);
+  // b1 moves by 10 % (> converge_tolerance 5 %) over the next window.
+  const Vector moved = theta_of(kPlant(0), kPlant(1), 1.1 * kPlant(2), kPlant(3));
+  feed(sup, config, moved, 3);
+  CHECK(sup.steady_windows() == 0);
+  feed(sup, config, moved, 3);
+  CHECK(sup.steady_windows() == 1);
+  CHECK_FALSE(sup.converged());
+  feed(sup, config, moved, 3);
+  CHECK(sup.converged());
+
+  // A move of 4 % is below the 5 % tolerance: steady.
+  Sup other;
+  feed(other, config, kPlant, 3);
+  feed(other, config, theta_of(kPlant(0), kPlant(1), 1.04 * kPlant(2), kPlant(3)), 3);
+  CHECK(other.steady_windows() == 1);
+}
+
+TEST_CASE("supervisor: converge_window 0 means the loop's default window") {
+  Sup sup;
+  const SupervisorConfig config;  // converge_window 0
+  const Vector none = Vector::Zero();
+  for (int i = 0; i < 3 * 7 - 1; ++i) sup.track_convergence(config, 7, kPlant, none);
+  CHECK_FALSE(sup.converged());
+  sup.track_convergence(config, 7, kPlant, none);
+  CHECK(sup.converged());
+}
+
+TEST_CASE("supervisor: converge_max_std with NaN deviations does not count as converged") {
+  SupervisorConfig config = window_of(3);
+  config.converge_max_std = 0.05;
+  const double nan = std::numeric_limits<double>::quiet_NaN();
+  Sup sup;
+  feed(sup, config, kPlant, 30, theta_of(nan, nan, nan, nan));
+  CHECK(sup.steady_windows() == 0);
+  CHECK_FALSE(sup.converged());
+
+  // One NaN is enough to hold it back.
+  Sup one;
+  feed(one, config, kPlant, 30, theta_of(1e-6, 1e-6, nan, 1e-6));
+  CHECK_FALSE(one.converged());
+
+  // Small deviations (below 5 % of the part's scale) converge in three windows.
+  Sup small;
+  const Vector std_small = theta_of(1e-3, 1e-3, 1e-3, 1e-3);  // b scale 0.0448: 2.2 %
+  feed(small, config, kPlant, 9, std_small);
+  CHECK(small.converged());
+
+  // A b deviation of 10 % of the b scale does not.
+  Sup large;
+  feed(large, config, kPlant, 30, theta_of(1e-3, 1e-3, 1e-3, 0.1 * kPlant(2)));
+  CHECK_FALSE(large.converged());
+
+  // Without converge_max_std the same NaN deviations do not matter and are not even asked for.
+  int asked = 0;
+  const auto count = [&asked, nan]() {
+    ++asked;
+    return theta_of(nan, nan, nan, nan);
+  };
+  Sup off;
+  for (int i = 0; i < 9; ++i) off.track_convergence(window_of(3), 1000, kPlant, count);
+  CHECK(off.converged());
+  CHECK(asked == 0);
+  // With it, asked once per window only.
+  Sup on;
+  for (int i = 0; i < 9; ++i) on.track_convergence(config, 1000, kPlant, count);
+  CHECK(asked == 3);
+}
+
+TEST_CASE("supervisor: mode auto picks adaptive only when converged and valid, else the PD") {
+  const SupervisorConfig config = window_of(3);
+  DigitalPd pd;
+
+  SUBCASE("valid but not converged: the PD") {
+    Sup sup;
+    REQUIRE(sup.observe_design(design_for(kPlant), kPlant, config));
+    CHECK(sup.choose(Mode::automatic, false, pd, 0.0, 0.0) == ActiveController::pd);
+  }
+  SUBCASE("converged and valid: adaptive") {
+    Sup sup = converged_supervisor(config);
+    CHECK(sup.choose(Mode::automatic, false, pd, 0.0, 0.0) == ActiveController::adaptive);
+    CHECK(sup.active() == ActiveController::adaptive);
+  }
+  SUBCASE("converged, then an invalid design: back to the PD, and it stays there until converged again") {
+    Sup sup = converged_supervisor(config);
+    REQUIRE(sup.choose(Mode::automatic, false, pd, 0.0, 0.0) == ActiveController::adaptive);
+    const Vector flipped = theta_of(kPlant(0), kPlant(1), -kPlant(2), -kPlant(3));
+    REQUIRE_FALSE(sup.observe_design(design_for(flipped), flipped, config));
+    CHECK(sup.choose(Mode::automatic, false, pd, 0.0, 0.0) == ActiveController::pd);
+    // Valid again but not converged: still the PD.
+    REQUIRE(sup.observe_design(design_for(kPlant), kPlant, config));
+    CHECK(sup.choose(Mode::automatic, false, pd, 0.0, 0.0) == ActiveController::pd);
+    feed(sup, config, kPlant, 6);  // snapshot already kPlant: two steady windows
+    CHECK(sup.choose(Mode::automatic, false, pd, 0.0, 0.0) == ActiveController::adaptive);
+  }
+  SUBCASE("never a design: the PD") {
+    Sup sup;
+    feed(sup, config, kPlant, 9);
+    REQUIRE(sup.converged());
+    CHECK(sup.choose(Mode::automatic, false, pd, 0.0, 0.0) == ActiveController::pd);
+  }
+}
+
+TEST_CASE("supervisor: modes off, pd and adaptive") {
+  DigitalPd pd;
+  Sup sup;
+  CHECK(sup.choose(Mode::off, false, pd, 0.0, 0.0) == ActiveController::off);
+  CHECK(sup.choose(Mode::pd, false, pd, 0.0, 0.0) == ActiveController::pd);
+  // Adaptive before any controller: the PD.
+  CHECK(sup.choose(Mode::adaptive, false, pd, 0.0, 0.0) == ActiveController::pd);
+  REQUIRE(sup.observe_design(design_for(kPlant), kPlant, SupervisorConfig{}));
+  CHECK(sup.choose(Mode::adaptive, false, pd, 0.0, 0.0) == ActiveController::adaptive);
+  // Adaptive keeps the last good controller through an invalid design, not converged.
+  const Vector flipped = theta_of(kPlant(0), kPlant(1), -kPlant(2), -kPlant(3));
+  REQUIRE_FALSE(sup.observe_design(design_for(flipped), flipped, SupervisorConfig{}));
+  CHECK(sup.choose(Mode::adaptive, false, pd, 0.0, 0.0) == ActiveController::adaptive);
+}
+
+TEST_CASE("supervisor: hold_off forces off in every mode") {
+  Sup sup = converged_supervisor(window_of(3));
+  DigitalPd pd;
+  for (Mode mode : {Mode::off, Mode::pd, Mode::adaptive, Mode::automatic}) {
+    CHECK(sup.choose(mode, true, pd, 0.0, 0.0) == ActiveController::off);
+    CHECK(sup.active() == ActiveController::off);
+  }
+  CHECK(sup.choose(Mode::automatic, false, pd, 0.0, 0.0) == ActiveController::adaptive);
+}
+
+TEST_CASE("supervisor: hand-overs to the PD are bumpless") {
+  const PdConfig config{0.5, 2.5, 0.1};
+  Sup sup = converged_supervisor(window_of(3));
+
+  // Adaptive -> PD: the PD continues from the adaptive controller's last output and error.
+  DigitalPd pd(config);
+  pd.step(3.0, 0.0);  // some derivative state the hand-over must replace
+  REQUIRE(sup.choose(Mode::automatic, false, pd, 0.0, 0.0) == ActiveController::adaptive);
+  REQUIRE(sup.choose(Mode::pd, false, pd, 1.5, 0.2) == ActiveController::pd);
+  // v(n-1) = 1.5 - 0.5 * 0.2 = 1.4; u(n) = 0.5 * 0.2 + 0.1 * 1.4 + 2.5 * 0 = 0.24.
+  CHECK(pd.step(0.2, 0.2) == doctest::Approx(0.24).epsilon(1e-14));
+
+  // Off -> PD: from 0 V.
+  DigitalPd from_off(config);
+  from_off.step(3.0, 0.0);
+  REQUIRE(sup.choose(Mode::off, false, from_off, 9.0, 9.0) == ActiveController::off);
+  REQUIRE(sup.choose(Mode::pd, false, from_off, 1.5, 0.2) == ActiveController::pd);
+  // v(n-1) = 0 - 0.5 * 0.2 = -0.1; u(n) = 0.1 - 0.01 = 0.09.
+  CHECK(from_off.step(0.2, 0.2) == doctest::Approx(0.09).epsilon(1e-14));
+
+  // PD -> PD: no hand-over, the PD's own state goes on.
+  DigitalPd stays(config);
+  DigitalPd reference(config);
+  stays.step(3.0, 0.0);
+  reference.step(3.0, 0.0);
+  REQUIRE(sup.choose(Mode::pd, false, stays, 1.5, 0.2) == ActiveController::pd);
+  CHECK(stays.step(0.2, 3.0) == reference.step(0.2, 3.0));
+}
+
+TEST_CASE("supervisor: reset clears convergence and keeps the controller") {
+  const SupervisorConfig config = window_of(3);
+  Sup sup = converged_supervisor(config);
+  const auto good = sup.controller();
+  sup.track_convergence(config, 1000, kPlant, Vector::Zero());  // one update into a window
+
+  const Vector theta0 = theta_of(-1.0, 0.1, 0.5, 0.5);
+  sup.reset(theta0);
+  CHECK_FALSE(sup.converged());
+  CHECK(sup.steady_windows() == 0);
+  CHECK(sup.has_controller());
+  CHECK(same(sup.controller(), good));
+  DigitalPd pd;
+  CHECK(sup.choose(Mode::automatic, false, pd, 0.0, 0.0) == ActiveController::pd);
+
+  // The window count restarts and the snapshot is theta0: the estimate staying at theta0
+  // converges after exactly two full windows.
+  feed(sup, config, theta0, 5);
+  CHECK_FALSE(sup.converged());
+  feed(sup, config, theta0, 1);
+  CHECK(sup.converged());
+}
