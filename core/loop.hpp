@@ -128,15 +128,14 @@ class SelfTuningLoop {
 
     // Control law on the error (eq 14 or eq 15) or in the two-degree-of-freedom form.
     const double err = y_ok ? s.r - y : 0.0;
-    update_hold(err, y_ok, active);
+    update_hold(err, y, y_ok, active);
     double u_c = 0.0;
     double u_friction = 0.0;
     if (y_ok && active == ActiveController::pd) {
       u_c = pd_.step(err, err_past_[0]);
     } else if (holding_) {
-      u_c = u_c_past_[0];  // the recursion stops: nothing integrates against static friction
+      u_c = hold_law(y);  // the law without its integral action: nothing integrates against static friction
       u_friction = held_u_friction_;
-      relax_hold(u_c, u_friction);
     } else if (y_ok && active == ActiveController::adaptive) {
       u_c = pole_placement_law(err, y);
       u_friction = friction_compensation();
@@ -240,12 +239,15 @@ class SelfTuningLoop {
 
   /// The hold near the setpoint (PolePlacementConfig::hold_band, docs/algorithms.md section 9),
   /// decided before the control law from the error filtered over kErrorFilterTime.
-  void update_hold(double err, bool y_ok, ActiveController active) {
+  void update_hold(double err, double y, bool y_ok, ActiveController active) {
     const PolePlacementConfig& pp = settings_.pole_placement;
-    const double a = std::min(1.0, settings_.sample_time / PolePlacementConfig::kErrorFilterTime);
-    if (y_ok) filtered_error_ += a * (err - filtered_error_);
+    if (y_ok) {
+      filtered_error_ += error_filter_gain() * (err - filtered_error_);
+      const double speed = (y - y_past_[0]) / settings_.sample_time;
+      const double a = std::min(1.0, settings_.sample_time / PolePlacementConfig::kHoldTime);
+      filtered_speed_ += a * (speed - filtered_speed_);
+    }
     const bool same_setpoint = settings_.setpoint == hold_setpoint_;
-    if (!same_setpoint) relax_at_setpoint_ = true;
     const bool allowed = pp.hold_band > 0.0 && y_ok && active == ActiveController::adaptive &&
                          !settings_.prbs.enabled && same_setpoint;
     hold_setpoint_ = settings_.setpoint;
@@ -256,18 +258,26 @@ class SelfTuningLoop {
     }
     const double magnitude = std::abs(filtered_error_);
     if (holding_) {
-      holding_ = magnitude <= 2.0 * pp.hold_band;
+      // The motor moved under the hold (a load beyond static friction, or no friction to hold
+      // it): the integral action resumes.
+      const bool moved = std::abs(filtered_error_ - hold_start_error_) > 0.5 * pp.hold_band;
+      holding_ = magnitude <= 2.0 * pp.hold_band && !moved;
       in_band_samples_ = 0;
       return;
     }
     in_band_samples_ = magnitude < pp.hold_band ? in_band_samples_ + 1 : 0;
-    holding_ = in_band_samples_ * settings_.sample_time >= PolePlacementConfig::kHoldTime;
-    if (holding_) {
-      hold_relaxing_ = relax_at_setpoint_;
-      hold_start_error_ = filtered_error_;
-      hold_start_u_c_ = u_c_past_[0];
-      hold_start_u_friction_ = held_u_friction_;
-    }
+    // Only a motor at rest is held: the hold keeps the law's action about the angle where it
+    // began, and a motor still moving then (crossing the backlash, or without friction to stop
+    // it) would be held where it came to rest instead.
+    const bool at_rest = std::abs(filtered_speed_) * PolePlacementConfig::kHoldTime <
+                         std::min(pp.hold_band, PolePlacementConfig::kRestTravel);
+    holding_ = in_band_samples_ * settings_.sample_time >= PolePlacementConfig::kHoldTime && at_rest;
+    if (holding_) hold_start_error_ = filtered_error_;
+  }
+
+  /// The gain of the error's first-order filter over kErrorFilterTime.
+  [[nodiscard]] double error_filter_gain() const {
+    return std::min(1.0, settings_.sample_time / PolePlacementConfig::kErrorFilterTime);
   }
 
   /// f sat(e_f / hold_band) - u0 from the friction model's estimates, each bounded by half the
@@ -280,34 +290,6 @@ class SelfTuningLoop {
     const double f = std::clamp(friction, 0.0, bound);
     const double u0 = std::clamp(offset, -bound, bound);
     return f * std::clamp(filtered_error_ / pp.hold_band, -1.0, 1.0) - u0;
-  }
-
-  /// Under the hold the output relaxes towards the balance the model knows (its offset, else
-  /// 0 V) over kHoldTime: the output shaft at rest does not mean the motor is, it may still be
-  /// crossing the backlash, and a held push would carry it on. A load beyond static friction
-  /// needs its push, though: once the filtered error has moved by half the band since the hold
-  /// began, the output goes back to what held it then, and later holds at the same setpoint do
-  /// not relax (a load that broke the motor away once would do it again at every hold).
-  void relax_hold(double& u_c, double& u_friction) {
-    const double band = settings_.pole_placement.hold_band;
-    if (!hold_relaxing_) return;
-    if (std::abs(filtered_error_ - hold_start_error_) > 0.5 * band) {
-      hold_relaxing_ = false;
-      relax_at_setpoint_ = false;  // a load: the next hold at this setpoint keeps its push
-      u_c = hold_start_u_c_;
-      u_friction = hold_start_u_friction_;
-      return;
-    }
-    const double k = std::min(1.0, settings_.sample_time / PolePlacementConfig::kHoldTime);
-    u_c *= 1.0 - k;
-    u_friction += k * (rest_compensation() - u_friction);
-  }
-
-  /// The compensation a motor at rest needs: the offset's, without the friction term.
-  double rest_compensation() const {
-    if (!settings_.pole_placement.friction_compensation) return 0.0;
-    const double bound = 0.5 * settings_.voltage_limit;
-    return -std::clamp(erls_.friction_volts()[1], -bound, bound);
   }
 
   void copy_theta_std(Sample& s) const {
@@ -414,19 +396,37 @@ class SelfTuningLoop {
   /// u(n) = (1 - alpha) u(n-1) + alpha u(n-2) + beta0 e(n) + beta1 e(n-1) + beta2 e(n-2).
   double pole_placement_law(double err, double y) const {
     const auto& c = supervisor_.controller();
-    double u = 0.0;
-    for (int k = 1; k <= N; ++k) {
-      const double fk = k <= N - 1 ? c.alpha[k - 1] : 0.0;
-      const double fkm1 = k == 1 ? 1.0 : c.alpha[k - 2];
-      const double sk = fk - fkm1;
-      u -= sk * u_c_past_[k - 1];
-    }
+    double u = output_recursion();
     if (settings_.pole_placement.form == ControllerForm::paper) {
       u += c.beta[0] * err;
       for (int k = 1; k <= N; ++k) u += c.beta[k] * err_past_[k - 1];
     } else {
       u += c.T * settings_.setpoint - c.beta[0] * y;
       for (int k = 1; k <= N; ++k) u -= c.beta[k] * y_past_[k - 1];
+    }
+    return u;
+  }
+
+  /// The pole-placement law under the hold: its recursion with the setpoint taken as y(n).
+  /// With T = beta(1) (either form's gain at rest) the sum T y(n) - beta(z) y has no constant
+  /// part, so a motor at rest integrates nothing while motion still meets the law's
+  /// proportional and derivative action, now about the angle where the hold began (a held
+  /// output instead lets a motor without friction coast off). Continuous with the law.
+  [[nodiscard]] double hold_law(double y) const {
+    const auto& c = supervisor_.controller();
+    double u = output_recursion();
+    for (int k = 1; k <= N; ++k) u -= c.beta[k] * (y_past_[k - 1] - y);
+    return u;
+  }
+
+  /// -s1 u_c(n-1) - .. - sN u_c(n-N): the past outputs' part of the law (pole_placement_law).
+  [[nodiscard]] double output_recursion() const {
+    const auto& c = supervisor_.controller();
+    double u = 0.0;
+    for (int k = 1; k <= N; ++k) {
+      const double fk = k <= N - 1 ? c.alpha[k - 1] : 0.0;
+      const double fkm1 = k == 1 ? 1.0 : c.alpha[k - 2];
+      u -= (fk - fkm1) * u_c_past_[k - 1];
     }
     return u;
   }
@@ -463,15 +463,12 @@ class SelfTuningLoop {
   bool replay_identifying_ = false;
 
   double filtered_error_ = 0.0;  ///< r - y filtered over kErrorFilterTime, rad
+  double filtered_speed_ = 0.0;  ///< (y(n) - y(n-1)) / Ts filtered over kHoldTime, rad/s
   double hold_setpoint_ = 0.0;
   int in_band_samples_ = 0;
   bool holding_ = false;
-  bool hold_relaxing_ = false;
-  bool relax_at_setpoint_ = true;
   double held_u_friction_ = 0.0;
   double hold_start_error_ = 0.0;
-  double hold_start_u_c_ = 0.0;
-  double hold_start_u_friction_ = 0.0;
 };
 
 /// A loop whose order is chosen at run time (from estimator.order).

@@ -38,15 +38,23 @@ struct PolePlacementConfig {
   /// and hold_band > 0.
   bool friction_compensation = false;
   /// > 0: the hold near the setpoint (section 9). Once the filtered error has stayed within
-  /// this band, rad, for kHoldTime, the controller's recursion stops and the output relaxes
-  /// towards the model's offset (0 V without friction compensation), back to its value at the
-  /// start of the hold if that lets the error drift by half the band; the hold ends when the
-  /// filtered error leaves twice the band or the setpoint or mode changes. Static friction holds a
-  /// motor at rest, and integrating a sub-band error against it is what makes the stick-slip
-  /// cycle. Never while the PRBS runs. 0: off (the paper's law).
+  /// this band, rad, for kHoldTime with the motor at rest, the law's integral action stops: it
+  /// runs with the setpoint taken as the measurement, which keeps its proportional and
+  /// derivative action about where the hold began. The hold ends when the filtered error leaves
+  /// twice the band or moves by half the band, or the setpoint or mode changes. Static friction
+  /// holds a motor at rest, and integrating a sub-band error against it is what makes the
+  /// stick-slip cycle. Never while the PRBS runs. 0: off (the paper's law); else at least
+  /// kMinHoldBand.
   double hold_band = 0.0;
+  /// 0.1 mrad, about one count of a 16-bit encoder's turn: a narrower band makes the
+  /// compensation's sat(e / hold_band) a sign function of the noise, which chatters.
+  static constexpr double kMinHoldBand = 1e-4;
   static constexpr double kHoldTime = 0.5;         ///< s within the band before the hold
   static constexpr double kErrorFilterTime = 0.2;  ///< s, time constant of the filtered error
+  /// At rest, for the hold: at the filtered speed the motor would travel less than this, or the
+  /// band if narrower, over kHoldTime (rad). Not the band alone: a wide one would count a step's
+  /// transient as rest.
+  static constexpr double kRestTravel = 0.01;
 
   [[nodiscard]] std::optional<ValidationError> validate(double Ts, const std::string& prefix = "pole_placement.") const {
     // Lower bounds: zeta 0.1 already overshoots 73 %, and wn 0.1 rad/s settles in a minute;
@@ -58,6 +66,10 @@ struct PolePlacementConfig {
     }
     if (auto e = detail::check_range(prefix + "min_rcond", min_rcond, 0.0, 1e-2, true, true)) return e;
     if (auto e = detail::check_range(prefix + "hold_band", hold_band, 0.0, 1.0, true, true)) return e;
+    if (hold_band > 0.0 && hold_band < kMinHoldBand) {
+      return ValidationError{prefix + "hold_band", prefix + "hold_band must be 0 (off) or at least 0.0001 rad, not " +
+                                                       detail::format_value(hold_band)};
+    }
     if (friction_compensation && !(hold_band > 0.0)) {
       return ValidationError{prefix + "friction_compensation",
                              prefix + "friction_compensation needs " + prefix +

@@ -19,6 +19,7 @@ class SimulatedPlant final : public BatchPlant {
   }
   void set_parameters(const SimPlantSettings& plant) override { motor_.set_parameters(plant); }
   [[nodiscard]] std::optional<DiscreteModel> true_model() const override { return motor_.true_model(); }
+  [[nodiscard]] std::optional<double> true_angle() const override { return motor_.output_angle(); }
 
  private:
   SimMotor motor_;

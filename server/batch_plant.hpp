@@ -30,6 +30,9 @@ class BatchPlant {
   virtual void set_parameters(const SimPlantSettings& /*plant*/) {}
   /// The exact ZOH model of the plant now, when it is known (the simulator's).
   [[nodiscard]] virtual std::optional<DiscreteModel> true_model() const { return std::nullopt; }
+  /// The angle the sensor looks at, without its imperfections (noise, bias, quantization, dead
+  /// band), at the current sample, when it is known (the simulator's).
+  [[nodiscard]] virtual std::optional<double> true_angle() const { return std::nullopt; }
   /// Ends the plant (an external child is stopped and reaped). Returns what made the last
   /// measure() or advance() fail, one line with how the child ended, or "" if none failed.
   virtual std::string finish() { return ""; }

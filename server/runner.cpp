@@ -76,6 +76,8 @@ RunSummary run_experiment(const Experiment& ex, const std::function<void(const S
   summary.order = order;
   std::vector<double> truth = truth_for_order(*plant, order);
   StepTracker steps(ex.settings.setpoint, Ts);
+  StepTracker true_angle_steps(ex.settings.setpoint, Ts);
+  bool reading_differed = false;  // from the true angle, at some sample
 
   std::optional<IdentificationEpisode> episode;
   // Last time the error was at or above each bound; -inf: never.
@@ -139,6 +141,7 @@ RunSummary run_experiment(const Experiment& ex, const std::function<void(const S
     }
 
     const Reading y = plant->measure();
+    const std::optional<double> true_angle = plant->true_angle();
     const bool read_ok = y.status == IoStatus::ok && std::isfinite(y.value);
     const SafetyConfig& limits = loop.settings().safety;
     const double last_y = safety.last_y();
@@ -168,7 +171,15 @@ RunSummary run_experiment(const Experiment& ex, const std::function<void(const S
       if (!(last_error < 0.02)) last_above_2 = t;
     }
     if (s.converged && !summary.converged_at) summary.converged_at = t;
+    if (s.active == ActiveController::adaptive && !summary.adaptive_at) summary.adaptive_at = t;
+    ++summary.ident_samples[static_cast<std::size_t>(s.ident)];
     steps.observe(s);
+    if (true_angle) {
+      Sample motor = s;
+      motor.y = *true_angle;
+      true_angle_steps.observe(motor);
+      reading_differed = reading_differed || *true_angle != y.value;
+    }
     summary.max_abs_u = std::max(summary.max_abs_u, std::abs(s.u));
     summary.saturated_samples += s.saturated ? 1 : 0;
     summary.holding_samples += s.holding ? 1 : 0;
@@ -193,6 +204,7 @@ RunSummary run_experiment(const Experiment& ex, const std::function<void(const S
   }
   close_episode(static_cast<double>(std::max<std::int64_t>(completed - 1, 0)) * Ts, last_error);
   steps.finish();
+  true_angle_steps.finish();
 
   summary.samples = completed;
   summary.final_estimates.assign(s.theta.begin(), s.theta.begin() + 2 * order);
@@ -202,6 +214,7 @@ RunSummary run_experiment(const Experiment& ex, const std::function<void(const S
   }
   summary.true_parameters = truth;
   summary.steps = steps.steps();
+  if (reading_differed) summary.true_angle_steps = true_angle_steps.steps();
   summary.final_p_trace = s.p_trace;
   summary.final_mode = to_string(s.active);
   return summary;
@@ -220,13 +233,25 @@ json to_json(const RunSummary& s) {
     ident.push_back(episode);
   }
   json steps = json::array();
-  for (const auto& st : s.steps) {
-    steps.push_back({{"t", st.t},
-                     {"from", st.from},
-                     {"to", st.to},
-                     {"overshoot_pct", st.overshoot_pct},
-                     {"settling_time", optional(st.settling_time)},
-                     {"steady_state_error", st.steady_state_error}});
+  for (std::size_t i = 0; i < s.steps.size(); ++i) {
+    const StepFigures& st = s.steps[i];
+    json step = {{"t", st.t},
+                 {"from", st.from},
+                 {"to", st.to},
+                 {"overshoot_pct", st.overshoot_pct},
+                 {"settling_time", optional(st.settling_time)},
+                 {"steady_state_error", st.steady_state_error}};
+    if (i < s.true_angle_steps.size()) {
+      const StepFigures& motor = s.true_angle_steps[i];
+      step["true_angle"] = {{"overshoot_pct", motor.overshoot_pct},
+                            {"settling_time", optional(motor.settling_time)},
+                            {"steady_state_error", motor.steady_state_error}};
+    }
+    steps.push_back(step);
+  }
+  json ident_samples = json::object();
+  for (std::size_t k = 0; k < s.ident_samples.size(); ++k) {
+    ident_samples[to_string(static_cast<IdentState>(k))] = s.ident_samples[k];
   }
   const int N = s.order;
   auto named = [N](const std::vector<double>& theta) {
@@ -249,6 +274,8 @@ json to_json(const RunSummary& s) {
              {"final_relative_error", s.truth_known() ? json(relative_parameter_error(s.final_estimates, s.true_parameters, s.order))
                                                       : json(nullptr)},
              {"converged_at", optional(s.converged_at)},
+             {"adaptive_at", optional(s.adaptive_at)},
+             {"ident_samples", ident_samples},
              {"identification", ident},
              {"steps", steps},
              {"max_abs_u", s.max_abs_u},

@@ -48,8 +48,15 @@ struct RunSummary {
   /// is not the simulator (an external plant's true parameters are unknown).
   std::vector<double> true_parameters;
   std::optional<double> converged_at;   ///< first time the supervisor reported convergence, s
+  std::optional<double> adaptive_at;    ///< first sample the pole-placement law ran, s
+  /// Samples in each identification state (IdentState order): with converged_at and
+  /// adaptive_at, why mode auto never handed over (frozen for want of excitation, no response).
+  std::array<std::int64_t, 5> ident_samples{};
   std::vector<IdentificationEpisode> identification;
   std::vector<StepFigures> steps;
+  /// The same steps on the simulator's true angle (BatchPlant::true_angle), kept only when some
+  /// reading differed from it: what the motor did, beside what the sensor said.
+  std::vector<StepFigures> true_angle_steps;
   double max_abs_u = 0.0;
   std::int64_t saturated_samples = 0;
   std::int64_t holding_samples = 0;  ///< samples under the hold near the setpoint (pole_placement.hold_band)

@@ -148,7 +148,7 @@ double peak_to_peak(const std::vector<Sample>& samples, std::size_t from) {
 
 }  // namespace
 
-TEST_CASE("the hold near the setpoint: the lab servo stops hunting, parks within the band at 0 V, and a new setpoint releases it") {
+TEST_CASE("the hold near the setpoint: the lab servo stops hunting, parks within the band with nothing integrating, and a new setpoint releases it") {
   SUBCASE("without the hold the integral action hunts against static friction") {
     LabServoLoop rig(0.0);
     SelfTuningLoop<2> loop(rig.settings);
@@ -165,14 +165,16 @@ TEST_CASE("the hold near the setpoint: the lab servo stops hunting, parks within
     const auto first_hold = std::find_if(s.begin(), s.end(), [](const Sample& x) { return x.holding; });
     REQUIRE(first_hold != s.end());
     CHECK(first_hold->t < 5.0);
-    // Once parked it stays parked: no slip, the reading does not change, the output relaxed to 0 V.
+    // Once parked it stays parked: no slip, the reading does not change, and with the reading
+    // constant the output is too (nothing integrates), below what breaks the motor away.
     const auto parked_from = static_cast<std::size_t>(first_hold - s.begin());
     CHECK(std::all_of(s.begin() + static_cast<std::ptrdiff_t>(parked_from), s.end(),
                       [](const Sample& x) { return x.holding; }));
     CHECK(peak_to_peak(s, parked_from + 40) == 0.0);
     CHECK(std::abs(s.back().y - 0.5) < 0.01);
-    CHECK(std::abs(s.back().u) < 1e-6);
-    CHECK(std::abs(s.back().u_c) < 1e-6);
+    const Sample& settled = s[s.size() - 100];
+    CHECK(std::abs(s.back().u - settled.u) < 1e-9);
+    CHECK(std::abs(s.back().u) < rig.plant.dead_zone + rig.plant.friction.static_torque * rig.plant.motor.Ra / rig.plant.motor.Km);
 
     // A new setpoint releases it on that very sample, and it parks again at the new one.
     LoopSettings next = loop.settings();
@@ -184,15 +186,15 @@ TEST_CASE("the hold near the setpoint: the lab servo stops hunting, parks within
     CHECK(after.back().holding);
     CHECK(std::abs(after.back().y - 1.0) < 0.01);
 
-    // A load beyond static friction applied while it is parked at 0 V: it breaks away once, the
-    // loop brings it back, and the next hold keeps the push against the load: no cycle.
+    // A load beyond static friction applied while it is parked: it breaks away, the hold ends
+    // and the integral action brings it back, and the next hold keeps the push: no cycle.
     SimPlantSettings pushed = sim.settings();
     pushed.load_torque = 0.08;  // beyond static friction (0.03 N m): the load drives it away
     sim.set_parameters(pushed);
     const std::vector<Sample> pushed_run = run(next, sim, loop, 10.0);
     CHECK(peak_to_peak(pushed_run, pushed_run.size() / 2) < 0.005);  // no cycle: it settles
     CHECK(std::abs(pushed_run.back().y - 1.0) < 0.02);                 // within twice the band
-    CHECK(std::abs(pushed_run.back().u) > 0.5);  // against the load, not relaxed to 0 V
+    CHECK(std::abs(pushed_run.back().u) > 0.5);  // against the load
   }
   SUBCASE("never while the PRBS runs: identification needs the excitation") {
     LabServoLoop rig(0.01);
@@ -221,6 +223,13 @@ TEST_CASE("friction compensation and the friction settings are validated by name
   e = s.validate();
   REQUIRE(e);
   CHECK(e->field == "pole_placement.hold_band");
+  s.pole_placement.hold_band = 1e-9;  // a sign function of the noise: it chatters
+  e = s.validate();
+  REQUIRE(e);
+  CHECK(e->field == "pole_placement.hold_band");
+  CHECK(e->message.find("0.0001") != std::string::npos);
+  s.pole_placement.hold_band = 1e-4;
+  CHECK_FALSE(s.validate());
   s = LoopSettings{};
   s.estimator.offset_model = true;
   e = s.validate();
@@ -237,4 +246,75 @@ TEST_CASE("friction compensation and the friction settings are validated by name
   e = s.validate();
   REQUIRE(e);
   CHECK(e->field == "estimator.motion_speed");
+}
+
+TEST_CASE("the hold on a motor without friction and a noisy sensor does no harm") {
+  // The paper's motor, which nothing holds at rest, read with 10 mrad of white noise: the
+  // loop passes the noise on to the motor, and a hold that froze the output let it coast off
+  // (steps overshot 10-50 %). The hold keeps the law's action: its steps match the law's.
+  const auto worst_deviation = [](double hold_band, std::uint64_t seed) {
+    SimPlantSettings plant;
+    plant.noise_std = 0.01;
+    plant.seed = seed;
+    LoopSettings settings;
+    settings.mode = Mode::adaptive;
+    settings.setpoint = 1.0;
+    settings.pole_placement.form = ControllerForm::two_dof;
+    settings.pole_placement.hold_band = hold_band;
+    const DiscreteModel model = zoh_transfer_function(plant.motor, settings.sample_time);
+    settings.estimator.theta0 = {model.den[1], model.den[2], model.num[1], model.num[2]};
+    SelfTuningLoop<2> loop(settings);
+    SimMotor sim(plant, settings.sample_time);
+    double worst = 0.0;  // the largest |angle - r| from 3 s after each step on
+    int held = 0;
+    for (const double setpoint : {1.0, 2.0, 0.5, 1.5}) {
+      LoopSettings next = loop.settings();
+      next.setpoint = setpoint;
+      REQUIRE(loop.apply(LoopCommand{next}));
+      for (int n = 0; n < 200; ++n) {  // 10 s
+        const Sample s = loop.step(sim.read());
+        sim.write(s.u);
+        held += s.holding ? 1 : 0;
+        if (n >= 60) worst = std::max(worst, std::abs(sim.output_angle() - setpoint));
+      }
+    }
+    return std::pair{worst, held};
+  };
+  for (std::uint64_t seed = 1; seed <= 5; ++seed) {
+    CAPTURE(seed);
+    const auto [law, law_held] = worst_deviation(0.0, seed);
+    const auto [hold, held] = worst_deviation(0.01, seed);
+    MESSAGE("seed " << seed << ": worst |angle - r| after 3 s " << law << " rad without the hold, " << hold
+                    << " rad with it (" << held << " samples held)");
+    CHECK(law_held == 0);
+    CHECK(hold < law + 0.005);
+  }
+}
+
+TEST_CASE("a band wider than the step does not hold the motor mid-transient") {
+  // The ideal motor, no noise, the law designed from its model: a 0.3 rad band on a 0.3 rad
+  // step. Rest is at most 10 mrad of travel over the hold time, whatever the band, so the hold
+  // waits for the motor to stop, which it does at the setpoint.
+  SimPlantSettings plant;
+  LoopSettings settings;
+  settings.mode = Mode::adaptive;
+  settings.setpoint = 1.0;
+  settings.pole_placement.zeta = 0.9;
+  settings.pole_placement.wn = 4.0;
+  settings.pole_placement.form = ControllerForm::two_dof;
+  settings.pole_placement.hold_band = 0.3;
+  const DiscreteModel model = zoh_transfer_function(plant.motor, settings.sample_time);
+  settings.estimator.theta0 = {model.den[1], model.den[2], model.num[1], model.num[2]};
+  SelfTuningLoop<2> loop(settings);
+  SimMotor sim(plant, settings.sample_time);
+  std::vector<Sample> s = run(settings, sim, loop, 10.0);
+  LoopSettings next = loop.settings();
+  next.setpoint = 1.3;
+  REQUIRE(loop.apply(LoopCommand{next}));
+  s = run(next, sim, loop, 10.0);
+  const auto first_hold = std::find_if(s.begin(), s.end(), [](const Sample& x) { return x.holding; });
+  REQUIRE(first_hold != s.end());
+  CHECK(first_hold->t - s.front().t > 1.0);      // not 0.5 s after the step, in the transient
+  CHECK(std::abs(first_hold->y - 1.3) < 0.006);  // it had arrived (2 % of the step)
+  CHECK(std::abs(s.back().y - 1.3) < 0.006);
 }
