@@ -2,6 +2,7 @@
 #include <doctest/doctest.h>
 
 #include <algorithm>
+#include <array>
 #include <cmath>
 #include <fstream>
 #include <random>
@@ -20,6 +21,25 @@ namespace {
 Experiment shipped(const std::string& name) {
   return load_experiment(std::string(SELFTUNE_SOURCE_DIR) + "/experiments/" + name + ".json");
 }
+
+/// The mean of the last 10 readings (0.5 s at 50 ms): what a stick-slip cycle shows and 2 mrad
+/// of white noise does not (0.6 mrad rms).
+class TenSampleMean {
+ public:
+  /// Adds y and returns the mean of the last 10 (fewer at the start).
+  double add(double y) {
+    last_[count_ % last_.size()] = y;
+    ++count_;
+    const std::size_t n = std::min(count_, last_.size());
+    double sum = 0.0;
+    for (std::size_t i = 0; i < n; ++i) sum += last_[i];
+    return sum / static_cast<double>(n);
+  }
+
+ private:
+  std::array<double, 10> last_{};
+  std::size_t count_ = 0;
+};
 
 }  // namespace
 
@@ -237,9 +257,8 @@ TEST_CASE("lab-servo-adaptive-step: the auto PRBS finds the break-away, auto han
     std::optional<double> first_update_amplitude, first_update_y, handover;
     int held_before_update = 0;
     double max_amplitude = 0.0;
-    // After the last step has settled (50-100 s): the extremes of y averaged over 10 samples
-    // (0.5 s), which is what a cycle shows and 2 mrad of white noise does not (0.6 mrad rms).
-    std::vector<double> window;
+    // After the last step has settled (50-100 s): the extremes of the 10-sample mean.
+    TenSampleMean mean_y;
     double hold_min = INFINITY, hold_max = -INFINITY;
     const RunSummary s = run_experiment(ex, [&](const Sample& x) {
       max_amplitude = std::max(max_amplitude, x.prbs_amplitude);
@@ -249,11 +268,8 @@ TEST_CASE("lab-servo-adaptive-step: the auto PRBS finds the break-away, auto han
       }
       if (x.ident == IdentState::no_response && !first_update_amplitude) ++held_before_update;
       if (x.active == ActiveController::adaptive && !handover) handover = x.t;
-      window.push_back(x.y);
-      if (window.size() > 10) window.erase(window.begin());
+      const double mean = mean_y.add(x.y);
       if (x.t >= 50.0) {
-        double mean = 0.0;
-        for (double v : window) mean += v / static_cast<double>(window.size());
         hold_min = std::min(hold_min, mean);
         hold_max = std::max(hold_max, mean);
       }
@@ -316,13 +332,10 @@ TEST_CASE("lab-servo-load-change: a load beyond static friction is rejected, the
     CAPTURE(seed);
     Experiment ex = shipped("lab-servo-load-change");
     ex.plant.seed = seed;
-    std::vector<double> window;
+    TenSampleMean mean_y;
     double tail_min = INFINITY, tail_max = -INFINITY, back_by_60 = INFINITY;
     const RunSummary s = run_experiment(ex, [&](const Sample& x) {
-      window.push_back(x.y);
-      if (window.size() > 10) window.erase(window.begin());
-      double mean = 0.0;
-      for (double v : window) mean += v / static_cast<double>(window.size());
+      const double mean = mean_y.add(x.y);
       if (x.t >= 59.0 && x.t < 60.0) back_by_60 = std::min(back_by_60, -std::abs(mean - 0.5));
       if (x.t >= 85.0) {
         tail_min = std::min(tail_min, mean);
@@ -335,9 +348,9 @@ TEST_CASE("lab-servo-load-change: a load beyond static friction is rejected, the
     REQUIRE(s.steps.size() == 3);
     for (std::size_t i = 1; i < s.steps.size(); ++i) {
       CAPTURE(i);
-      CHECK(s.steps[i].overshoot_pct <= 12.0);
+      CHECK(s.steps[i].overshoot_pct <= 5.0);  // 0.3-1.8 % on seeds 1-10
       REQUIRE(s.steps[i].settling_time);
-      CHECK(*s.steps[i].settling_time <= 10.0);  // 1.4-8.7 s: worse than without the load (issue 10)
+      CHECK(*s.steps[i].settling_time <= 3.0);  // 1.15-2.1 s
     }
     CHECK(tail_max - tail_min <= 0.02);
     CHECK(std::abs(0.5 - tail_max) <= 0.02);
@@ -358,14 +371,11 @@ TEST_CASE("lab-servo-adaptive-step without the hold: the integral action hunts a
     };
     without_hold(ex.settings);
     for (ExperimentEvent& event : ex.events) without_hold(event.command.loop.settings);
-    std::vector<double> window;
+    TenSampleMean mean_y;
     double hold_min = INFINITY, hold_max = -INFINITY;
     run_experiment(ex, [&](const Sample& x) {
-      window.push_back(x.y);
-      if (window.size() > 10) window.erase(window.begin());
+      const double mean = mean_y.add(x.y);
       if (x.t >= 50.0) {
-        double mean = 0.0;
-        for (double v : window) mean += v / static_cast<double>(window.size());
         hold_min = std::min(hold_min, mean);
         hold_max = std::max(hold_max, mean);
       }
