@@ -9,6 +9,7 @@
 
 #include <nlohmann/json.hpp>
 
+#include <algorithm>
 #include <cmath>
 #include <cstdint>
 #include <cstdio>
@@ -170,6 +171,11 @@ inline json expected_plant(const json& patch, json current) {
       current["motor"][key] = value;
     } else if (key == "motor" || key == "friction") {
       current[key].merge_patch(value);
+      // A coulomb without a static raises static to it (break-away >= sliding friction).
+      if (key == "friction" && value.is_object() && value.contains("coulomb") && !value.contains("static") &&
+          value["coulomb"].is_number() && current[key]["static"].is_number()) {
+        current[key]["static"] = std::max(current[key]["static"].get<double>(), value["coulomb"].get<double>());
+      }
     } else {
       current[key] = value;
     }
