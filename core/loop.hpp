@@ -45,6 +45,7 @@ class SelfTuningLoop {
 
   /// `settings` must have passed validate() and have estimator.order == N.
   explicit SelfTuningLoop(const LoopSettings& settings) : settings_(settings) {
+    r_past_.fill(settings.setpoint);  // a setpoint held since before the start: no step at n = 0
     erls_.configure(settings, theta0());
     prbs_.configure(settings.prbs.config);
     pd_.set_config(settings.pd);
@@ -78,6 +79,7 @@ class SelfTuningLoop {
     }
     if (!next.prbs.auto_amplitude && previous.prbs.auto_amplitude) prbs_.set_amplitude(p1.amplitude);
     if (next.prbs.enabled && !previous.prbs.enabled) reset_response_window();
+    if (!next.prbs.enabled) prbs_response_measured_ = false;  // no PRBS, no measured response
     if (next.prbs.auto_amplitude) {
       auto_amplitude_ = std::min({auto_amplitude_, next.prbs.max_amplitude, next.voltage_limit});
       prbs_.set_amplitude(auto_amplitude_);
@@ -117,8 +119,11 @@ class SelfTuningLoop {
     }
     const auto d = desired_polynomial(settings_.pole_placement.zeta, settings_.pole_placement.wn,
                                       settings_.sample_time);
-    const DesignResult<N> design = design_pole_placement<N>(a, b, d, settings_.pole_placement.min_rcond);
-    s.estimate_valid = supervisor_.observe_design(design, erls_.theta(), settings_.supervisor);
+    const DesignResult<N> design =
+        design_pole_placement<N>(a, b, d, settings_.pole_placement.min_rcond, settings_.pole_placement.observer_pole);
+    s.design = supervisor_.observe_design(design, erls_.theta(), settings_.supervisor, identify);
+    s.estimate_valid = s.design == DesignVerdict::ok;
+    s.plant_sign_contradicted = supervisor_.plant_sign_contradicted();
     s.rcond = design.rcond;
     s.converged = supervisor_.converged();
 
@@ -160,6 +165,7 @@ class SelfTuningLoop {
     shift(u_past_, u);
     shift(u_c_past_, u_c_held);
     shift(err_past_, err);
+    shift(r_past_, s.r);
     erls_.record_input(s.r, prbs);
 
     for (int k = 0; k < kParams; ++k) s.theta[k] = erls_.theta()(k);
@@ -343,8 +349,10 @@ class SelfTuningLoop {
         s.ident = result == ErlsResult::updated ? IdentState::updating : IdentState::rejected;
         s.e = erls_.prediction_error();
         if (result == ErlsResult::updated) {
-          supervisor_.track_convergence(settings_.supervisor, prbs_period_samples(), erls_.theta(),
-                                        [this] { return erls_.theta_std(); });
+          const Vector deviation = erls_.theta_std();
+          supervisor_.track_convergence(settings_.supervisor, prbs_period_samples(), erls_.theta(), deviation);
+          supervisor_.observe_update(erls_.theta(), deviation, settings_.supervisor, prbs_period_samples(),
+                                     prbs_response_measured_ ? prbs_correlation_ : 0.0);
         }
       }
     }
@@ -356,6 +364,7 @@ class SelfTuningLoop {
   }
 
   void reset_response_window() {
+    prbs_response_measured_ = false;  // a new PRBS run: the last one's correlation is history
     response_count_ = 0;
     response_sum_xy_ = 0.0;
     response_sum_yy_ = 0.0;
@@ -374,6 +383,7 @@ class SelfTuningLoop {
     if (++response_count_ < window) return;
     prbs_correlation_ =
         response_sum_yy_ > 0.0 ? response_sum_xy_ / std::sqrt(response_sum_yy_ * response_count_) : 0.0;
+    prbs_response_measured_ = true;
     reset_response_window();
     if (!settings_.prbs.auto_amplitude) return;
     prbs_responding_ = prbs_correlation_ >= (prbs_responding_ ? PrbsSettings::kStalledCorrelation
@@ -392,7 +402,8 @@ class SelfTuningLoop {
   }
 
   /// u(n) = -s1 u(n-1) - .. - sN u(n-N) + G e (paper) or T r - G y (2dof), where
-  /// (1 - z^-1) F = 1 + s1 z^-1 + .. + sN z^-N. For N = 2:
+  /// (1 - z^-1) F = 1 + s1 z^-1 + .. + sN z^-N and T = t0 Ao (T r(n) with the observer at the
+  /// origin). For N = 2:
   /// u(n) = (1 - alpha) u(n-1) + alpha u(n-2) + beta0 e(n) + beta1 e(n-1) + beta2 e(n-2).
   double pole_placement_law(double err, double y) const {
     const auto& c = supervisor_.controller();
@@ -401,7 +412,7 @@ class SelfTuningLoop {
       u += c.beta[0] * err;
       for (int k = 1; k <= N; ++k) u += c.beta[k] * err_past_[k - 1];
     } else {
-      u += c.T * settings_.setpoint - c.beta[0] * y;
+      u += reference_term(c) - c.beta[0] * y;
       for (int k = 1; k <= N; ++k) u -= c.beta[k] * y_past_[k - 1];
     }
     return u;
@@ -416,6 +427,17 @@ class SelfTuningLoop {
     const auto& c = supervisor_.controller();
     double u = output_recursion();
     for (int k = 1; k <= N; ++k) u -= c.beta[k] * (y_past_[k - 1] - y);
+    return u;
+  }
+
+  /// T(z^-1) r(n) of the 2dof law: T r(n) exactly when the controller has no observer filter
+  /// (the paper's numbers, to the bit), else t0 (r(n) + ao1 r(n-1) + ..).
+  [[nodiscard]] double reference_term(const ControllerCoefficients<N>& c) const {
+    bool filtered = false;
+    for (int k = 1; k < 2 * N - 1; ++k) filtered = filtered || c.t[k] != 0.0;
+    if (!filtered) return c.T * settings_.setpoint;
+    double u = c.t[0] * settings_.setpoint;
+    for (int k = 1; k < 2 * N - 1; ++k) u += c.t[k] * r_past_[k - 1];
     return u;
   }
 
@@ -447,6 +469,7 @@ class SelfTuningLoop {
   std::array<double, N> u_past_{};    ///< applied u(n-1) .. (the regressor's input)
   std::array<double, N> u_c_past_{};  ///< controller output, saturated, (n-1) ..
   std::array<double, N> err_past_{};  ///< r - y at (n-1) ..
+  std::array<double, 2 * N - 2> r_past_{};  ///< r(n-1) .. for the 2dof reference filter T = t0 Ao
 
   double prbs_past_ = 0.0;  ///< the PRBS part of u(n-1), V
   double auto_amplitude_ = 0.0;
@@ -455,6 +478,7 @@ class SelfTuningLoop {
   double response_sum_xy_ = 0.0;
   double response_sum_yy_ = 0.0;
   double prbs_correlation_ = 0.0;
+  bool prbs_response_measured_ = false;  ///< prbs_correlation_ is of the PRBS running now
 
   double excitation_ms_ = 0.0;
   int low_excitation_count_ = 0;

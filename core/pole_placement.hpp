@@ -30,6 +30,14 @@ struct PolePlacementConfig {
   double zeta = 1.0;  ///< damping of the desired closed-loop pair, [0.1, 10]
   double wn = 2.0;    ///< natural frequency, rad/s, from 0.1 to below the Nyquist rate pi/Ts
   ControllerForm form = ControllerForm::paper;
+  /// Where the closed loop's remaining 2N - 2 poles go (the observer polynomial
+  /// Ao = (1 - p z^-1)^(2N-2), docs/algorithms.md section 6.1), in [0, kMaxObserverPole].
+  /// 0 puts them at the origin, as the paper does: the fastest loop, and the largest gain at
+  /// high frequency, which passes sensor noise to the motor. Towards 1 that gain falls and the
+  /// loop rejects a disturbance more slowly; the reference response stays the designed one in
+  /// the 2dof form (T = t0 Ao).
+  double observer_pole = 0.0;
+  static constexpr double kMaxObserverPole = 0.9;
   /// Reciprocal condition number (1-norm) of the Sylvester matrix below which a design is
   /// refused and the last good controller kept: it vanishes on a pole-zero cancellation.
   double min_rcond = 1e-9;
@@ -65,6 +73,9 @@ struct PolePlacementConfig {
       return e;
     }
     if (auto e = detail::check_range(prefix + "min_rcond", min_rcond, 0.0, 1e-2, true, true)) return e;
+    if (auto e = detail::check_range(prefix + "observer_pole", observer_pole, 0.0, kMaxObserverPole, true, true)) {
+      return e;
+    }
     if (auto e = detail::check_range(prefix + "hold_band", hold_band, 0.0, 1.0, true, true)) return e;
     if (hold_band > 0.0 && hold_band < kMinHoldBand) {
       return ValidationError{prefix + "hold_band", prefix + "hold_band must be 0 (off) or at least 0.0001 rad, not " +
@@ -99,7 +110,10 @@ template <int N>
 struct ControllerCoefficients {
   std::array<double, N + 1> beta{};
   std::array<double, N - 1> alpha{};
-  double T = 0.0;  ///< reference gain of the two-degree-of-freedom form, D(1)/B(1)
+  double T = 0.0;  ///< reference gain at rest of the two-degree-of-freedom form, D(1) Ao(1) / B(1) = G(1)
+  /// The two-degree-of-freedom form's reference filter T(z^-1) = t0 Ao(z^-1), t0 = D(1)/B(1):
+  /// the observer poles cancel from r to y. {T, 0, ..} with the observer at the origin.
+  std::array<double, 2 * N - 1> t{};
 };
 
 template <int N>
@@ -109,14 +123,33 @@ struct DesignResult {
   bool ok = false;     ///< finite and rcond >= min_rcond
 };
 
-/// Solves A(z^-1)(1 - z^-1)F(z^-1) + B(z^-1)G(z^-1) = D(z^-1) for F and G, where
-/// A = 1 + a1 z^-1 + ... + aN z^-N, B = b1 z^-1 + ... + bN z^-N and D = 1 + d1 z^-1 + d2 z^-2
-/// (the remaining closed-loop poles at the origin). For N = 2 this is the corrected eq 21.
+/// Ao(z^-1) = (1 - p z^-1)^(2N-2) as its coefficients 1, ao1 .. ao(2N-2).
+template <int N>
+std::array<double, 2 * N - 1> observer_polynomial(double p) {
+  std::array<double, 2 * N - 1> ao{};
+  ao[0] = 1.0;
+  for (int power = 1; power <= 2 * N - 2; ++power) {
+    for (int k = power; k >= 1; --k) ao[k] -= p * ao[k - 1];
+  }
+  return ao;
+}
+
+/// Solves A(z^-1)(1 - z^-1)F(z^-1) + B(z^-1)G(z^-1) = D(z^-1) Ao(z^-1) for F and G, where
+/// A = 1 + a1 z^-1 + ... + aN z^-N, B = b1 z^-1 + ... + bN z^-N, D = 1 + d1 z^-1 + d2 z^-2 and
+/// Ao = (1 - p z^-1)^(2N-2) the remaining closed-loop poles at `observer_pole` p (the paper: 0,
+/// at the origin). For N = 2, p = 0 this is the corrected eq 21.
 /// Real-time safe: fixed-size matrices, explicit inverse (cofactors for N = 2).
 template <int N>
 DesignResult<N> design_pole_placement(const std::array<double, N>& a, const std::array<double, N>& b,
-                                      const std::array<double, 2>& d, double min_rcond) {
+                                      const std::array<double, 2>& d, double min_rcond, double observer_pole = 0.0) {
   constexpr int M = 2 * N;
+  const std::array<double, 2 * N - 1> ao = observer_polynomial<N>(observer_pole);
+  // The closed loop's polynomial D Ao, z^0 .. z^-M.
+  std::array<double, M + 1> closed_loop{};
+  const std::array<double, 3> dd = {1.0, d[0], d[1]};
+  for (int i = 0; i < 3; ++i) {
+    for (int j = 0; j < 2 * N - 1; ++j) closed_loop[i + j] += dd[i] * ao[j];
+  }
   // A'(z^-1) = A (1 - z^-1): a'_0 = 1, a'_k = a_k - a_(k-1), a'_(N+1) = -a_N.
   std::array<double, N + 2> ap{};
   ap[0] = 1.0;
@@ -137,9 +170,8 @@ DesignResult<N> design_pole_placement(const std::array<double, N>& a, const std:
       const int j = k - f;  // A' coefficient index
       if (j >= 0 && j <= N + 1) S(k - 1, N + f) = ap[j];
     }
-    const double dk = k <= 2 ? d[k - 1] : 0.0;
     const double apk = k <= N + 1 ? ap[k] : 0.0;
-    rhs(k - 1) = dk - apk;
+    rhs(k - 1) = closed_loop[k] - apk;
   }
 
   DesignResult<N> result;
@@ -163,9 +195,36 @@ DesignResult<N> design_pole_placement(const std::array<double, N>& a, const std:
   for (double bi : b) b_sum += bi;
   for (int i = 0; i <= N; ++i) result.controller.beta[i] = x(i);
   for (int f = 1; f <= N - 1; ++f) result.controller.alpha[f - 1] = x(N + f);
-  result.controller.T = (1.0 + d[0] + d[1]) / b_sum;
+  const double t0 = (1.0 + d[0] + d[1]) / b_sum;
+  double ao_sum = 0.0;
+  for (int k = 0; k < 2 * N - 1; ++k) {
+    result.controller.t[k] = t0 * ao[k];
+    ao_sum += ao[k];
+  }
+  result.controller.T = observer_pole == 0.0 ? t0 : t0 * ao_sum;
   result.ok = x.allFinite() && std::isfinite(result.controller.T) && result.rcond >= min_rcond;
   return result;
+}
+
+/// True when every root of c[0] + c[1] z^-1 + .. + c[K-1] z^-(K-1) (c[0] != 0) lies strictly
+/// inside |z| < radius: the Schur-Cohn (Jury) reduction on the polynomial scaled by the radius.
+/// Real-time safe: fixed-size, no root finding.
+template <std::size_t K>
+bool roots_inside(std::array<double, K> c, double radius) {
+  double scale = 1.0;
+  for (std::size_t k = 1; k < K; ++k) {
+    scale /= radius;
+    c[k] *= scale;  // roots of p(radius w) inside the unit circle
+  }
+  for (std::size_t n = K - 1; n > 0; --n) {
+    if (!(c[0] != 0.0) || !std::isfinite(c[n])) return false;
+    const double reflection = c[n] / c[0];
+    if (!(std::abs(reflection) < 1.0)) return false;
+    std::array<double, K> next{};
+    for (std::size_t j = 0; j < n; ++j) next[j] = c[j] - reflection * c[n - j];
+    c = next;
+  }
+  return true;
 }
 
 /// Closed-form eq 22 for N = 2 with the sign of r corrected; an independent check of the

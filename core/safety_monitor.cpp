@@ -11,6 +11,8 @@ const char* to_string(FaultReason reason) {
     case FaultReason::soft_limit: return "soft_limit";
     case FaultReason::sensor_jump: return "sensor_jump";
     case FaultReason::sensor_stuck: return "sensor_stuck";
+    case FaultReason::plant_sign: return "plant_sign";
+    case FaultReason::runaway: return "runaway";
   }
   return "?";
 }

@@ -7,6 +7,7 @@
 #include <cmath>
 #include <cstdint>
 
+#include "core/sample.hpp"
 #include "core/settings.hpp"
 
 namespace selftune {
@@ -20,6 +21,8 @@ enum class FaultReason : std::uint8_t {
   soft_limit,      ///< the position left [safety.position_min, safety.position_max]
   sensor_jump,     ///< the reading jumped faster than safety.max_rate
   sensor_stuck,    ///< saturated output, unchanging reading: stuck sensor or stalled motor
+  plant_sign,      ///< identification confirms a DC gain of the sign opposite to supervisor.gain_sign
+  runaway,         ///< the error grew under an output saturated the corrective way (safety.runaway_after)
 };
 
 const char* to_string(FaultReason reason);
@@ -27,7 +30,8 @@ const char* to_string(FaultReason reason);
 /// Checks each reading and each output against SafetyConfig and latches the first fault,
 /// whichever check or caller found it, until clear(). Once per sample, in this order:
 ///   check_reading(y)          before the loop's step; in fault, step with hold_off (0 V)
-///   check_output(saturated)   after the step; true: a stuck fault holds this same sample at 0 V
+///   check_output(sample, sign)   after the step; true: a stuck, plant-sign or runaway fault
+///                                holds this same sample at 0 V
 ///   add_missed_periods(k)     when deadlines passed after the sample (the server only)
 /// Faults only the caller can see (a failed write, overruns) go through trip(). Real-time safe:
 /// no allocation, no I/O; the config is passed in every sample because commands change it.
@@ -52,12 +56,27 @@ class SafetyMonitor {
     return entered;
   }
 
-  /// After the loop's step on this sample's reading: `saturated` is the step's. Returns true
-  /// when the stuck check entered the fault now; the sample has not gone out yet, so it goes
-  /// out at 0 V too. Counts only while running, so a fault's held samples never add up to one.
-  /// Real-time safe.
-  bool check_output(bool saturated, const SafetyConfig& config) {
+  /// After the loop's step on this sample's reading: `s` is the step's sample (its saturated,
+  /// plant_sign_contradicted, r and u), `gain_sign` the settings' (supervisor.gain_sign).
+  /// Returns true when the plant-sign, runaway or stuck check entered the fault now; the sample
+  /// has not gone out yet, so it goes out at 0 V too. The counts run only while running, so a
+  /// fault's held samples never add up to one. Real-time safe.
+  bool check_output(const Sample& s, int gain_sign, const SafetyConfig& config) {
+    const bool saturated = s.saturated;
     bool entered = false;
+    if (s.plant_sign_contradicted) entered = enter(FaultReason::plant_sign) != FaultReason::none;
+    if (config.runaway_after > 0.0 && !faulted() && std::isfinite(y_)) {
+      // One way only: an error that changes sign is an oscillation (a sample time too long for
+      // the loop, say), not a motor running off.
+      const double error = s.r - y_;
+      const bool corrective = saturated && s.u * gain_sign * error > 0.0;
+      if (!corrective || (runaway_samples_ > 0 && error * runaway_start_error_ <= 0.0)) runaway_samples_ = 0;
+      if (corrective && runaway_samples_++ == 0) runaway_start_error_ = error;
+      if (corrective && static_cast<double>(runaway_samples_ - 1) * period_s_ >= config.runaway_after &&
+          std::abs(error) > std::abs(runaway_start_error_) + SafetyConfig::kRunawayGrowth) {
+        entered = enter(FaultReason::runaway) != FaultReason::none;
+      }
+    }
     if (config.stuck_after > 0.0 && !faulted()) {
       stuck_samples_ = (saturated && y_ == last_y_) ? stuck_samples_ + 1 : 0;
       if (static_cast<double>(stuck_samples_) * period_s_ >= config.stuck_after) {
@@ -84,6 +103,7 @@ class SafetyMonitor {
   void clear() {
     reason_ = FaultReason::none;
     stuck_samples_ = 0;
+    runaway_samples_ = 0;
     last_y_ = NAN;
   }
 
@@ -110,6 +130,8 @@ class SafetyMonitor {
   double y_ = NAN;       ///< this sample's reading, between the two checks
   double last_y_ = NAN;  ///< the last good reading, for the jump and stuck checks
   std::int64_t stuck_samples_ = 0;
+  std::int64_t runaway_samples_ = 0;  ///< consecutive samples saturated the corrective way
+  double runaway_start_error_ = 0.0;  ///< r - y at the first of them, rad
   std::uint32_t missed_since_last_y_ = 0;
   std::uint32_t faults_entered_ = 0;
 };

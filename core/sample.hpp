@@ -19,6 +19,18 @@ enum class IdentState : std::uint8_t {
 
 const char* to_string(IdentState state);
 
+/// The supervisor's judgement of this sample's design (docs/algorithms.md section 8). Anything
+/// but `ok` keeps the last good controller.
+enum class DesignVerdict : std::uint8_t {
+  ok = 0,
+  not_finite,           ///< the estimate or the controller is not finite
+  ill_conditioned,      ///< rcond below pole_placement.min_rcond: a pole-zero cancellation
+  wrong_gain_sign,      ///< the estimate's B(1) has the sign opposite to supervisor.gain_sign
+  unstable_controller,  ///< a root of F outside kMaxControllerPole: the controller itself diverges
+};
+
+const char* to_string(DesignVerdict verdict);
+
 /// One sample. Plain data (trivially copyable) so it can cross threads through a ring.
 struct Sample {
   std::int64_t n = 0;  ///< sample index
@@ -42,6 +54,10 @@ struct Sample {
   IdentState ident = IdentState::off;
   bool converged = false;      ///< identification converged (supervisor criterion)
   bool estimate_valid = false; ///< finite, right gain sign, well-conditioned design
+  DesignVerdict design = DesignVerdict::not_finite;  ///< why estimate_valid is false, or ok
+  /// Identification confirms a DC gain of the sign opposite to supervisor.gain_sign: the PD
+  /// and the design assume the other one (positive feedback). The safety path faults on it.
+  bool plant_sign_contradicted = false;
   bool saturated = false;      ///< the output hit the voltage limit
   bool held = false;           ///< the output was held at 0 V (the server's fault state)
   bool commissioning = false;  ///< the output came from the commissioning check, not a controller

@@ -44,6 +44,17 @@ const char* to_string(IdentState state) {
   return "?";
 }
 
+const char* to_string(DesignVerdict verdict) {
+  switch (verdict) {
+    case DesignVerdict::ok: return "ok";
+    case DesignVerdict::not_finite: return "not_finite";
+    case DesignVerdict::ill_conditioned: return "ill_conditioned";
+    case DesignVerdict::wrong_gain_sign: return "wrong_gain_sign";
+    case DesignVerdict::unstable_controller: return "unstable_controller";
+  }
+  return "?";
+}
+
 std::optional<Mode> mode_from_string(const std::string& text) {
   for (Mode m : {Mode::off, Mode::pd, Mode::adaptive, Mode::automatic}) {
     if (text == to_string(m)) return m;
@@ -147,6 +158,7 @@ std::optional<ValidationError> LoopSettings::validate() const {
   }
   if (auto e = check_range("safety.max_rate", safety.max_rate, 0.0, 1e7, true, true)) return e;
   if (auto e = check_range("safety.stuck_after", safety.stuck_after, 0.0, 3600.0, true, true)) return e;
+  if (auto e = check_range("safety.runaway_after", safety.runaway_after, 0.0, 3600.0, true, true)) return e;
   return std::nullopt;
 }
 

@@ -10,6 +10,7 @@
 
 #include "core/pd.hpp"
 #include "core/pole_placement.hpp"
+#include "core/sample.hpp"
 #include "core/settings.hpp"
 
 namespace selftune {
@@ -21,23 +22,60 @@ class Supervisor {
   static constexpr int kParams = 2 * N;
   using Vector = Eigen::Matrix<double, kParams, 1>;
 
-  /// Judges this sample's design from the estimate theta = [a1 .. aN, b1 .. bN]: valid when the
-  /// design is ok (finite, rcond >= min_rcond: design_pole_placement), the DC gain B(1) has the
-  /// sign config.gain_sign and theta is finite. A valid design becomes the controller; an
-  /// invalid one keeps the last good controller and clears convergence. Returns the judgement,
-  /// which choose() also uses.
-  bool observe_design(const DesignResult<N>& design, const Vector& theta, const SupervisorConfig& config) {
-    double gain = 0.0;
-    for (int k = 0; k < N; ++k) gain += theta(N + k);
-    const bool gain_ok = gain * config.gain_sign > 0.0;
-    valid_ = design.ok && gain_ok && theta.allFinite();
-    if (valid_) {
+  /// A root of the controller's F (its poles other than the integrator) farther out than this
+  /// is refused: at 1 the controller diverges on its own, and near -1 it rings at the Nyquist
+  /// rate with a gain that grows without bound.
+  static constexpr double kMaxControllerPole = 0.98;
+  /// The plant-sign check's confidence: |B(1)| above this many times the sum of the b
+  /// estimates' deviations (a bound on B(1)'s own).
+  static constexpr double kSignConfidence = 3.0;
+  /// ... and the PRBS response's correlation at least this far on the other side of 0: the
+  /// auto amplitude's "responding" level (PrbsSettings::kRespondingCorrelation).
+  static constexpr double kSignCorrelation = PrbsSettings::kRespondingCorrelation;
+
+  /// Judges this sample's design from the estimate theta = [a1 .. aN, b1 .. bN] in the order of
+  /// DesignVerdict: ok when theta and the design are finite, rcond >= min_rcond, the DC gain B(1)
+  /// has the sign config.gain_sign and every root of F lies within kMaxControllerPole. An ok
+  /// design becomes the controller, the "last good" one, unless `learning` (identification on
+  /// and not converged: an estimate still on its way, which an order-2 fit of a motor it cannot
+  /// describe may never leave); any other keeps the last good controller (kept across reset())
+  /// and clears convergence. Returns the verdict, which choose() also uses.
+  DesignVerdict observe_design(const DesignResult<N>& design, const Vector& theta, const SupervisorConfig& config,
+                               bool learning = false) {
+    verdict_ = judge(design, theta, config);
+    valid_ = verdict_ == DesignVerdict::ok;
+    sign_contradicted_ =
+        sign_samples_ > 0 && sign_samples_ >= sign_samples_needed_ && sign_gain_ * config.gain_sign < 0.0;
+    if (valid_ && !(learning && !converged_)) {
       controller_ = design.controller;
       have_controller_ = true;
     } else {
       converged_ = false;
     }
-    return valid_;
+    return verdict_;
+  }
+
+  /// After each committed estimator update: counts consecutive updates whose B(1) has the sign
+  /// opposite to config.gain_sign by more than kSignConfidence deviations while the measured
+  /// response to the PRBS (`prbs_correlation`, the loop's correlation of dy(n) with the PRBS's
+  /// sign at n-1; 0 when not measured) says the same by at least kSignCorrelation. The estimate
+  /// alone is not enough: an order-2 fit of a motor it cannot describe can be confidently wrong
+  /// for a moment. Two convergence windows of such updates (`default_window` when
+  /// converge_window is 0) confirm it: then plant_sign_contradicted() until an update no longer
+  /// does, or the settings' sign agrees.
+  void observe_update(const Vector& theta, const Vector& theta_std, const SupervisorConfig& config,
+                      int default_window, double prbs_correlation) {
+    double gain = 0.0, deviation = 0.0;
+    for (int k = 0; k < N; ++k) {
+      gain += theta(N + k);
+      deviation += theta_std(N + k);
+    }
+    // Written so that NaN deviations (no residuals yet) never confirm anything.
+    const bool contradicts = gain * config.gain_sign < 0.0 && std::abs(gain) > kSignConfidence * deviation &&
+                             prbs_correlation * config.gain_sign <= -kSignCorrelation;
+    sign_samples_ = contradicts ? sign_samples_ + 1 : 0;
+    sign_gain_ = gain;
+    sign_samples_needed_ = 2 * (config.converge_window > 0 ? config.converge_window : default_window);
   }
 
   /// After each estimator update. Converged when two consecutive windows each moved the a- and
@@ -103,6 +141,8 @@ class Supervisor {
   /// last good controller stays.
   void reset(const Vector& theta) {
     converged_ = false;
+    sign_samples_ = 0;
+    sign_contradicted_ = false;
     converge_count_ = 0;
     converge_good_windows_ = 0;
     snapshot_ = theta;
@@ -112,15 +152,41 @@ class Supervisor {
   [[nodiscard]] bool has_controller() const { return have_controller_; }
   [[nodiscard]] bool converged() const { return converged_; }
   [[nodiscard]] bool estimate_valid() const { return valid_; }
+  [[nodiscard]] DesignVerdict verdict() const { return verdict_; }
+  /// Identification confirms the plant's gain sign is the opposite of the settings' (observe_update).
+  [[nodiscard]] bool plant_sign_contradicted() const { return sign_contradicted_; }
   [[nodiscard]] ActiveController active() const { return active_; }
   /// Consecutive steady windows so far.
   [[nodiscard]] int steady_windows() const { return converge_good_windows_; }
 
  private:
+  static DesignVerdict judge(const DesignResult<N>& design, const Vector& theta, const SupervisorConfig& config) {
+    const ControllerCoefficients<N>& c = design.controller;
+    bool finite = theta.allFinite() && std::isfinite(c.T);
+    for (double v : c.beta) finite = finite && std::isfinite(v);
+    for (double v : c.alpha) finite = finite && std::isfinite(v);
+    if (!finite) return DesignVerdict::not_finite;
+    if (!design.ok) return DesignVerdict::ill_conditioned;
+    double gain = 0.0;
+    for (int k = 0; k < N; ++k) gain += theta(N + k);
+    if (!(gain * config.gain_sign > 0.0)) return DesignVerdict::wrong_gain_sign;
+    std::array<double, N> f{};
+    f[0] = 1.0;
+    for (int k = 1; k < N; ++k) f[k] = c.alpha[k - 1];
+    if (!roots_inside(f, kMaxControllerPole)) return DesignVerdict::unstable_controller;
+    return DesignVerdict::ok;
+  }
+
   ControllerCoefficients<N> controller_{};
   bool have_controller_ = false;
   bool valid_ = false;
+  DesignVerdict verdict_ = DesignVerdict::not_finite;
   ActiveController active_ = ActiveController::off;
+
+  int sign_samples_ = 0;          ///< consecutive updates contradicting gain_sign
+  int sign_samples_needed_ = 0;   ///< two convergence windows, as of the last update
+  double sign_gain_ = 0.0;        ///< B(1) at the last update
+  bool sign_contradicted_ = false;
 
   bool converged_ = false;
   int converge_count_ = 0;

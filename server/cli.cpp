@@ -87,19 +87,22 @@ std::vector<double> parse_number_list(const std::string& text, const std::string
 }
 
 template <int N>
-json design_json(const std::vector<double>& model, const std::array<double, 2>& d, double min_rcond) {
+json design_json(const std::vector<double>& model, const std::array<double, 2>& d, double min_rcond,
+                 double observer_pole) {
   std::array<double, N> a, b;
   for (int k = 0; k < N; ++k) {
     a[k] = model[k];
     b[k] = model[N + k];
   }
-  const DesignResult<N> r = design_pole_placement<N>(a, b, d, min_rcond);
+  const DesignResult<N> r = design_pole_placement<N>(a, b, d, min_rcond, observer_pole);
   json out;
   for (int k = 0; k <= N; ++k) out["beta" + std::to_string(k)] = r.controller.beta[k];
   out["alpha"] = r.controller.alpha[0];
   if (N == 3) out["alpha2"] = r.controller.alpha[N - 2];
   out["T"] = r.controller.T;
+  out["t"] = r.controller.t;
   out["d"] = {1.0, d[0], d[1]};
+  out["observer_pole"] = observer_pole;
   out["rcond"] = r.rcond;
   out["ok"] = r.ok;
   // The closed loop actually obtained: roots of A (1 - z^-1) F + B G.
@@ -113,10 +116,16 @@ json design_json(const std::vector<double>& model, const std::array<double, 2>& 
   const auto characteristic = poly_add(poly_multiply(poly_multiply(A, {1.0, -1.0}), F), poly_multiply(B, G));
   out["closed_loop_poles"] = json::array();
   for (const auto& p : poly_roots_z(characteristic)) out["closed_loop_poles"].push_back(complex_pair(p));
+  // The controller's gain from y to u at the Nyquist frequency (z = -1), V per rad: what it
+  // puts on the motor per radian of sample-to-sample sensor noise.
+  double g = 0.0, f = 0.0;
+  for (int k = 0; k <= N; ++k) g += (k % 2 ? -1.0 : 1.0) * G[static_cast<std::size_t>(k)];
+  for (int k = 0; k < N; ++k) f += (k % 2 ? -1.0 : 1.0) * F[static_cast<std::size_t>(k)];
+  out["nyquist_gain"] = std::abs(g / (2.0 * f));
   return out;
 }
 
-int run_design(const std::string& model_text, double zeta, double wn, double Ts, bool as_json) {
+int run_design(const std::string& model_text, double zeta, double wn, double Ts, double observer_pole, bool as_json) {
   const std::vector<double> model = parse_number_list(model_text, "--model");
   if (model.size() != 4 && model.size() != 6) {
     throw InputError("--model", "--model needs a1,a2,b1,b2 (order 2) or a1,a2,a3,b1,b2,b3 (order 3), got " +
@@ -126,9 +135,17 @@ int run_design(const std::string& model_text, double zeta, double wn, double Ts,
   PolePlacementConfig config;
   config.zeta = zeta;
   config.wn = wn;
-  if (auto error = config.validate(Ts, "--")) throw InputError(error->field, error->message);
+  config.observer_pole = observer_pole;
+  if (auto error = config.validate(Ts, "--")) {
+    // The flag is spelt with a hyphen.
+    for (std::string* text : {&error->field, &error->message}) {
+      if (const auto at = text->find("--observer_pole"); at != std::string::npos) text->replace(at, 15, "--observer-pole");
+    }
+    throw InputError(error->field, error->message);
+  }
   const auto d = desired_polynomial(zeta, wn, Ts);
-  const json out = model.size() == 4 ? design_json<2>(model, d, config.min_rcond) : design_json<3>(model, d, config.min_rcond);
+  const json out = model.size() == 4 ? design_json<2>(model, d, config.min_rcond, observer_pole)
+                                     : design_json<3>(model, d, config.min_rcond, observer_pole);
   if (as_json) {
     std::cout << out.dump(2) << "\n";
   } else {
@@ -353,13 +370,15 @@ int cli_main(int argc, char** argv) {
   model->add_flag("--json", model_json, "Print JSON");
 
   std::string design_model;
-  double zeta = 1.0, wn = 2.0, design_Ts = 0.05;
+  double zeta = 1.0, wn = 2.0, design_Ts = 0.05, observer_pole = 0.0;
   bool design_json_flag = false;
   auto* design = app.add_subcommand("design", "Pole-placement PID for an ARX model (corrected eq 21)");
   design->add_option("--model", design_model, "a1,a2,b1,b2 or a1,a2,a3,b1,b2,b3")->required()->allow_extra_args(false);
   design->add_option("--zeta", zeta, "Damping of the desired closed-loop pair");
   design->add_option("--wn", wn, "Natural frequency, rad/s");
   design->add_option("--Ts", design_Ts, "Sample time, s");
+  design->add_option("--observer-pole", observer_pole,
+                     "Where the other closed-loop poles go, [0, 0.9]; 0 (the paper) is the origin");
   design->add_flag("--json", design_json_flag, "Print JSON");
 
   ServeArgs serve_args;
@@ -423,7 +442,7 @@ int cli_main(int argc, char** argv) {
     if (*stop) return run_stop(stop_pid);
     if (*replay) return run_replay(replay_log_path, replay_config, replay_csv);
     if (*model) return run_model(motor, model_Ts, model_json);
-    if (*design) return run_design(design_model, zeta, wn, design_Ts, design_json_flag);
+    if (*design) return run_design(design_model, zeta, wn, design_Ts, observer_pole, design_json_flag);
   } catch (const InputError& e) {
     std::cerr << "selftune: " << e.what() << "\n";
     return kExitBadInput;

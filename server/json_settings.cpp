@@ -247,6 +247,7 @@ void read_pole_placement(const json& j, PolePlacementConfig& s, const std::strin
                   s.form = *parsed;
                 }},
                {"min_rcond", number_into(s.min_rcond)},
+               {"observer_pole", number_into(s.observer_pole)},
                {"friction_compensation", bool_into(s.friction_compensation)},
                {"hold_band", number_into(s.hold_band)}});
 }
@@ -256,7 +257,8 @@ void read_safety(const json& j, SafetyConfig& s, const std::string& prefix) {
               {{"position_min", number_into(s.position_min)},
                {"position_max", number_into(s.position_max)},
                {"max_rate", number_into(s.max_rate)},
-               {"stuck_after", number_into(s.stuck_after)}});
+               {"stuck_after", number_into(s.stuck_after)},
+               {"runaway_after", number_into(s.runaway_after)}});
 }
 
 void read_supervisor(const json& j, SupervisorConfig& s, const std::string& prefix) {
@@ -644,6 +646,7 @@ json to_json(const LoopSettings& s) {
         {"wn", s.pole_placement.wn},
         {"form", to_string(s.pole_placement.form)},
         {"min_rcond", s.pole_placement.min_rcond},
+        {"observer_pole", s.pole_placement.observer_pole},
         {"friction_compensation", s.pole_placement.friction_compensation},
         {"hold_band", s.pole_placement.hold_band}}},
       {"supervisor",
@@ -655,7 +658,8 @@ json to_json(const LoopSettings& s) {
        {{"position_min", s.safety.position_min},
         {"position_max", s.safety.position_max},
         {"max_rate", s.safety.max_rate},
-        {"stuck_after", s.safety.stuck_after}}},
+        {"stuck_after", s.safety.stuck_after},
+        {"runaway_after", s.safety.runaway_after}}},
   };
 }
 

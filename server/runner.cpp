@@ -39,8 +39,24 @@ std::string describe_safety_fault(FaultReason reason, double y, double last_y, c
     case FaultReason::sensor_stuck:
       return "y stayed at " + format_value(y) + " rad with the output saturated for safety.stuck_after " +
              format_value(limits.stuck_after) + " s";
+    case FaultReason::runaway:
+      return "y = " + format_value(y) + " rad moved away from the setpoint for safety.runaway_after " +
+             format_value(limits.runaway_after) +
+             " s with the output saturated the way supervisor.gain_sign calls corrective: the plant moves the other way";
     default: return "";
   }
+}
+
+/// The plant-sign fault: the estimate that confirmed it.
+std::string describe_plant_sign(const Sample& s, int gain_sign) {
+  double gain = 0.0, deviation = 0.0;
+  for (int k = 0; k < s.order; ++k) {
+    gain += s.theta[static_cast<std::size_t>(s.order + k)];
+    deviation += s.theta_std[static_cast<std::size_t>(s.order + k)];
+  }
+  return "identification gives the DC gain B(1) = " + detail::format_value(gain) + " (deviation at most " +
+         detail::format_value(deviation) + "), against supervisor.gain_sign " + std::to_string(gain_sign) +
+         ": the PD and the design would push the motor the wrong way";
 }
 
 }  // namespace
@@ -154,11 +170,13 @@ RunSummary run_experiment(const Experiment& ex, const std::function<void(const S
       summary.fault = fault_at(n, to_string(entered), describe_safety_fault(entered, y.value, last_y, limits, Ts));
     }
     s = loop.step(y.value, safety.faulted());
-    if (safety.check_output(s.saturated, limits)) {
-      s.held = true;  // the stuck check runs after the step: this sample goes out at 0 V too
+    if (safety.check_output(s, loop.settings().supervisor.gain_sign, limits)) {
+      s.held = true;  // these checks run after the step: this sample goes out at 0 V too
       if (!summary.fault) {
-        summary.fault =
-            fault_at(n, "sensor_stuck", describe_safety_fault(FaultReason::sensor_stuck, y.value, last_y, limits, Ts));
+        const FaultReason reason = safety.reason();
+        std::string detail = describe_safety_fault(reason, y.value, last_y, limits, Ts);
+        if (reason == FaultReason::plant_sign) detail = describe_plant_sign(s, loop.settings().supervisor.gain_sign);
+        summary.fault = fault_at(n, to_string(reason), std::move(detail));
       }
     }
     if (safety.faulted()) s.u = 0.0;  // what the server writes in fault

@@ -83,6 +83,9 @@ json poles_json(const Sample& s, const LoopSettings& settings) {
   std::vector<double> b_tail(B.begin() + 1, B.end());
   out["plant_zeros"] = (finite && b_tail[0] != 0.0) ? complex_list(poly_roots_z(b_tail)) : json::array();
   out["desired_poles"] = complex_list(poly_roots_z({1.0, d[0], d[1]}));
+  // The other 2N - 2 closed-loop poles: all at pole_placement.observer_pole.
+  out["observer_poles"] = json::array();
+  for (int k = 0; k < 2 * N - 2; ++k) out["observer_poles"].push_back({settings.pole_placement.observer_pole, 0.0});
   const auto characteristic = poly_add(poly_multiply(poly_multiply(A, {1.0, -1.0}), F), poly_multiply(B, G));
   bool controller_finite = true;
   for (double v : characteristic) controller_finite = controller_finite && std::isfinite(v);
@@ -202,6 +205,7 @@ json state_json(const StateInputs& in) {
                    {"identification", to_string(s.ident)},
                    {"converged", s.converged},
                    {"estimate_valid", s.estimate_valid},
+                   {"design", to_string(s.design)},
                    {"saturated", s.saturated},
                    {"p_trace", json_number(s.p_trace)},
                    {"excitation", json_number(s.excitation)},

@@ -221,6 +221,84 @@ TEST_CASE("2dof form: the designed response without the kick, under 1 % overshoo
   CHECK(r.settling_s == doctest::Approx(5.8335 / 2.0).epsilon(0.03));
 }
 
+namespace {
+
+/// The 2dof loop, fixed at the exact model of an ARX plant (identification off), and
+/// that plant as its difference equation; a 1 rad step at n = 10, never saturated. Returns the largest gap between
+/// y and the designed response t0 B/D r computed on its own (the observer poles must cancel).
+template <int N>
+double observer_step_gap(const std::array<double, N>& a, const std::array<double, N>& b, double p) {
+  LoopSettings settings;
+  settings.sample_time = 0.05;
+  settings.estimator.order = N;
+  settings.mode = Mode::adaptive;
+  settings.voltage_limit = 1000.0;  // the largest allowed; the step stays far below it
+  for (int k = 0; k < N; ++k) {
+    settings.estimator.theta0[k] = a[k];
+    settings.estimator.theta0[N + k] = b[k];
+  }
+  settings.pole_placement.zeta = 0.8;
+  settings.pole_placement.wn = 3.0;
+  settings.pole_placement.form = ControllerForm::two_dof;
+  settings.pole_placement.observer_pole = p;
+  const auto invalid = settings.validate();
+  REQUIRE_MESSAGE(!invalid, (invalid ? invalid->message : ""));
+  SelfTuningLoop<N> loop(settings);
+  const auto d = desired_polynomial(0.8, 3.0, 0.05);
+  double b_sum = 0.0;
+  for (double bi : b) b_sum += bi;
+  const double t0 = (1.0 + d[0] + d[1]) / b_sum;
+  std::array<double, N> y_past{}, u_past{}, r_past{};
+  std::array<double, 2> ref_past{};
+  double gap = 0.0, y = 0.0;
+  for (int n = 0; n < 200; ++n) {
+    if (n == 10) {
+      LoopCommand step{loop.settings()};
+      step.settings.setpoint = 1.0;
+      REQUIRE(loop.apply(step));
+    }
+    const Sample s = loop.step(y);
+    REQUIRE(s.active == ActiveController::adaptive);
+    REQUIRE_FALSE(s.saturated);
+    // y(n) of the designed response: D y = t0 B r.
+    double ref = -d[0] * ref_past[0] - d[1] * ref_past[1];
+    for (int k = 0; k < N; ++k) ref += t0 * b[k] * r_past[k];
+    gap = std::max(gap, std::abs(y - ref));
+    ref_past = {ref, ref_past[0]};
+    // The plant's next output.
+    for (int k = N - 1; k > 0; --k) {
+      u_past[k] = u_past[k - 1];
+      r_past[k] = r_past[k - 1];
+    }
+    u_past[0] = s.u;
+    r_past[0] = s.r;
+    double next = 0.0;
+    for (int k = 0; k < N; ++k) next += -a[k] * (k == 0 ? y : y_past[k - 1]) + b[k] * u_past[k];
+    for (int k = N - 1; k > 0; --k) y_past[k] = y_past[k - 1];
+    y_past[0] = y;
+    y = next;
+  }
+  CHECK(std::abs(y - 1.0) < 1e-6);  // at rest on the setpoint
+  return gap;
+}
+
+}  // namespace
+
+TEST_CASE("observer poles: the 2dof step is still the designed response t0 B/D, orders 2 and 3") {
+  const DiscreteModel m2 = zoh_transfer_function(MotorParams{}, 0.05);
+  MotorParams slow_coil;
+  slow_coil.La = 0.05;
+  const DiscreteModel m3 = zoh_transfer_function(slow_coil, 0.05);
+  for (double p : {0.0, 0.3, 0.5, 0.8}) {
+    CAPTURE(p);
+    CHECK(observer_step_gap<2>({m2.den[1], m2.den[2]}, {m2.num[1], m2.num[2]}, p) < 1e-9);
+    // At 0.8 this order-3 design's F has its roots at |z| = 1.09: refused (the supervisor's check).
+    if (p < 0.8) {
+      CHECK(observer_step_gap<3>({m3.den[1], m3.den[2], m3.den[3]}, {m3.num[1], m3.num[2], m3.num[3]}, p) < 1e-9);
+    }
+  }
+}
+
 TEST_CASE("saturation with anti-windup: a step far beyond the limit does not wind up") {
   const std::array<double, 4> model = {-1.806, 0.8056, 0.04475, 0.043};
   // 1 rad with wn = 4 asks for about 30 V; the limit is 2 V.

@@ -167,12 +167,17 @@ TEST_CASE("the rig plant (friction, backlash, substeps) and turning it on at run
 }
 
 TEST_CASE("the safety monitor's checks, trip and clear allocate nothing") {
-  const SafetyConfig config{-1.0, 1.0, 20.0, 0.1};
+  const SafetyConfig config{-1.0, 1.0, 20.0, 0.1, 0.05};
   SafetyMonitor monitor(0.01);
   NoAllocationScope scope;
   for (int n = 0; n < 1000; ++n) {
     monitor.check_reading(n % 100 == 99 ? NAN : 0.5 * std::sin(0.01 * n), config);
-    monitor.check_output(n % 7 != 0, config);
+    Sample s;
+    s.saturated = n % 7 != 0;
+    s.plant_sign_contradicted = n % 211 == 0;
+    s.r = 1.0;
+    s.u = 10.0;
+    monitor.check_output(s, 1, config);
     if (n % 50 == 0) monitor.add_missed_periods(1);
     if (n % 100 == 50) monitor.trip(FaultReason::overrun);
     if (monitor.faulted()) monitor.clear();

@@ -1,5 +1,6 @@
 #include <doctest/doctest.h>
 
+#include <cmath>
 #include <complex>
 #include <random>
 
@@ -224,4 +225,99 @@ TEST_CASE("pole-placement validation") {
   c = PolePlacementConfig{};
   c.min_rcond = -1;
   CHECK(c.validate(0.05)->field == "pole_placement.min_rcond");
+  c = PolePlacementConfig{};
+  for (double bad : {-0.1, 0.95, 1.0, std::nan("")}) {
+    c.observer_pole = bad;
+    CHECK(c.validate(0.05)->field == "pole_placement.observer_pole");
+  }
+  c.observer_pole = 0.9;
+  CHECK_FALSE(c.validate(0.05));
+}
+
+namespace {
+
+/// (1 - p z^-1)^k by the binomial theorem: an independent expansion of the observer polynomial.
+std::vector<double> binomial_power(double p, int k) {
+  std::vector<double> out(static_cast<std::size_t>(k) + 1);
+  double choose = 1.0;
+  for (int i = 0; i <= k; ++i) {
+    out[static_cast<std::size_t>(i)] = choose * std::pow(-p, i);
+    choose = choose * (k - i) / (i + 1);
+  }
+  return out;
+}
+
+template <int N>
+void check_observer_design(const std::array<double, N>& a, const std::array<double, N>& b, double zeta, double wn,
+                           double Ts, double p) {
+  const auto d = desired_polynomial(zeta, wn, Ts);
+  const auto r = design_pole_placement<N>(a, b, d, 1e-14, p);
+  if (!r.ok) return;
+  const std::vector<double> wanted = poly_multiply({1.0, d[0], d[1]}, binomial_power(p, 2 * N - 2));
+  const auto cl = closed_loop<N>(a, b, r.controller);
+  REQUIRE(cl.size() == wanted.size());
+  double scale = 1.0;
+  for (double c : cl) scale = std::max(scale, std::abs(c));
+  for (std::size_t k = 0; k < cl.size(); ++k) CHECK(std::abs(cl[k] - wanted[k]) < 1e-9 * scale);
+  // The reference filter is t0 Ao with t0 = D(1)/B(1), and T its value at rest, G(1).
+  double b_sum = 0.0, g_sum = 0.0, t_sum = 0.0;
+  for (double bi : b) b_sum += bi;
+  for (double g : r.controller.beta) g_sum += g;
+  const std::vector<double> ao = binomial_power(p, 2 * N - 2);
+  const double t0 = (1.0 + d[0] + d[1]) / b_sum;
+  for (int k = 0; k < 2 * N - 1; ++k) {
+    CHECK(r.controller.t[k] == doctest::Approx(t0 * ao[static_cast<std::size_t>(k)]).epsilon(1e-12).scale(std::abs(t0)));
+    t_sum += r.controller.t[k];
+  }
+  CHECK(r.controller.T == doctest::Approx(t_sum).epsilon(1e-12));
+  CHECK(r.controller.T == doctest::Approx(g_sum).epsilon(1e-8));
+}
+
+}  // namespace
+
+TEST_CASE("observer pole: the closed loop is D (1 - p z^-1)^(2N - 2), orders 2 and 3, random sweep") {
+  std::mt19937 rng(23);
+  std::uniform_real_distribution<double> u01(0.0, 1.0);
+  for (int trial = 0; trial < 300; ++trial) {
+    INFO("trial " << trial);
+    const double p = 0.9 * u01(rng);
+    const double p1 = 0.2 + 1.0 * u01(rng), p2 = -0.9 + 1.8 * u01(rng);
+    const double zeta = 0.3 + 1.2 * u01(rng), wn = 0.5 + 8 * u01(rng), Ts = 0.01 + 0.09 * u01(rng);
+    if (wn * Ts > 2.5) continue;
+    check_observer_design<2>({-(p1 + p2), p1 * p2}, {0.01 + u01(rng), -0.9 + 1.8 * u01(rng)}, zeta, wn, Ts, p);
+    MotorParams motor;
+    motor.La = 0.56e-3 * std::pow(10.0, 2 * u01(rng));
+    const DiscreteModel m = zoh_transfer_function(motor, Ts);
+    check_observer_design<3>({m.den[1], m.den[2], m.den[3]}, {m.num[1], m.num[2], m.num[3]}, zeta, wn, Ts, p);
+  }
+}
+
+TEST_CASE("observer pole 0 is the paper's design to the bit") {
+  const auto d = desired_polynomial(0.9, 4.0, 0.05);
+  const auto paper = design_pole_placement<2>(kEq13a, kEq13b, d, 1e-9);
+  const auto zero = design_pole_placement<2>(kEq13a, kEq13b, d, 1e-9, 0.0);
+  CHECK(paper.controller.beta == zero.controller.beta);
+  CHECK(paper.controller.alpha == zero.controller.alpha);
+  CHECK(paper.controller.T == (1.0 + d[0] + d[1]) / (kEq13b[0] + kEq13b[1]));
+  CHECK(zero.controller.t[0] == zero.controller.T);
+  CHECK(zero.controller.t[1] == 0.0);
+  CHECK(zero.controller.t[2] == 0.0);
+}
+
+TEST_CASE("observer pole: the controller's gain at the Nyquist frequency falls as the pole moves in") {
+  // What the controller puts on the motor per radian of sample-to-sample sensor noise:
+  // |G(-1) / (2 F(-1))|. On the eq-13 model, zeta 0.9, wn 4: 49 V/rad at the origin (the paper).
+  const auto d = desired_polynomial(0.9, 4.0, 0.05);
+  const auto nyquist_gain = [&](double p) {
+    const auto c = design_pole_placement<2>(kEq13a, kEq13b, d, 1e-9, p).controller;
+    return std::abs((c.beta[0] - c.beta[1] + c.beta[2]) / (2.0 * (1.0 - c.alpha[0])));
+  };
+  CHECK(nyquist_gain(0.0) == doctest::Approx(49.15).epsilon(1e-3));
+  double previous = nyquist_gain(0.0);
+  for (double p : {0.1, 0.3, 0.5, 0.7, 0.9}) {
+    CAPTURE(p);
+    CHECK(nyquist_gain(p) < previous);
+    previous = nyquist_gain(p);
+  }
+  CHECK(nyquist_gain(0.5) == doctest::Approx(7.005).epsilon(1e-3));
 }

@@ -13,12 +13,14 @@ namespace {
 // Ts = 0.25 s and max_rate = 4 rad/s: a jump allowance of exactly 1 rad per period.
 constexpr double kTs = 0.25;
 
-SafetyConfig checks_off() { return SafetyConfig{-1e4, 1e4, 0.0, 0.0}; }
+SafetyConfig checks_off() { return SafetyConfig{-1e4, 1e4, 0.0, 0.0, 0.0}; }
 
 /// One sample as the loops run it; returns the fault entered before or after the step.
 FaultReason sample(SafetyMonitor& monitor, double y, const SafetyConfig& config, bool saturated = false) {
   const FaultReason before = monitor.check_reading(y, config);
-  const bool stuck = monitor.check_output(saturated, config);
+  Sample s;
+  s.saturated = saturated;
+  const bool stuck = monitor.check_output(s, 1, config);
   return stuck ? FaultReason::sensor_stuck : before;
 }
 
@@ -170,4 +172,71 @@ TEST_CASE("fault reasons have the names the server reports") {
   CHECK(std::string(to_string(FaultReason::sensor_read)) == "sensor_read");
   CHECK(std::string(to_string(FaultReason::actuator_write)) == "actuator_write");
   CHECK(std::string(to_string(FaultReason::overrun)) == "overrun");
+}
+
+namespace {
+
+/// A sample the loop computed: setpoint r, output u, saturated or not.
+Sample output(double r, double u, bool saturated) {
+  Sample s;
+  s.r = r;
+  s.u = u;
+  s.saturated = saturated;
+  return s;
+}
+
+}  // namespace
+
+TEST_CASE("runaway: the error grows for runaway_after with the output saturated the corrective way") {
+  SafetyConfig config = checks_off();
+  config.runaway_after = 1.0;  // 4 samples at 0.25 s
+  // A reversed plant: r = 0, the settings push +10 V against a negative error, y climbs.
+  SafetyMonitor monitor(kTs);
+  int faulted_at = -1;
+  for (int n = 0; n < 10 && faulted_at < 0; ++n) {
+    monitor.check_reading(0.1 * n, config);
+    if (monitor.check_output(output(0.0, 10.0, true), -1, config)) faulted_at = n;
+  }
+  // At n = 0 the error is 0 (no direction): samples 1..5 span 1 s, the error grew 0.1 to 0.5 rad.
+  CHECK(faulted_at == 5);
+  CHECK(monitor.reason() == FaultReason::runaway);
+
+  // The same readings with the settings' sign positive: +10 V on a negative error is not
+  // corrective, so nothing is judged.
+  SafetyMonitor positive(kTs);
+  for (int n = 0; n < 10; ++n) {
+    positive.check_reading(0.1 * n, config);
+    CHECK_FALSE(positive.check_output(output(0.0, 10.0, true), 1, config));
+  }
+  // Saturated the corrective way while the error shrinks (a large step being taken): fine.
+  SafetyMonitor step(kTs);
+  for (int n = 0; n < 10; ++n) {
+    step.check_reading(0.1 * n, config);
+    CHECK_FALSE(step.check_output(output(2.0, 10.0, true), 1, config));
+  }
+  // Growth within kRunawayGrowth (a motor stalled against a load): not a runaway.
+  SafetyMonitor stalled(kTs);
+  for (int n = 0; n < 10; ++n) {
+    stalled.check_reading(-0.004 * n, config);
+    CHECK_FALSE(stalled.check_output(output(0.0, 10.0, true), 1, config));
+  }
+  // One unsaturated sample starts the count again; 0 turns the check off.
+  SafetyMonitor interrupted(kTs);
+  for (int n = 0; n < 12; ++n) {
+    interrupted.check_reading(-0.1 * n, config);
+    CHECK_FALSE(interrupted.check_output(output(0.0, 10.0, n % 4 != 3), 1, config));
+  }
+  // An error that changes sign, growing (a loop oscillating between the rails): not a runaway.
+  SafetyMonitor oscillating(kTs);
+  for (int n = 1; n < 12; ++n) {
+    const double y = (n % 2 ? 1.0 : -1.0) * 0.1 * n;
+    oscillating.check_reading(y, config);
+    CHECK_FALSE(oscillating.check_output(output(0.0, y > 0 ? -10.0 : 10.0, true), 1, config));
+  }
+  config.runaway_after = 0.0;
+  SafetyMonitor off(kTs);
+  for (int n = 0; n < 12; ++n) {
+    off.check_reading(-0.1 * n, config);
+    CHECK_FALSE(off.check_output(output(0.0, 10.0, true), 1, config));
+  }
 }

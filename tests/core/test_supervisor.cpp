@@ -2,8 +2,12 @@
 #include <doctest/doctest.h>
 
 #include <cmath>
+#include <complex>
 #include <limits>
+#include <random>
+#include <vector>
 
+#include "core/polynomial.hpp"
 #include "core/supervisor.hpp"
 
 using namespace selftune;
@@ -28,6 +32,11 @@ DesignResult<2> design_for(const Vector& theta, double min_rcond = 1e-9) {
   return design_pole_placement<2>({theta(0), theta(1)}, {theta(2), theta(3)}, d, min_rcond);
 }
 
+/// The design judged: true when ok.
+bool observe(Sup& sup, const DesignResult<2>& design, const Vector& theta, const SupervisorConfig& config) {
+  return sup.observe_design(design, theta, config) == DesignVerdict::ok;
+}
+
 bool same(const ControllerCoefficients<2>& x, const ControllerCoefficients<2>& y) {
   return x.beta == y.beta && x.alpha == y.alpha && x.T == y.T;
 }
@@ -49,7 +58,7 @@ Sup converged_supervisor(const SupervisorConfig& config) {
   Sup sup;
   feed(sup, config, kPlant, 9);
   REQUIRE(sup.converged());
-  REQUIRE(sup.observe_design(design_for(kPlant), kPlant, config));
+  REQUIRE(observe(sup, design_for(kPlant), kPlant, config));
   return sup;
 }
 
@@ -60,7 +69,7 @@ TEST_CASE("supervisor: a valid design becomes the controller") {
   CHECK_FALSE(sup.has_controller());
   const auto design = design_for(kPlant);
   REQUIRE(design.ok);
-  CHECK(sup.observe_design(design, kPlant, SupervisorConfig{}));
+  CHECK(observe(sup, design, kPlant, SupervisorConfig{}));
   CHECK(sup.estimate_valid());
   CHECK(sup.has_controller());
   CHECK(same(sup.controller(), design.controller));
@@ -75,7 +84,7 @@ TEST_CASE("supervisor: a gain of the wrong sign is refused and the last good con
   const auto design = design_for(flipped);
   REQUIRE(design.ok);  // the design itself is fine: only the sign refuses it
   REQUIRE_FALSE(same(design.controller, good));
-  CHECK_FALSE(sup.observe_design(design, flipped, config));
+  CHECK_FALSE(observe(sup, design, flipped, config));
   CHECK_FALSE(sup.estimate_valid());
   CHECK(sup.has_controller());
   CHECK(same(sup.controller(), good));
@@ -84,22 +93,22 @@ TEST_CASE("supervisor: a gain of the wrong sign is refused and the last good con
   // With gain_sign -1 the same estimate is the expected one, and kPlant's is refused.
   SupervisorConfig negative = config;
   negative.gain_sign = -1;
-  CHECK(sup.observe_design(design, flipped, negative));
+  CHECK(observe(sup, design, flipped, negative));
   CHECK(same(sup.controller(), design.controller));
-  CHECK_FALSE(sup.observe_design(design_for(kPlant), kPlant, negative));
+  CHECK_FALSE(observe(sup, design_for(kPlant), kPlant, negative));
   CHECK(same(sup.controller(), design.controller));
 }
 
 TEST_CASE("supervisor: a B(1) of exactly 0 is refused") {
   Sup sup;
   const Vector zero_gain = theta_of(kPlant(0), kPlant(1), 0.05, -0.05);
-  CHECK_FALSE(sup.observe_design(design_for(zero_gain), zero_gain, SupervisorConfig{}));
+  CHECK_FALSE(observe(sup, design_for(zero_gain), zero_gain, SupervisorConfig{}));
   CHECK_FALSE(sup.has_controller());
 }
 
 TEST_CASE("supervisor: an ill-conditioned design is refused") {
   Sup sup;
-  REQUIRE(sup.observe_design(design_for(kPlant), kPlant, SupervisorConfig{}));
+  REQUIRE(observe(sup, design_for(kPlant), kPlant, SupervisorConfig{}));
   const auto good = sup.controller();
 
   // A = (1 - 0.5 z^-1)(1 - 0.9 z^-1) and B = 0.1 z^-1 - (0.05 - 1e-13) z^-2 share a root
@@ -109,30 +118,33 @@ TEST_CASE("supervisor: an ill-conditioned design is refused") {
   REQUIRE(std::isfinite(design.rcond));
   CHECK(design.rcond < 1e-9);
   CHECK_FALSE(design.ok);
-  CHECK_FALSE(sup.observe_design(design, common, SupervisorConfig{}));
+  CHECK_FALSE(observe(sup, design, common, SupervisorConfig{}));
   CHECK(same(sup.controller(), good));
 
-  // The same estimate with min_rcond 0 passes the design, and then the supervisor takes it.
+  // The same estimate with min_rcond 0 passes the design, and the supervisor still refuses what
+  // a near-cancellation gives: a controller with a root of F far outside the unit circle.
   const auto loose = design_for(common, 0.0);
   REQUIRE(loose.ok);
-  CHECK(sup.observe_design(loose, common, SupervisorConfig{}));
-  CHECK(same(sup.controller(), loose.controller));
+  MESSAGE("near-cancellation alpha " << loose.controller.alpha[0]);
+  CHECK(sup.observe_design(loose, common, SupervisorConfig{}) ==
+        DesignVerdict::unstable_controller);
+  CHECK(same(sup.controller(), good));
 
   // A hand-made design that is not ok is refused whatever its coefficients.
   DesignResult<2> refused = design_for(kPlant);
   refused.ok = false;
   refused.controller.T = 123.0;
-  CHECK_FALSE(sup.observe_design(refused, kPlant, SupervisorConfig{}));
+  CHECK_FALSE(observe(sup, refused, kPlant, SupervisorConfig{}));
   CHECK(sup.controller().T != 123.0);
 }
 
 TEST_CASE("supervisor: a non-finite estimate is refused") {
   Sup sup;
-  REQUIRE(sup.observe_design(design_for(kPlant), kPlant, SupervisorConfig{}));
+  REQUIRE(observe(sup, design_for(kPlant), kPlant, SupervisorConfig{}));
   const auto good = sup.controller();
   Vector bad = kPlant;
   bad(1) = std::numeric_limits<double>::quiet_NaN();
-  CHECK_FALSE(sup.observe_design(design_for(kPlant), bad, SupervisorConfig{}));
+  CHECK_FALSE(observe(sup, design_for(kPlant), bad, SupervisorConfig{}));
   CHECK(same(sup.controller(), good));
 }
 
@@ -233,7 +245,7 @@ TEST_CASE("supervisor: mode auto picks adaptive only when converged and valid, e
 
   SUBCASE("valid but not converged: the PD") {
     Sup sup;
-    REQUIRE(sup.observe_design(design_for(kPlant), kPlant, config));
+    REQUIRE(observe(sup, design_for(kPlant), kPlant, config));
     CHECK(sup.choose(Mode::automatic, false, pd, 0.0, 0.0) == ActiveController::pd);
   }
   SUBCASE("converged and valid: adaptive") {
@@ -245,10 +257,10 @@ TEST_CASE("supervisor: mode auto picks adaptive only when converged and valid, e
     Sup sup = converged_supervisor(config);
     REQUIRE(sup.choose(Mode::automatic, false, pd, 0.0, 0.0) == ActiveController::adaptive);
     const Vector flipped = theta_of(kPlant(0), kPlant(1), -kPlant(2), -kPlant(3));
-    REQUIRE_FALSE(sup.observe_design(design_for(flipped), flipped, config));
+    REQUIRE_FALSE(observe(sup, design_for(flipped), flipped, config));
     CHECK(sup.choose(Mode::automatic, false, pd, 0.0, 0.0) == ActiveController::pd);
     // Valid again but not converged: still the PD.
-    REQUIRE(sup.observe_design(design_for(kPlant), kPlant, config));
+    REQUIRE(observe(sup, design_for(kPlant), kPlant, config));
     CHECK(sup.choose(Mode::automatic, false, pd, 0.0, 0.0) == ActiveController::pd);
     feed(sup, config, kPlant, 6);  // snapshot already kPlant: two steady windows
     CHECK(sup.choose(Mode::automatic, false, pd, 0.0, 0.0) == ActiveController::adaptive);
@@ -268,11 +280,11 @@ TEST_CASE("supervisor: modes off, pd and adaptive") {
   CHECK(sup.choose(Mode::pd, false, pd, 0.0, 0.0) == ActiveController::pd);
   // Adaptive before any controller: the PD.
   CHECK(sup.choose(Mode::adaptive, false, pd, 0.0, 0.0) == ActiveController::pd);
-  REQUIRE(sup.observe_design(design_for(kPlant), kPlant, SupervisorConfig{}));
+  REQUIRE(observe(sup, design_for(kPlant), kPlant, SupervisorConfig{}));
   CHECK(sup.choose(Mode::adaptive, false, pd, 0.0, 0.0) == ActiveController::adaptive);
   // Adaptive keeps the last good controller through an invalid design, not converged.
   const Vector flipped = theta_of(kPlant(0), kPlant(1), -kPlant(2), -kPlant(3));
-  REQUIRE_FALSE(sup.observe_design(design_for(flipped), flipped, SupervisorConfig{}));
+  REQUIRE_FALSE(observe(sup, design_for(flipped), flipped, SupervisorConfig{}));
   CHECK(sup.choose(Mode::adaptive, false, pd, 0.0, 0.0) == ActiveController::adaptive);
 }
 
@@ -336,4 +348,112 @@ TEST_CASE("supervisor: reset clears convergence and keeps the controller") {
   CHECK_FALSE(sup.converged());
   feed(sup, config, theta0, 1);
   CHECK(sup.converged());
+}
+
+TEST_CASE("roots_inside agrees with the roots themselves, degrees 1 to 6, radii 0.5 to 1.2") {
+  std::mt19937 rng(5);
+  std::uniform_real_distribution<double> u(-1.3, 1.3);
+  int inside = 0, outside = 0;
+  for (int trial = 0; trial < 3000; ++trial) {
+    // A polynomial from its roots (conjugate pairs and real ones), so the answer is known.
+    const int degree = 1 + trial % 6;
+    std::vector<double> poly = {1.0};
+    double largest = 0.0;
+    for (int k = 0; k < degree;) {
+      if (degree - k >= 2 && trial % 2) {
+        const std::complex<double> z(u(rng), u(rng));
+        poly = poly_multiply(poly, {1.0, -2.0 * z.real(), std::norm(z)});
+        largest = std::max(largest, std::abs(z));
+        k += 2;
+      } else {
+        const double z = u(rng);
+        poly = poly_multiply(poly, {1.0, -z});
+        largest = std::max(largest, std::abs(z));
+        k += 1;
+      }
+    }
+    const double radius = 0.5 + 0.7 * (trial % 8) / 7.0;
+    if (std::abs(largest - radius) < 1e-6) continue;
+    std::array<double, 7> c{};
+    for (std::size_t k = 0; k < poly.size(); ++k) c[k] = poly[k];
+    // Trailing zeros are roots at the origin: pass the polynomial of its own degree.
+    bool got = false;
+    switch (degree) {
+      case 1: got = roots_inside(std::array<double, 2>{c[0], c[1]}, radius); break;
+      case 2: got = roots_inside(std::array<double, 3>{c[0], c[1], c[2]}, radius); break;
+      case 3: got = roots_inside(std::array<double, 4>{c[0], c[1], c[2], c[3]}, radius); break;
+      case 4: got = roots_inside(std::array<double, 5>{c[0], c[1], c[2], c[3], c[4]}, radius); break;
+      case 5: got = roots_inside(std::array<double, 6>{c[0], c[1], c[2], c[3], c[4], c[5]}, radius); break;
+      default: got = roots_inside(c, radius); break;
+    }
+    INFO("trial " << trial << " largest root " << largest << " radius " << radius);
+    CHECK(got == (largest < radius));
+    (largest < radius ? inside : outside) += 1;
+  }
+  CHECK(inside > 500);
+  CHECK(outside > 500);
+  CHECK_FALSE(roots_inside(std::array<double, 3>{1.0, NAN, 0.1}, 1.0));
+}
+
+TEST_CASE("supervisor: a controller that is unstable on its own is refused, the last good kept") {
+  Sup sup;
+  REQUIRE(observe(sup, design_for(kPlant), kPlant, SupervisorConfig{}));
+  const auto good = sup.controller();
+  // The issue's order-2 fit at 1 ms of a motor with La = 10 mH: alpha = 1.066, F's root at -1.066.
+  for (double alpha : {1.066, -1.2, 0.985, -0.99}) {
+    CAPTURE(alpha);
+    DesignResult<2> design = design_for(kPlant);
+    design.controller.alpha[0] = alpha;
+    CHECK(sup.observe_design(design, kPlant, SupervisorConfig{}) ==
+          DesignVerdict::unstable_controller);
+    CHECK(same(sup.controller(), good));
+  }
+  DesignResult<2> inside = design_for(kPlant);
+  inside.controller.alpha[0] = -0.975;  // within the margin of 0.98
+  CHECK(sup.observe_design(inside, kPlant, SupervisorConfig{}) == DesignVerdict::ok);
+}
+
+TEST_CASE("supervisor: two windows of confident updates with the wrong gain sign, and the response agreeing, confirm a reversed plant") {
+  SupervisorConfig config = window_of(10);
+  Sup sup;
+  const Vector reversed = theta_of(kPlant(0), kPlant(1), -kPlant(2), -kPlant(3));
+  const Vector tight = 0.01 * kPlant.cwiseAbs();
+  const auto design = design_for(reversed);
+  for (int n = 1; n <= 20; ++n) {
+    sup.observe_update(reversed, tight, config, 1000, -0.8);
+    sup.observe_design(design, reversed, config);
+    CHECK(sup.plant_sign_contradicted() == (n >= 20));
+  }
+  // The settings' sign agreeing with it ends the contradiction at once.
+  SupervisorConfig negative = config;
+  negative.gain_sign = -1;
+  sup.observe_design(design, reversed, negative);
+  CHECK_FALSE(sup.plant_sign_contradicted());
+  sup.observe_design(design, reversed, config);
+  CHECK(sup.plant_sign_contradicted());
+  // An update that is not confident (B(1) within 3 deviations of 0) starts the count again.
+  sup.observe_update(reversed, 0.6 * kPlant.cwiseAbs(), config, 1000, -0.8);
+  sup.observe_design(design, reversed, config);
+  CHECK_FALSE(sup.plant_sign_contradicted());
+  // Unknown deviations never confirm; nor does the right sign; reset() forgets.
+  Sup unknown;
+  for (int n = 0; n < 50; ++n) unknown.observe_update(reversed, Vector::Constant(NAN), config, 1000, -0.8);
+  unknown.observe_design(design, reversed, config);
+  CHECK_FALSE(unknown.plant_sign_contradicted());
+  // A confident estimate of the wrong sign that the measured response does not confirm (the
+  // PRBS moves the motor the settings' way, or its response is not measured) is not enough.
+  for (double correlation : {0.8, 0.0, -0.3}) {
+    Sup unconfirmed;
+    for (int n = 0; n < 50; ++n) unconfirmed.observe_update(reversed, tight, config, 1000, correlation);
+    unconfirmed.observe_design(design, reversed, config);
+    CHECK_FALSE(unconfirmed.plant_sign_contradicted());
+  }
+  Sup right;
+  for (int n = 0; n < 50; ++n) right.observe_update(kPlant, tight, config, 1000, -0.8);
+  right.observe_design(design_for(kPlant), kPlant, config);
+  CHECK_FALSE(right.plant_sign_contradicted());
+  for (int n = 0; n < 20; ++n) sup.observe_update(reversed, tight, config, 1000, -0.8);
+  sup.reset(reversed);
+  sup.observe_design(design, reversed, config);
+  CHECK_FALSE(sup.plant_sign_contradicted());
 }

@@ -83,6 +83,8 @@ TEST_CASE("health, state, config, metrics and the dashboard are served") {
   CHECK(state["status"]["health"] == "running");
   CHECK(state["true_parameters"]["b1"].get<double>() > 0);
   CHECK(state["poles"]["desired_poles"].size() == 2);
+  CHECK(state["poles"]["observer_poles"] == json::parse("[[0.0, 0.0], [0.0, 0.0]]"));  // the paper: at the origin
+  CHECK(state["status"]["design"].is_string());
 
   const json config = get_json(*c, "/api/config");
   CHECK(config["sample_time"] == 0.01);

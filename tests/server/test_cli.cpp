@@ -83,6 +83,38 @@ TEST_CASE("selftune design --json: the reference design, both option forms, orde
   CHECK(j3["closed_loop_poles"].size() == 6);
 }
 
+TEST_CASE("selftune design --observer-pole: the other poles there, a lower Nyquist gain, the range named") {
+  const std::string model = "design --model -1.806,0.8056,0.04475,0.043 --zeta 1 --wn 2 --json";
+  const json origin = json::parse(selftune(model).out);
+  const Result r = selftune(model + " --observer-pole 0.6");
+  REQUIRE(r.status == 0);
+  const json j = json::parse(r.out);
+  CHECK(j["observer_pole"] == 0.6);
+  int at_observer = 0;
+  for (const auto& p : j["closed_loop_poles"]) {
+    const double mag = std::hypot(p[0].get<double>(), p[1].get<double>());
+    // A double root is found to about sqrt(machine epsilon) of its place.
+    if (std::abs(mag - 0.6) < 1e-6) ++at_observer;
+    else CHECK(mag == doctest::Approx(std::exp(-0.1)).epsilon(1e-6));
+  }
+  CHECK(at_observer == 2);
+  // G(-1) / (2 F(-1)) of the printed coefficients.
+  const auto gain = [](const json& d) {
+    return std::abs((d["beta0"].get<double>() - d["beta1"].get<double>() + d["beta2"].get<double>()) /
+                    (2.0 * (1.0 - d["alpha"].get<double>())));
+  };
+  CHECK(origin["nyquist_gain"].get<double>() == doctest::Approx(gain(origin)).epsilon(1e-12));
+  CHECK(j["nyquist_gain"].get<double>() == doctest::Approx(gain(j)).epsilon(1e-12));
+  CHECK(j["nyquist_gain"].get<double>() < 0.25 * origin["nyquist_gain"].get<double>());
+  // T = t0 Ao: sums to T.
+  CHECK(j["t"].size() == 3);
+  CHECK(j["t"][0].get<double>() + j["t"][1].get<double>() + j["t"][2].get<double>() ==
+        doctest::Approx(j["T"].get<double>()).epsilon(1e-12));
+  const Result bad = selftune(model + " --observer-pole 0.95");
+  CHECK(bad.status == 2);
+  CHECK(bad.out.find("--observer-pole 0.95 must be in [0, 0.9]") != std::string::npos);
+}
+
 TEST_CASE("selftune run prints the summary and writes the CSV only when asked") {
   const std::string csv = temp_path("selftune_cli_run.csv");
   std::filesystem::remove(csv);

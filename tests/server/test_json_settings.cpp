@@ -124,6 +124,10 @@ TEST_CASE("every field rejects out-of-range values, naming the field") {
   refused({{"pole_placement", {{"wn", 100}}}}, "pole_placement.wn");  // beyond pi / Ts
   refused({{"pole_placement", {{"form", "3dof"}}}}, "pole_placement.form");
   refused({{"pole_placement", {{"min_rcond", 1}}}}, "pole_placement.min_rcond");
+  refused({{"pole_placement", {{"observer_pole", 1}}}}, "pole_placement.observer_pole");
+  refused({{"safety", {{"runaway_after", -1}}}}, "safety.runaway_after");
+  refused({{"pole_placement", {{"observer_pole", -0.1}}}}, "pole_placement.observer_pole");
+  refused({{"pole_placement", {{"observer_pole", "0.5"}}}}, "pole_placement.observer_pole");
   refused({{"supervisor", {{"gain_sign", 0}}}}, "supervisor.gain_sign");
   refused({{"supervisor", {{"converge_window", -1}}}}, "supervisor.converge_window");
   refused({{"supervisor", {{"converge_tolerance", 0}}}}, "supervisor.converge_tolerance");

@@ -748,7 +748,9 @@ TEST_CASE("POST /api/stop needs no token, still refuses a foreign origin, and ac
   ServerProcess server({"--period", "1", "--no-realtime", "--token", "s3cret-token"});
   const httplib::Headers auth = {{"Authorization", "Bearer s3cret-token"}};
   auto c = server.client();
-  REQUIRE(c->Post("/api/commands", auth, R"({"mode": "pd", "setpoint": 1})", "application/json")->status == 200);
+  // At rest on the setpoint: the PD at a 1 s period is unstable on this motor (a step diverges
+  // rail to rail, and the runaway check faults it), which is not what this test is about.
+  REQUIRE(c->Post("/api/commands", auth, R"({"mode": "pd", "setpoint": 0})", "application/json")->status == 200);
   std::this_thread::sleep_for(std::chrono::milliseconds(1500));
   CHECK(raw_status(server.port(), "POST /api/stop HTTP/1.1\r\n" + host_header(server.port()) +
                                       "Origin: http://evil.example\r\nContent-Length: 0\r\n\r\n") == 403);

@@ -437,7 +437,7 @@ namespace {
 
 /// adaptive-step with white sensor noise of 10 mrad (plant seed `seed`) and the given estimator
 /// settings, as `selftune run` runs the file with {"plant": {"noise_std": 0.01, "seed": seed},
-/// "estimator": estimator} added. `quiet_handover`: the noise and the identification stop at the
+/// "estimator": estimator, "pole_placement": {"observer_pole": observer_pole}} added. `quiet_handover`: the noise and the identification stop at the
 /// hand-over (t = 30 s), so that the steps show the controller designed from the estimate
 /// identified under noise, and not the noise that controller passes on to the motor.
 struct NoisyAdaptiveStep {
@@ -446,11 +446,13 @@ struct NoisyAdaptiveStep {
   double window_error = 0.0;  ///< mean relative parameter error over 5 s <= t < 25 s (the PRBS)
 };
 
-NoisyAdaptiveStep noisy_adaptive_step(std::uint64_t seed, const nlohmann::json& estimator, bool quiet_handover = false) {
+NoisyAdaptiveStep noisy_adaptive_step(std::uint64_t seed, const nlohmann::json& estimator, bool quiet_handover = false,
+                                      double observer_pole = 0.0) {
   nlohmann::json document =
       nlohmann::json::parse(std::ifstream(std::string(SELFTUNE_SOURCE_DIR) + "/experiments/adaptive-step.json"));
   document["plant"] = {{"noise_std", 0.01}, {"seed", seed}};
   document["estimator"] = estimator;
+  document["pole_placement"]["observer_pole"] = observer_pole;
   if (quiet_handover) {
     for (auto& event : document["events"]) {
       if (event["t"] == 30) {
@@ -543,6 +545,33 @@ TEST_CASE("adaptive-step with 10 mrad of sensor noise: iv halves the ERLS parame
   MESSAGE("median window error: erls " << median(erls_error) << ", iv " << median(iv_error) << ", ratio "
                                        << median(iv_error) / median(erls_error));
   CHECK(median(iv_error) < 0.5 * median(erls_error));
+}
+
+TEST_CASE("adaptive-step with 10 mrad of sensor noise throughout: with the observer poles at 0.5 the motor settles in 3 s") {
+  // The paper's observer at the origin gives the controller 49 V/rad at the Nyquist frequency:
+  // the noise shakes the motor by more than the 2 % band. At 0.5 the gain is 7 V/rad and the
+  // designed response is kept (2dof, T = t0 Ao). Figures on the true angle: the reading's own
+  // noise (10 mrad rms) leaves a 20 mrad band on most of the samples whatever the controller.
+  double worst_at_origin = 0.0;
+  for (std::uint64_t seed = 1; seed <= 10; ++seed) {
+    CAPTURE(seed);
+    const RunSummary origin = noisy_adaptive_step(seed, {{"method", "iv"}}).summary;
+    const RunSummary observer = noisy_adaptive_step(seed, {{"method", "iv"}}, false, 0.5).summary;
+    REQUIRE(observer.true_angle_steps.size() == 3);
+    REQUIRE(origin.true_angle_steps.size() == 3);
+    for (int i : {1, 2}) {
+      CAPTURE(i);
+      const StepFigures& motor = observer.true_angle_steps[i];
+      MESSAGE("seed " << seed << " step " << i << ": settles in " << motor.settling_time.value_or(INFINITY)
+                      << " s, overshoot " << motor.overshoot_pct << " % (observer at the origin: "
+                      << origin.true_angle_steps[i].settling_time.value_or(INFINITY) << " s)");
+      CHECK(motor.settling_time.value_or(INFINITY) <= 3.0);
+      CHECK(motor.overshoot_pct <= 5.0);
+      CHECK(std::abs(motor.steady_state_error) <= 0.01);
+      worst_at_origin = std::max(worst_at_origin, origin.true_angle_steps[i].settling_time.value_or(INFINITY));
+    }
+  }
+  CHECK(worst_at_origin > 5.0);  // why the setting exists: at the origin some steps never settle
 }
 
 TEST_CASE("the estimates' deviations match their spread over 100 noisy runs, for erls and iv") {

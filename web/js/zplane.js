@@ -1,5 +1,6 @@
 // The z-plane map (SVG): unit circle, estimated plant poles (x) and zeros (o), the desired
-// closed-loop poles (diamonds) and the closed-loop poles of the current design (dots).
+// closed-loop poles and the observer poles (diamonds) and the closed-loop poles of the current
+// design (dots).
 
 const NS = 'http://www.w3.org/2000/svg';
 const SIZE = 300;
@@ -7,6 +8,7 @@ const KINDS = [
   ['plant_poles', 'plant', 'plant pole'],
   ['plant_zeros', 'zero', 'plant zero'],
   ['desired_poles', 'desired', 'desired pole'],
+  ['observer_poles', 'desired', 'observer pole'],
   ['closed_loop_poles', 'closed', 'closed-loop pole'],
 ];
 
