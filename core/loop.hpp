@@ -169,7 +169,7 @@ class SelfTuningLoop {
     erls_.record_input(s.r, prbs);
 
     for (int k = 0; k < kParams; ++k) s.theta[k] = erls_.theta()(k);
-    copy_theta_std(s);
+    if (s.ident != IdentState::updating) copy_theta_std(s);
     const ControllerCoefficients<N>& controller = supervisor_.controller();
     for (int k = 0; k <= N; ++k) s.beta[k] = controller.beta[k];
     for (int k = 0; k < N - 1; ++k) s.alpha[k] = controller.alpha[k];
@@ -212,7 +212,7 @@ class SelfTuningLoop {
     shift(u_past_, std::isfinite(u) ? u : 0.0);
     erls_.record_input(r, prbs);
     for (int k = 0; k < kParams; ++k) s.theta[k] = erls_.theta()(k);
-    copy_theta_std(s);
+    if (s.ident != IdentState::updating) copy_theta_std(s);
     s.p_trace = erls_.covariance_trace();
     s.prbs_amplitude = prbs_.config().amplitude;
     s.prbs_correlation = prbs_correlation_;
@@ -350,6 +350,7 @@ class SelfTuningLoop {
         s.e = erls_.prediction_error();
         if (result == ErlsResult::updated) {
           const Vector deviation = erls_.theta_std();
+          for (int k = 0; k < kParams; ++k) s.theta_std[k] = deviation(k);  // copy_theta_std's, once
           supervisor_.track_convergence(settings_.supervisor, prbs_period_samples(), erls_.theta(), deviation);
           supervisor_.observe_update(erls_.theta(), deviation, settings_.supervisor, prbs_period_samples(),
                                      prbs_response_measured_ ? prbs_correlation_ : 0.0);

@@ -4,6 +4,7 @@
 // One implementation for the server's real-time thread and the headless runner, so that
 // `selftune run` faults where `selftune serve` would.
 
+#include <algorithm>
 #include <cmath>
 #include <cstdint>
 
@@ -22,7 +23,7 @@ enum class FaultReason : std::uint8_t {
   sensor_jump,     ///< the reading jumped faster than safety.max_rate
   sensor_stuck,    ///< saturated output, unchanging reading: stuck sensor or stalled motor
   plant_sign,      ///< identification confirms a DC gain of the sign opposite to supervisor.gain_sign
-  runaway,         ///< the error grew under an output saturated the corrective way (safety.runaway_after)
+  runaway,         ///< the motor accelerated away under a saturated output (safety.runaway_after)
 };
 
 const char* to_string(FaultReason reason);
@@ -30,8 +31,8 @@ const char* to_string(FaultReason reason);
 /// Checks each reading and each output against SafetyConfig and latches the first fault,
 /// whichever check or caller found it, until clear(). Once per sample, in this order:
 ///   check_reading(y)          before the loop's step; in fault, step with hold_off (0 V)
-///   check_output(sample, sign)   after the step; true: a stuck, plant-sign or runaway fault
-///                                holds this same sample at 0 V
+///   check_output(sample)      after the step; true: a stuck, plant-sign or runaway fault
+///                             holds this same sample at 0 V
 ///   add_missed_periods(k)     when deadlines passed after the sample (the server only)
 /// Faults only the caller can see (a failed write, overruns) go through trip(). Real-time safe:
 /// no allocation, no I/O; the config is passed in every sample because commands change it.
@@ -57,25 +58,16 @@ class SafetyMonitor {
   }
 
   /// After the loop's step on this sample's reading: `s` is the step's sample (its saturated,
-  /// plant_sign_contradicted, r and u), `gain_sign` the settings' (supervisor.gain_sign).
+  /// plant_sign_contradicted, r and u).
   /// Returns true when the plant-sign, runaway or stuck check entered the fault now; the sample
   /// has not gone out yet, so it goes out at 0 V too. The counts run only while running, so a
   /// fault's held samples never add up to one. Real-time safe.
-  bool check_output(const Sample& s, int gain_sign, const SafetyConfig& config) {
+  bool check_output(const Sample& s, const SafetyConfig& config) {
     const bool saturated = s.saturated;
     bool entered = false;
     if (s.plant_sign_contradicted) entered = enter(FaultReason::plant_sign) != FaultReason::none;
-    if (config.runaway_after > 0.0 && !faulted() && std::isfinite(y_)) {
-      // One way only: an error that changes sign is an oscillation (a sample time too long for
-      // the loop, say), not a motor running off.
-      const double error = s.r - y_;
-      const bool corrective = saturated && s.u * gain_sign * error > 0.0;
-      if (!corrective || (runaway_samples_ > 0 && error * runaway_start_error_ <= 0.0)) runaway_samples_ = 0;
-      if (corrective && runaway_samples_++ == 0) runaway_start_error_ = error;
-      if (corrective && static_cast<double>(runaway_samples_ - 1) * period_s_ >= config.runaway_after &&
-          std::abs(error) > std::abs(runaway_start_error_) + SafetyConfig::kRunawayGrowth) {
-        entered = enter(FaultReason::runaway) != FaultReason::none;
-      }
+    if (config.runaway_after > 0.0 && !faulted() && std::isfinite(y_) && check_runaway(s, config.runaway_after)) {
+      entered = enter(FaultReason::runaway) != FaultReason::none;
     }
     if (config.stuck_after > 0.0 && !faulted()) {
       stuck_samples_ = (saturated && y_ == last_y_) ? stuck_samples_ + 1 : 0;
@@ -103,6 +95,7 @@ class SafetyMonitor {
   void clear() {
     reason_ = FaultReason::none;
     stuck_samples_ = 0;
+    runaway_segments_ = 0;
     runaway_samples_ = 0;
     last_y_ = NAN;
   }
@@ -125,13 +118,72 @@ class SafetyMonitor {
     return reason;
   }
 
+  /// The runaway check (docs/algorithms.md section 8). The window runaway_after is cut into
+  /// three segments; at the end of each, the mean |r - y| of the last three must rise, and rise
+  /// more in the later segment than in the earlier by three standard deviations of the
+  /// difference: the motor moves away at a speed that does not fall. Under a saturated output of
+  /// the right sign the motor decelerates, so a braking overshoot does not pass; a reversed
+  /// plant accelerates towards its top speed from below and does. The noise comes from the
+  /// run's third differences of the error, which a constant acceleration does not reach.
+  bool check_runaway(const Sample& s, double runaway_after) {
+    const double error = s.r - y_;
+    const int u_sign = s.u > 0.0 ? 1 : -1;
+    const int error_sign = error > 0.0 ? 1 : -1;
+    const bool usable = s.saturated && s.u != 0.0 && error != 0.0;
+    const bool continues =
+        usable && u_sign == runaway_u_sign_ && error_sign == runaway_error_sign_ && s.r == runaway_r_;
+    if (!continues) {
+      runaway_segments_ = runaway_samples_ = runaway_run_samples_ = 0;
+      runaway_sum_ = runaway_third_differences_ = 0.0;
+    }
+    if (!usable) return false;
+    runaway_u_sign_ = u_sign;
+    runaway_error_sign_ = error_sign;
+    runaway_r_ = s.r;
+    const double size = std::abs(error);
+    if (runaway_run_samples_ >= 3) {
+      const double third = size - 3.0 * runaway_last_[2] + 3.0 * runaway_last_[1] - runaway_last_[0];
+      runaway_third_differences_ += third * third;
+    }
+    runaway_last_[0] = runaway_last_[1];
+    runaway_last_[1] = runaway_last_[2];
+    runaway_last_[2] = size;
+    ++runaway_run_samples_;
+    runaway_sum_ += size;
+    const auto segment = std::max<std::int64_t>(1, std::llround(runaway_after / (3.0 * period_s_)));
+    if (++runaway_samples_ < segment) return false;
+    runaway_means_[0] = runaway_means_[1];
+    runaway_means_[1] = runaway_means_[2];
+    runaway_means_[2] = runaway_sum_ / static_cast<double>(segment);
+    runaway_samples_ = 0;
+    runaway_sum_ = 0.0;
+    if (++runaway_segments_ < 3) return false;
+    // A third difference of white noise of variance s^2 has variance 20 s^2; the means' second
+    // difference has 6 s^2 / segment.
+    const double noise_variance =
+        runaway_third_differences_ / (20.0 * static_cast<double>(std::max<std::int64_t>(1, runaway_run_samples_ - 3)));
+    const double margin = 3.0 * std::sqrt(6.0 * noise_variance / static_cast<double>(segment));
+    const double earlier = runaway_means_[1] - runaway_means_[0];
+    const double later = runaway_means_[2] - runaway_means_[1];
+    return earlier > 0.0 && later >= earlier + margin && later + earlier > SafetyConfig::kRunawayGrowth;
+  }
+
   double period_s_;
   FaultReason reason_ = FaultReason::none;
   double y_ = NAN;       ///< this sample's reading, between the two checks
   double last_y_ = NAN;  ///< the last good reading, for the jump and stuck checks
   std::int64_t stuck_samples_ = 0;
-  std::int64_t runaway_samples_ = 0;  ///< consecutive samples saturated the corrective way
-  double runaway_start_error_ = 0.0;  ///< r - y at the first of them, rad
+  // The runaway check's run of saturated samples of one output sign, error sign and setpoint.
+  std::int64_t runaway_segments_ = 0;  ///< whole segments in the run
+  std::int64_t runaway_samples_ = 0;   ///< samples in the current segment
+  std::int64_t runaway_run_samples_ = 0;  ///< samples in the run
+  double runaway_sum_ = 0.0;           ///< sum of |r - y| over the segment's, rad
+  double runaway_last_[3] = {0.0, 0.0, 0.0};  ///< the run's last three |r - y|, oldest first, rad
+  double runaway_third_differences_ = 0.0;    ///< sum of squared third differences of |r - y|, rad^2
+  double runaway_means_[3] = {0.0, 0.0, 0.0};  ///< mean |r - y| of the last three segments, oldest first
+  int runaway_u_sign_ = 0;
+  int runaway_error_sign_ = 0;
+  double runaway_r_ = 0.0;
   std::uint32_t missed_since_last_y_ = 0;
   std::uint32_t faults_entered_ = 0;
 };

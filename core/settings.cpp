@@ -1,5 +1,7 @@
 #include "core/settings.hpp"
 
+#include <utility>
+
 #include "core/sample.hpp"
 
 namespace selftune {
@@ -138,6 +140,15 @@ std::optional<ValidationError> LoopSettings::validate() const {
   if (supervisor.gain_sign != 1 && supervisor.gain_sign != -1) {
     return ValidationError{"supervisor.gain_sign",
                            "supervisor.gain_sign " + std::to_string(supervisor.gain_sign) + " must be 1 or -1"};
+  }
+  // A PD whose sign contradicts the plant's is positive feedback: refused rather than run.
+  for (const auto& [name, gain] : {std::pair{"pd.kp", pd.kp}, std::pair{"pd.kd", pd.kd}}) {
+    if (gain * supervisor.gain_sign < 0.0) {
+      return ValidationError{name, std::string(name) + " " + detail::format_value(gain) +
+                                       " has the sign opposite to supervisor.gain_sign " +
+                                       std::to_string(supervisor.gain_sign) +
+                                       ": that PD would push the motor away from the setpoint"};
+    }
   }
   if (auto e = check_int("supervisor.converge_window", supervisor.converge_window, 0, 1000000)) return e;
   if (auto e = check_range("supervisor.converge_tolerance", supervisor.converge_tolerance, 0.0, 1.0, false, true)) {

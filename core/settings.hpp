@@ -145,10 +145,11 @@ struct SafetyConfig {
   /// A reading that does not change at all for this long while the output is saturated means
   /// a stuck sensor or a stalled motor: a fault. s; 0 turns the check off.
   double stuck_after = 0.0;
-  /// The output saturated the whole time in the direction the settings call corrective
-  /// (supervisor.gain_sign times the error's sign) while the error, of one sign throughout,
-  /// grew by more than kRunawayGrowth over this long, s: the plant moves the other way (a
-  /// reversed motor or sensor, a load it cannot hold), a fault. 0 turns the check off.
+  /// The output saturated with one sign for this long at one setpoint while the error, of one
+  /// sign, grew by more than kRunawayGrowth without slowing down, s: the motor accelerates away
+  /// under full output (a reversed motor or sensor, a controller of the wrong sign, a load
+  /// beyond the motor's torque), a fault. A motor braking from an overshoot slows down and is
+  /// not one. 0 turns the check off.
   double runaway_after = 0.25;
   static constexpr double kRunawayGrowth = 0.05;  ///< rad
 };

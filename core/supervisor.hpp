@@ -152,7 +152,6 @@ class Supervisor {
   [[nodiscard]] bool has_controller() const { return have_controller_; }
   [[nodiscard]] bool converged() const { return converged_; }
   [[nodiscard]] bool estimate_valid() const { return valid_; }
-  [[nodiscard]] DesignVerdict verdict() const { return verdict_; }
   /// Identification confirms the plant's gain sign is the opposite of the settings' (observe_update).
   [[nodiscard]] bool plant_sign_contradicted() const { return sign_contradicted_; }
   [[nodiscard]] ActiveController active() const { return active_; }

@@ -105,6 +105,9 @@ json design_json(const std::vector<double>& model, const std::array<double, 2>& 
   out["observer_pole"] = observer_pole;
   out["rcond"] = r.rcond;
   out["ok"] = r.ok;
+  out["closed_loop_poles"] = nullptr;
+  out["nyquist_gain"] = nullptr;
+  if (!r.ok) return out;  // no controller: nothing to put in a loop
   // The closed loop actually obtained: roots of A (1 - z^-1) F + B G.
   std::vector<double> A = {1.0}, B = {0.0}, F = {1.0}, G;
   for (int k = 0; k < N; ++k) {
@@ -153,6 +156,7 @@ int run_design(const std::string& model_text, double zeta, double wn, double Ts,
     for (const auto& [key, value] : out.items()) std::cout << key << " = " << value.dump() << "\n";
   }
   if (!out["ok"].get<bool>()) {
+    std::cout.flush();  // the design first, then why it is no good
     std::cerr << "selftune design: the model is ill-conditioned for pole placement (rcond "
               << out["rcond"].get<double>() << "): a pole-zero cancellation or b = 0\n";
     return kExitBadInput;

@@ -227,7 +227,7 @@ void RealtimeLoop::run() {
     if (safety_.faulted()) check_.abort();
     const bool checking = check_.running();
     record.sample = loop_.step(y, safety_.faulted() || checking);
-    if (safety_.check_output(record.sample, loop_.settings().supervisor.gain_sign, safety)) {
+    if (safety_.check_output(record.sample, safety)) {
       record.sample.held = true;  // a stuck fault: this sample already goes out at 0 V (below)
     }
     const bool faulted = safety_.faulted();

@@ -40,9 +40,10 @@ std::string describe_safety_fault(FaultReason reason, double y, double last_y, c
       return "y stayed at " + format_value(y) + " rad with the output saturated for safety.stuck_after " +
              format_value(limits.stuck_after) + " s";
     case FaultReason::runaway:
-      return "y = " + format_value(y) + " rad moved away from the setpoint for safety.runaway_after " +
+      return "y = " + format_value(y) + " rad moved away from the setpoint ever faster for safety.runaway_after " +
              format_value(limits.runaway_after) +
-             " s with the output saturated the way supervisor.gain_sign calls corrective: the plant moves the other way";
+             " s under a saturated output: a reversed motor or sensor, a controller of the wrong sign or a load "
+             "beyond the motor's torque";
     default: return "";
   }
 }
@@ -170,7 +171,7 @@ RunSummary run_experiment(const Experiment& ex, const std::function<void(const S
       summary.fault = fault_at(n, to_string(entered), describe_safety_fault(entered, y.value, last_y, limits, Ts));
     }
     s = loop.step(y.value, safety.faulted());
-    if (safety.check_output(s, loop.settings().supervisor.gain_sign, limits)) {
+    if (safety.check_output(s, limits)) {
       s.held = true;  // these checks run after the step: this sample goes out at 0 V too
       if (!summary.fault) {
         const FaultReason reason = safety.reason();

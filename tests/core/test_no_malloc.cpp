@@ -177,7 +177,7 @@ TEST_CASE("the safety monitor's checks, trip and clear allocate nothing") {
     s.plant_sign_contradicted = n % 211 == 0;
     s.r = 1.0;
     s.u = 10.0;
-    monitor.check_output(s, 1, config);
+    monitor.check_output(s, config);
     if (n % 50 == 0) monitor.add_missed_periods(1);
     if (n % 100 == 50) monitor.trip(FaultReason::overrun);
     if (monitor.faulted()) monitor.clear();

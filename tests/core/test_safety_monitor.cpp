@@ -1,6 +1,8 @@
 #include <doctest/doctest.h>
 
+#include <algorithm>
 #include <cmath>
+#include <random>
 #include <string>
 #include <vector>
 
@@ -20,7 +22,7 @@ FaultReason sample(SafetyMonitor& monitor, double y, const SafetyConfig& config,
   const FaultReason before = monitor.check_reading(y, config);
   Sample s;
   s.saturated = saturated;
-  const bool stuck = monitor.check_output(s, 1, config);
+  const bool stuck = monitor.check_output(s, config);
   return stuck ? FaultReason::sensor_stuck : before;
 }
 
@@ -187,56 +189,81 @@ Sample output(double r, double u, bool saturated) {
 
 }  // namespace
 
-TEST_CASE("runaway: the error grows for runaway_after with the output saturated the corrective way") {
+TEST_CASE("runaway: the motor accelerates away for runaway_after under a saturated output") {
   SafetyConfig config = checks_off();
-  config.runaway_after = 1.0;  // 4 samples at 0.25 s
-  // A reversed plant: r = 0, the settings push +10 V against a negative error, y climbs.
-  SafetyMonitor monitor(kTs);
-  int faulted_at = -1;
-  for (int n = 0; n < 10 && faulted_at < 0; ++n) {
-    monitor.check_reading(0.1 * n, config);
-    if (monitor.check_output(output(0.0, 10.0, true), -1, config)) faulted_at = n;
-  }
-  // At n = 0 the error is 0 (no direction): samples 1..5 span 1 s, the error grew 0.1 to 0.5 rad.
-  CHECK(faulted_at == 5);
-  CHECK(monitor.reason() == FaultReason::runaway);
+  config.runaway_after = 0.3;  // three segments of 10 samples at 10 ms
+  constexpr double kFast = 0.01;
+  // Runs y(n) with the output saturated at u(n) (r = r(n)); the sample that faulted, -1 if none.
+  const auto run = [&](SafetyMonitor& monitor, int samples, const auto& y, const auto& u, const auto& r,
+                       const auto& saturated) {
+    for (int n = 0; n < samples; ++n) {
+      monitor.check_reading(y(n), config);
+      if (monitor.check_output(output(r(n), u(n), saturated(n)), config)) return n;
+    }
+    return -1;
+  };
+  const auto always = [](int) { return true; };
+  const auto at_zero = [](int) { return 0.0; };
+  const auto plus_10 = [](int) { return 10.0; };
 
-  // The same readings with the settings' sign positive: +10 V on a negative error is not
-  // corrective, so nothing is judged.
-  SafetyMonitor positive(kTs);
-  for (int n = 0; n < 10; ++n) {
-    positive.check_reading(0.1 * n, config);
-    CHECK_FALSE(positive.check_output(output(0.0, 10.0, true), 1, config));
+  // Accelerating from rest, y = -t^2, with +10 V: the error is 0 at n = 0 (no direction), so
+  // the segments are samples 1-10, 11-20 and 21-30 with mean errors 0.00385, 0.02485 and
+  // 0.06585 rad: rising, faster in the later one, 0.062 rad in all. It faults on sample 30.
+  const auto accelerating = [&](int n) { return -std::pow(n * kFast, 2); };
+  SafetyMonitor reversed(kFast);
+  CHECK(run(reversed, 100, accelerating, plus_10, at_zero, always) == 30);
+  CHECK(reversed.reason() == FaultReason::runaway);
+  // The output's sign does not matter: a controller pushing away (wrong sign) runs away too.
+  SafetyMonitor pushing_away(kFast);
+  CHECK(run(pushing_away, 100, accelerating, [](int) { return -10.0; }, at_zero, always) == 30);
+  // Towards a top speed from below, as any motor does that a load or a reversal drives away.
+  SafetyMonitor overpowered(kFast);
+  const auto towards_top_speed = [&](int n) { return -2.0 * (n * kFast - 0.1 * (1.0 - std::exp(-n * kFast / 0.1))); };
+  CHECK(run(overpowered, 100, towards_top_speed, plus_10, at_zero, always) == 30);
+
+  // Braking from 2 rad/s at 4 rad/s^2 (an overshoot the saturated output stops in 0.5 s,
+  // 0.5 rad out) never faults, also with 10 mrad of sensor noise, on every one of 200 seeds.
+  const auto braking = [&](int n) {
+    const double t = std::min(n * kFast, 0.5);
+    return 2.0 * t - 2.0 * t * t;
+  };
+  SafetyMonitor clean(kFast);
+  CHECK(run(clean, 100, braking, [](int) { return -10.0; }, at_zero, always) == -1);
+  int noisy_faults = 0;
+  for (unsigned seed = 1; seed <= 200; ++seed) {
+    std::mt19937 generator(seed);
+    std::normal_distribution<double> noise(0.0, 0.01);
+    std::vector<double> noisy(100);
+    for (int n = 0; n < 100; ++n) noisy[static_cast<std::size_t>(n)] = braking(n) + noise(generator);
+    SafetyMonitor monitor(kFast);
+    if (run(monitor, 100, [&](int n) { return noisy[static_cast<std::size_t>(n)]; }, [](int) { return -10.0; },
+            at_zero, always) >= 0) {
+      ++noisy_faults;
+    }
   }
-  // Saturated the corrective way while the error shrinks (a large step being taken): fine.
-  SafetyMonitor step(kTs);
-  for (int n = 0; n < 10; ++n) {
-    step.check_reading(0.1 * n, config);
-    CHECK_FALSE(step.check_output(output(2.0, 10.0, true), 1, config));
-  }
-  // Growth within kRunawayGrowth (a motor stalled against a load): not a runaway.
-  SafetyMonitor stalled(kTs);
-  for (int n = 0; n < 10; ++n) {
-    stalled.check_reading(-0.004 * n, config);
-    CHECK_FALSE(stalled.check_output(output(0.0, 10.0, true), 1, config));
-  }
-  // One unsaturated sample starts the count again; 0 turns the check off.
-  SafetyMonitor interrupted(kTs);
-  for (int n = 0; n < 12; ++n) {
-    interrupted.check_reading(-0.1 * n, config);
-    CHECK_FALSE(interrupted.check_output(output(0.0, 10.0, n % 4 != 3), 1, config));
-  }
+  CHECK(noisy_faults == 0);
+  // The same braking mirrored into an acceleration (time reversed) faults: the test is speed.
+  SafetyMonitor speeding_up(kFast);
+  CHECK(run(speeding_up, 100, [&](int n) { return braking(50 - std::min(n, 50)) - 0.5; },
+            [](int) { return -10.0; }, at_zero, always) >= 0);
+
+  // Creeping at 0.01 rad/s (a stall against a load): growth 0.003 rad over the window, not one.
+  SafetyMonitor creeping(kFast);
+  CHECK(run(creeping, 200, [&](int n) { return -0.01 * n * kFast; }, plus_10, at_zero, always) == -1);
+  // An unsaturated sample every 25 (fewer than three segments apart) starts it again each time.
+  SafetyMonitor interrupted(kFast);
+  CHECK(run(interrupted, 200, accelerating, plus_10, at_zero, [](int n) { return n % 25 != 24; }) == -1);
+  // So does a new setpoint, or an output that changes sign.
+  SafetyMonitor new_setpoints(kFast);
+  CHECK(run(new_setpoints, 200, accelerating, plus_10, [](int n) { return 1e-9 * (n / 25); }, always) == -1);
+  SafetyMonitor reversing_output(kFast);
+  CHECK(run(reversing_output, 200, accelerating, [](int n) { return n % 25 < 12 ? 10.0 : -10.0; }, at_zero,
+            always) == -1);
   // An error that changes sign, growing (a loop oscillating between the rails): not a runaway.
-  SafetyMonitor oscillating(kTs);
-  for (int n = 1; n < 12; ++n) {
-    const double y = (n % 2 ? 1.0 : -1.0) * 0.1 * n;
-    oscillating.check_reading(y, config);
-    CHECK_FALSE(oscillating.check_output(output(0.0, y > 0 ? -10.0 : 10.0, true), 1, config));
-  }
+  SafetyMonitor oscillating(kFast);
+  CHECK(run(oscillating, 200, [&](int n) { return (n % 20 < 10 ? 1.0 : -1.0) * 0.01 * n; },
+            [](int n) { return n % 20 < 10 ? -10.0 : 10.0; }, at_zero, always) == -1);
   config.runaway_after = 0.0;
-  SafetyMonitor off(kTs);
-  for (int n = 0; n < 12; ++n) {
-    off.check_reading(-0.1 * n, config);
-    CHECK_FALSE(off.check_output(output(0.0, 10.0, true), 1, config));
-  }
+  SafetyMonitor off(kFast);
+  CHECK(run(off, 200, accelerating, plus_10, at_zero, always) == -1);
 }

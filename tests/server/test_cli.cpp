@@ -169,6 +169,18 @@ TEST_CASE("bad arguments and experiments: a message naming the field, exit statu
   expect_2(selftune("design --model 1,2,3 --zeta 1 --wn 2"), "--model");
   expect_2(selftune("design --model -1.8,0.8,x,0.04"), "not a number");
   expect_2(selftune("design --model -1.8,0.8,0.05,-0.04"), "ill-conditioned");
+  // No controller, so no closed loop: order 3 with b = 0 printed the eigenvalues of a matrix of
+  // NaNs as its poles (found by an adversarial session).
+  for (const char* model : {"-2.9,2.8,-0.9,0,0,0", "-1.8,0.8,0.05,-0.04"}) {
+    CAPTURE(model);
+    const Result none = selftune(std::string("design --json --model ") + model);
+    CHECK(none.status == 2);
+    const auto open = none.out.find('{');  // stderr's message may come before or after
+    const json design = json::parse(none.out.substr(open, none.out.rfind('}') + 1 - open));
+    CHECK(design["ok"] == false);
+    CHECK(design["closed_loop_poles"].is_null());
+    CHECK(design["nyquist_gain"].is_null());
+  }
   expect_2(selftune("design --model -1.8,0.8,0.04,0.04 --zeta -1"), "zeta");
   expect_2(selftune("design --model -1.8,0.8,0.04,0.04 --wn 1000"), "wn");
   expect_2(selftune("design --model -1.8,0.8,0.04,0.04 --Ts nan"), "Ts");
@@ -510,11 +522,15 @@ std::vector<std::vector<std::string>> read_columns(const std::string& path, cons
 }  // namespace
 
 TEST_CASE("selftune run applies the server's safety checks: a runaway faults at the soft limit, held at 0 V") {
-  // A PD of the wrong sign is positive feedback: the motor runs away from r = 1 rad, downwards.
+  // Settings of the wrong sign (gain_sign -1 and its PD on a motor that is not reversed) are
+  // positive feedback: the motor runs away from r = 1 rad, downwards.
   const json runaway = {{"name", "runaway"},
                         {"duration", 5},
                         {"setpoint", 1},
-                        {"pd", {{"kp", -0.5}, {"kd", -2.5}, {"alpha", 0.1}}}};
+                        {"pd", {{"kp", -0.5}, {"kd", -2.5}, {"alpha", 0.1}}},
+                        {"supervisor", {{"gain_sign", -1}}},
+                        // the runaway check would fault it first, at 0.85 s: this is about soft limits
+                        {"safety", {{"runaway_after", 0}}}};
   const std::string file = temp_path("selftune_cli_runaway.json");
   const std::string free_csv = temp_path("selftune_cli_runaway_free.csv");
   const std::string csv = temp_path("selftune_cli_runaway.csv");
@@ -524,7 +540,7 @@ TEST_CASE("selftune run applies the server's safety checks: a runaway faults at 
   };
   const auto summary_of = [](const Result& r) { return json::parse(r.out.substr(0, r.out.rfind("selftune run:"))); };
 
-  // Without safety settings (the default limits are +-1e4 rad) nothing faults.
+  // Without soft limits (the default limits are +-1e4 rad) nothing faults.
   const Result free = run(runaway, free_csv);
   REQUIRE_MESSAGE(free.status == 0, free.out);
   CHECK_FALSE(json::parse(free.out).contains("fault"));
@@ -538,7 +554,7 @@ TEST_CASE("selftune run applies the server's safety checks: a runaway faults at 
   // With safety.position_min = -5: a soft_limit fault on that very sample, and 0 V from it on
   // for the rest of the run, as serve would hold it.
   json limited = runaway;
-  limited["safety"] = {{"position_min", -5}};
+  limited["safety"]["position_min"] = -5;
   const Result faulted = run(limited, csv);
   CHECK(faulted.status == 1);
   const json summary = summary_of(faulted);
@@ -574,14 +590,15 @@ TEST_CASE("selftune run applies the server's safety checks: a runaway faults at 
   REQUIRE(again_rows.size() == 101);
   for (std::size_t n = crossing; n < again_rows.size(); ++n) CHECK(again_rows[n][2] == "fault");
 
-  // With the limit widened and the PD's sign right in the same event, the loop drives again
+  // With the limit widened and the settings' sign right in the same event, the loop drives again
   // (an experiment has no STOP latch) and brings the motor back to the setpoint.
   json recovered = limited;
   recovered["duration"] = 10;
   recovered["events"] = json::array({{{"t", 2},
                                       {"clear_fault", true},
                                       {"safety", {{"position_min", -1e4}}},
-                                      {"pd", {{"kp", 0.5}, {"kd", 2.5}, {"alpha", 0.1}}}}});
+                                      {"pd", {{"kp", 0.5}, {"kd", 2.5}, {"alpha", 0.1}}},
+                                      {"supervisor", {{"gain_sign", 1}}}}});
   const Result back = run(recovered, csv);
   CHECK(back.status == 1);  // it did fault
   CHECK(summary_of(back)["fault"]["sample"] == crossing);

@@ -167,6 +167,7 @@ TEST_CASE("selftune run with an external plant: faults end the run with exit 1 a
   const json runaway = {{"duration", 10},
                         {"setpoint", 1},
                         {"pd", {{"kp", -0.5}, {"kd", -2.5}, {"alpha", 0.1}}},
+                        {"supervisor", {{"gain_sign", -1}}},
                         {"safety", {{"position_min", -5}}},
                         {"plant", ideal_motor({"--fault", "exit", "--after", "100"})}};
   {

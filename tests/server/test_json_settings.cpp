@@ -119,6 +119,20 @@ TEST_CASE("every field rejects out-of-range values, naming the field") {
   refused({{"pd", {{"alpha", 1}}}}, "pd.alpha");
   refused({{"pd", {{"kp", 1e5}}}}, "pd.kp");
   refused({{"pd", {{"kd", -1e5}}}}, "pd.kd");
+  // A PD against the settings' own gain sign is positive feedback (issue 14's third reproducer
+  // with gain_sign 1 drove the motor to -846 rad at -10 V).
+  CHECK(refused({{"pd", {{"kp", -0.5}}}}, "pd.kp") ==
+        "pd.kp -0.5 has the sign opposite to supervisor.gain_sign 1: that PD would push the motor away from the "
+        "setpoint");
+  refused({{"pd", {{"kd", -2.5}}}}, "pd.kd");
+  refused({{"supervisor", {{"gain_sign", -1}}}}, "pd.kp");
+  {
+    const LoopSettings reversed = parse_command(
+        {{"supervisor", {{"gain_sign", -1}}}, {"pd", {{"kp", -0.5}, {"kd", 0}}}}, LoopSettings{}, nullptr,
+        SettingsScope::live).loop.settings;
+    CHECK(reversed.pd.kp == -0.5);
+    CHECK(reversed.supervisor.gain_sign == -1);
+  }
   refused({{"pole_placement", {{"zeta", 0}}}}, "pole_placement.zeta");
   refused({{"pole_placement", {{"wn", -1}}}}, "pole_placement.wn");
   refused({{"pole_placement", {{"wn", 100}}}}, "pole_placement.wn");  // beyond pi / Ts

@@ -2,7 +2,9 @@
 // headless runner, which takes the server's safety path.
 #include <doctest/doctest.h>
 
+#include <algorithm>
 #include <cmath>
+#include <string>
 #include <vector>
 
 #include "server/experiment.hpp"
@@ -61,7 +63,7 @@ TEST_CASE("an order-2 fit whose controller is unstable on its own is refused: th
   CHECK(order3.summary.steps[2].settling_time.value_or(INFINITY) < 3.0);
 }
 
-TEST_CASE("a plant that runs away from settings of the other gain sign is a runaway fault: 0 V, 43 rad from 2164") {
+TEST_CASE("a plant that runs away from settings of the other gain sign is a runaway fault at 0 V, not 2164 rad out") {
   // gain_sign -1 and a PD with negative gains for a motor that is not reversed: the PD is
   // positive feedback. Before, identification refused adaptive within 2 s, and the PD drove
   // the motor to 2164 rad at 10 V with no fault. The saturated output also drowns the PRBS, so
@@ -81,6 +83,19 @@ TEST_CASE("a plant that runs away from settings of the other gain sign is a runa
   }
   MESSAGE("largest |y| " << largest << " rad");
   CHECK(largest < 50.0);  // against 2164 rad; the motor turns at up to 90 rad/s at 10 V
+  // The same with 10 mrad of sensor noise, at 1 ms, 50 ms and 0.1 s: a runaway every time.
+  for (const char* sample_time : {"0.001", "0.05", "0.1"}) {
+    for (int seed = 1; seed <= 3; ++seed) {
+      CAPTURE(sample_time);
+      CAPTURE(seed);
+      const Run noisy = run(std::string(R"({"duration":15,"mode":"auto","sample_time":)") + sample_time +
+                            R"(,"pd":{"kp":-0.5,"kd":-2.5,"alpha":0.1},"supervisor":{"gain_sign":-1},
+        "plant":{"noise_std":0.01,"seed":)" + std::to_string(seed) + R"(},
+        "pole_placement":{"zeta":0.9,"wn":4,"form":"2dof"},"events":[{"t":5,"identification":true,"prbs":{"enabled":true}}]})");
+      REQUIRE(noisy.summary.fault);
+      CHECK(noisy.summary.fault->reason == "runaway");
+    }
+  }
   // Soft limits the rig would have stop it earlier, as a soft_limit fault.
   const Run limited = run(R"({"duration":30,"mode":"auto","pd":{"kp":-0.5,"kd":-2.5,"alpha":0.1},"supervisor":{"gain_sign":-1},
     "safety":{"position_min":-2,"position_max":2},
@@ -92,4 +107,30 @@ TEST_CASE("a plant that runs away from settings of the other gain sign is a runa
     "pole_placement":{"zeta":0.9,"wn":4,"form":"2dof"},"events":[{"t":5,"identification":true,"prbs":{"enabled":true}}]})");
   CHECK_FALSE(matched.summary.fault);
   CHECK(matched.summary.adaptive_at);
+}
+
+TEST_CASE("a motor braking from an overshoot under a saturated output is not a runaway, with or without noise") {
+  // The first runaway rule (the error grew by 0.05 rad under a corrective saturated output)
+  // faulted both: a stiff PD overshooting a 50 rad step by 8 rad, and a tenfold inertia braking
+  // from 10 rad/s, slowly, under 10 mrad of sensor noise.
+  const char* stiff = R"({"duration":10,"mode":"pd","pd":{"kp":50,"kd":2.5,"alpha":0.1},
+    "events":[{"t":0,"setpoint":0},{"t":0.5,"setpoint":50}],"plant":{"noise_std":)";
+  const char* heavy = R"({"duration":15,"mode":"pd","events":[{"t":0,"setpoint":50}],
+    "plant":{"motor":{"Jm":0.19},"noise_std":)";
+  for (const char* base : {stiff, heavy}) {
+    for (int seed = 1; seed <= 10; ++seed) {
+      CAPTURE(base);
+      CAPTURE(seed);
+      const std::string noise = seed == 1 ? "0" : "0.01";
+      const Run r = run(std::string(base) + noise + R"(,"seed":)" + std::to_string(seed) + "}}");
+      CHECK_FALSE(r.summary.fault);
+      double peak = 0.0, saturated = 0.0;
+      for (const Sample& s : r.samples) {
+        peak = std::max(peak, s.y);
+        saturated += s.saturated;
+      }
+      CHECK(peak > 55.0);       // it did overshoot, by 8 rad or more,
+      CHECK(saturated > 50.0);  // braking under a saturated output
+    }
+  }
 }
