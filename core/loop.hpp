@@ -298,6 +298,47 @@ class SelfTuningLoop {
     return f * std::clamp(filtered_error_ / pp.hold_band, -1.0, 1.0) - u0;
   }
 
+  /// The noise floor of the excitation measure (section 3): block means of du^2 over blocks of
+  /// max(20 samples, 0.5 s) while the PRBS is off, the floor the least of the last
+  /// kNoiseFloorBlocks; until one is complete, the partial block's mean or the excitation
+  /// measure when it started, whichever is larger (just after the PRBS stops, nothing to learn). Regulation at rest
+  /// between steps gives the low blocks; a step's transient does not raise the floor unless it
+  /// lasts the whole history. Starts again when the PRBS is switched off or the active
+  /// controller changes, the two things that change what noise does to u.
+  void track_noise_floor(double du) {
+    const bool prbs_on = settings_.prbs.enabled;
+    const ActiveController active = supervisor_.active();
+    if (prbs_on != floor_prbs_on_ || active != floor_active_) {
+      floor_prbs_on_ = prbs_on;
+      floor_active_ = active;
+      if (!prbs_on) {
+        floor_blocks_ = floor_block_samples_ = 0;
+        floor_block_sum_ = 0.0;
+        floor_start_ms_ = excitation_ms_;
+      }
+    }
+    if (prbs_on || !std::isfinite(du)) return;
+    floor_block_sum_ += du * du;
+    const auto length = std::max<std::int64_t>(20, std::llround(0.5 / settings_.sample_time));
+    if (++floor_block_samples_ < length) return;
+    floor_block_means_[static_cast<std::size_t>(floor_blocks_ % kNoiseFloorBlocks)] =
+        floor_block_sum_ / static_cast<double>(length);
+    ++floor_blocks_;
+    floor_block_samples_ = 0;
+    floor_block_sum_ = 0.0;
+  }
+
+  [[nodiscard]] double noise_floor_ms() const {
+    if (floor_blocks_ == 0) {  // no block yet: the partial one, at least the level when it started
+      const double partial = floor_block_samples_ > 0 ? floor_block_sum_ / static_cast<double>(floor_block_samples_) : 0.0;
+      return std::max(partial, floor_start_ms_);
+    }
+    const auto blocks = std::min<std::int64_t>(floor_blocks_, kNoiseFloorBlocks);
+    double least = floor_block_means_[0];
+    for (std::int64_t k = 1; k < blocks; ++k) least = std::min(least, floor_block_means_[static_cast<std::size_t>(k)]);
+    return least;
+  }
+
   void copy_theta_std(Sample& s) const {
     const Vector deviation = erls_.theta_std();
     for (int k = 0; k < kParams; ++k) s.theta_std[k] = deviation(k);
@@ -317,6 +358,9 @@ class SelfTuningLoop {
     const double du = erls_.excitation_increment(u_past_[0] - u_past_[1]);
     excitation_ms_ += (du * du - excitation_ms_) / settings_.estimator.excitation_window;
     s.excitation = std::sqrt(excitation_ms_);
+    track_noise_floor(du);
+    // With the PRBS on its amplitude sets the threshold: the floor is for regulation without it.
+    s.excitation_floor = settings_.prbs.enabled ? 0.0 : std::sqrt(noise_floor_ms());
     // The output's response (EstimatorSettings::freeze_on_no_response): the average of
     // 2 dy(n) dy(n-1) / (dy(n)^2 + dy(n-1)^2), each sample's term scale-free, so a large motion
     // is forgotten within the window once it stops.
@@ -329,8 +373,9 @@ class SelfTuningLoop {
     if (identify) {
       const EstimatorSettings& est = settings_.estimator;
       const bool frozen_before = low_excitation_count_ >= est.freeze_after;
-      const double base = est.excitation_threshold > 0.0 ? est.excitation_threshold
-                                                         : std::max(prbs_.config().amplitude / 3.0, 0.01);
+      const double base = std::max(est.excitation_threshold > 0.0 ? est.excitation_threshold
+                                                                  : std::max(prbs_.config().amplitude / 3.0, 0.01),
+                                   est.excitation_over_noise * s.excitation_floor);
       const double threshold = base * (frozen_before ? est.resume_factor : 1.0);
       const bool low = s.excitation < threshold;
       const bool unresponsive = est.freeze_on_no_response && s.response < (frozen_before ? 0.2 : -0.15);
@@ -482,6 +527,15 @@ class SelfTuningLoop {
   bool prbs_response_measured_ = false;  ///< prbs_correlation_ is of the PRBS running now
 
   double excitation_ms_ = 0.0;
+  // The excitation measure's noise floor (track_noise_floor).
+  static constexpr std::int64_t kNoiseFloorBlocks = 8;
+  std::array<double, kNoiseFloorBlocks> floor_block_means_{};
+  std::int64_t floor_blocks_ = 0;         ///< blocks completed since the floor started again
+  std::int64_t floor_block_samples_ = 0;  ///< samples in the current block
+  double floor_block_sum_ = 0.0;          ///< sum of du^2 over them, V^2
+  double floor_start_ms_ = 0.0;           ///< the excitation measure when the floor started again, V^2
+  bool floor_prbs_on_ = false;
+  ActiveController floor_active_ = ActiveController::pd;
   int low_excitation_count_ = 0;
   double response_ = 0.0;  ///< exponential average of the increments' agreement
   double dy_past_ = 0.0;

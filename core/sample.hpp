@@ -63,6 +63,7 @@ struct Sample {
   bool commissioning = false;  ///< the output came from the commissioning check, not a controller
   double p_trace = 0.0;        ///< trace of the ERLS covariance
   double excitation = 0.0;     ///< RMS of the regressor's input increment (iv: its instrument's), V
+  double excitation_floor = 0.0;  ///< its noise floor with the PRBS off (estimator.excitation_over_noise), V
   /// How consecutive increments of the output agree, averaged (EstimatorSettings): about +1
   /// while the output moves, -0.27 when it carries white sensor noise only, -1 when it does not
   /// change at all.

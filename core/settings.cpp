@@ -119,6 +119,9 @@ std::optional<ValidationError> LoopSettings::validate() const {
   if (auto e = check_int("estimator.freeze_after", estimator.freeze_after, 1, 1000000)) return e;
   if (auto e = check_range("estimator.resume_factor", estimator.resume_factor, 1.0, 1e3, true, true)) return e;
   if (auto e = check_int("estimator.response_window", estimator.response_window, 1, 1000000)) return e;
+  if (auto e = check_range("estimator.excitation_over_noise", estimator.excitation_over_noise, 0.0, 100.0, true, true)) {
+    return e;
+  }
   if (auto e = check_range("estimator.motion_speed", estimator.motion_speed, 0.0, 1e4, true, true)) return e;
   if (estimator.offset_model && !estimator.friction_model) {
     return ValidationError{"estimator.offset_model", "estimator.offset_model needs estimator.friction_model"};

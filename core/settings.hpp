@@ -61,6 +61,11 @@ struct EstimatorSettings {
   /// lost, V. 0 (the default) means a third of the PRBS amplitude, at least 0.01 V: the PRBS
   /// itself gives about 1.4 times its amplitude, closed-loop sensor noise far less.
   double excitation_threshold = 0.0;
+  /// Excitation counts only above this multiple of the noise floor: the measure's level while
+  /// the PRBS is off and the loop regulates, where the controller turns sensor noise into input
+  /// increments (0.4 V rms at 1 kHz under the adaptive law, which the threshold above passed for
+  /// excitation). The threshold is the larger of the two. 0 turns it off (docs/algorithms.md 3).
+  double excitation_over_noise = 2.0;
   /// Time constant of the excitation measure (an exponential average of the squared
   /// increment), samples. Short, because P grows by 1/lambda every sample it waits.
   int excitation_window = 5;

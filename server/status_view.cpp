@@ -139,6 +139,7 @@ json sample_json(const Sample& s) {
           {"controller", controller},
           {"p_trace", json_number(s.p_trace)},
           {"excitation", json_number(s.excitation)},
+          {"excitation_floor", json_number(s.excitation_floor)},
           {"prbs_amplitude", json_number(s.prbs_amplitude)},
           {"prbs_correlation", json_number(s.prbs_correlation)},
           {"friction", json_number(s.friction)},

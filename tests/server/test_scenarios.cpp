@@ -358,8 +358,10 @@ TEST_CASE("lab-servo-load-change: a load beyond static friction is rejected, the
 }
 
 TEST_CASE("lab-servo-adaptive-step without the hold: the integral action hunts against static friction") {
-  // What the hold is there for, on the seeds where the cycle is largest without it.
-  for (std::uint64_t seed : {1, 5}) {
+  // What the hold is there for, on two seeds where the cycle is large without it (hunting
+  // 23-38 mrad on 8 of seeds 1-10; seed 1, which hunted before the excitation's noise floor,
+  // now holds within 4 mrad).
+  for (std::uint64_t seed : {3, 5}) {
     CAPTURE(seed);
     Experiment ex = shipped("lab-servo-adaptive-step");
     ex.plant.seed = seed;

@@ -134,3 +134,69 @@ TEST_CASE("a motor braking from an overshoot under a saturated output is not a r
     }
   }
 }
+
+namespace {
+
+/// Issue 14's fourth reproducer: experiments/long-run.json cut to 150 s with a step at 120 s.
+std::string long_run_cut(int seed, double noise, const std::string& estimator_extra = "") {
+  return R"({"sample_time":0.001,"duration":150,"mode":"auto","plant":{"noise_std":)" + std::to_string(noise) +
+         R"(,"seed":)" + std::to_string(seed) + R"(},"estimator":{"lambda":0.999)" + estimator_extra +
+         R"(},"pole_placement":{"zeta":0.9,"wn":4,"form":"2dof"},"events":[{"t":0,"setpoint":1},
+         {"t":1,"identification":true,"prbs":{"enabled":true,"amplitude":0.5,"divider":5}},
+         {"t":30,"prbs":{"enabled":false}},{"t":120,"setpoint":2}]})";
+}
+
+/// The largest change of any estimate from its value when the PRBS stopped, relative to it,
+/// over [30 s, until).
+double drift(const Run& r, double until) {
+  const Sample* at_stop = nullptr;
+  double worst = 0.0;
+  for (const Sample& s : r.samples) {
+    if (s.t < 30.0 - 1e-9 || s.t > until) continue;
+    if (!at_stop) at_stop = &s;
+    for (int k = 0; k < 2 * s.order; ++k) {
+      worst = std::max(worst, std::abs(s.theta[k] - at_stop->theta[k]) / std::abs(at_stop->theta[k]));
+    }
+  }
+  return worst;
+}
+
+}  // namespace
+
+TEST_CASE("at 1 kHz the controller's amplified sensor noise is not excitation: the estimates hold after the PRBS") {
+  // Before, the adaptive law turned 10 urad of noise into 0.66 V rms of input increments, above
+  // the threshold (a third of the 0.5 V PRBS): 2375 updates in the 2.4 s after the PRBS
+  // stopped moved a2 by 68 %. The noise floor is measured once the PRBS is off.
+  for (int seed = 1; seed <= 4; ++seed) {
+    for (double noise : {1e-5, 5e-5}) {
+      CAPTURE(seed);
+      CAPTURE(noise);
+      const Run r = run(long_run_cut(seed, noise));
+      REQUIRE(r.summary.adaptive_at);
+      CHECK(*r.summary.adaptive_at < 30.0);
+      const double held = drift(r, 120.0);
+      MESSAGE("seed " << seed << ", noise " << noise << ": estimates moved " << 100.0 * held << " % over 90 s");
+      CHECK(held < 0.05);
+      REQUIRE(r.summary.steps.size() == 2);
+      CHECK(r.summary.steps[1].settling_time.value_or(INFINITY) < 2.0);  // the step at 120 s, as designed (1.1 s)
+      CHECK(r.summary.steps[1].overshoot_pct < 2.0);
+      // The floor is what the input increments are with the PRBS off: their rms over 60-90 s.
+      double sum = 0.0, floor_at_90 = 0.0;
+      int count = 0;
+      for (std::size_t n = 2; n < r.samples.size(); ++n) {
+        const Sample& s = r.samples[n];
+        if (s.t < 60.0 || s.t >= 90.0) continue;
+        const double du = r.samples[n - 1].u - r.samples[n - 2].u;
+        sum += du * du;
+        ++count;
+        floor_at_90 = s.excitation_floor;
+      }
+      const double rms = std::sqrt(sum / count);
+      CHECK(floor_at_90 <= 1.05 * rms);  // the least of eight 0.5 s blocks: at most the mean
+      CHECK(floor_at_90 >= 0.8 * rms);
+    }
+  }
+  // Without it (excitation_over_noise 0), the first reproducer's drift comes back.
+  const Run without = run(long_run_cut(3, 1e-5, R"(,"excitation_over_noise":0)"));
+  CHECK(drift(without, 120.0) > 0.5);
+}
