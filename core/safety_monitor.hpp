@@ -4,6 +4,9 @@
 // One implementation for the server's real-time thread and the headless runner, so that
 // `selftune run` faults where `selftune serve` would.
 
+#include <Eigen/Core>
+#include <Eigen/LU>
+
 #include <algorithm>
 #include <cmath>
 #include <cstdint>
@@ -46,6 +49,7 @@ class SafetyMonitor {
   /// the loop was in fault already: the first reason is kept). Real-time safe.
   FaultReason check_reading(double y, const SafetyConfig& config) {
     y_ = y;
+    track_reading_noise(y);
     if (!std::isfinite(y)) return enter(FaultReason::sensor_read);
     FaultReason entered = FaultReason::none;
     if (y < config.position_min || y > config.position_max) entered = enter(FaultReason::soft_limit);
@@ -95,7 +99,6 @@ class SafetyMonitor {
   void clear() {
     reason_ = FaultReason::none;
     stuck_samples_ = 0;
-    runaway_segments_ = 0;
     runaway_samples_ = 0;
     last_y_ = NAN;
   }
@@ -118,55 +121,81 @@ class SafetyMonitor {
     return reason;
   }
 
-  /// The runaway check (docs/algorithms.md section 8). The window runaway_after is cut into
-  /// three segments; at the end of each, the mean |r - y| of the last three must rise, and rise
-  /// more in the later segment than in the earlier by three standard deviations of the
-  /// difference: the motor moves away at a speed that does not fall. Under a saturated output of
-  /// the right sign the motor decelerates, so a braking overshoot does not pass; a reversed
-  /// plant accelerates towards its top speed from below and does. The noise comes from the
-  /// run's third differences of the error, which a constant acceleration does not reach.
+  /// The runaway check (docs/algorithms.md section 8): over the run of saturated samples (one
+  /// output sign, one setpoint, r - y of one sign), the least-squares parabola
+  /// |r - y| = c0 + c1 t + c2 t^2. It faults when the run has lasted runaway_after (and
+  /// kRunawayMinSamples), c2 > 0 by kRunawayConfidence standard errors (the motor accelerates
+  /// away), the fit rose by more than kRunawayGrowth and is still rising. Under a saturated
+  /// output of the right sign the motor decelerates, c2 < 0, however slowly; a reversed plant, a
+  /// wrong-sign controller or an overpowering load accelerates it, and the evidence grows with
+  /// the run, so a slow plant is caught later rather than never. The noise is the run's third
+  /// differences of |r - y| (which a constant acceleration does not reach), variance 20 s^2.
   bool check_runaway(const Sample& s, double runaway_after) {
     const double error = s.r - y_;
     const int u_sign = s.u > 0.0 ? 1 : -1;
     const int error_sign = error > 0.0 ? 1 : -1;
     const bool usable = s.saturated && s.u != 0.0 && error != 0.0;
-    const bool continues =
-        usable && u_sign == runaway_u_sign_ && error_sign == runaway_error_sign_ && s.r == runaway_r_;
+    const bool continues = usable && runaway_samples_ > 0 && u_sign == runaway_u_sign_ &&
+                           error_sign == runaway_error_sign_ && s.r == runaway_r_;
     if (!continues) {
-      runaway_segments_ = runaway_samples_ = runaway_run_samples_ = 0;
-      runaway_sum_ = runaway_third_differences_ = 0.0;
+      runaway_samples_ = 0;
+      runaway_sums_.setZero();
+      runaway_moments_.setZero();
+      runaway_third_differences_ = 0.0;
     }
     if (!usable) return false;
     runaway_u_sign_ = u_sign;
     runaway_error_sign_ = error_sign;
     runaway_r_ = s.r;
     const double size = std::abs(error);
-    if (runaway_run_samples_ >= 3) {
+    if (runaway_samples_ >= 3) {
       const double third = size - 3.0 * runaway_last_[2] + 3.0 * runaway_last_[1] - runaway_last_[0];
       runaway_third_differences_ += third * third;
     }
     runaway_last_[0] = runaway_last_[1];
     runaway_last_[1] = runaway_last_[2];
     runaway_last_[2] = size;
-    ++runaway_run_samples_;
-    runaway_sum_ += size;
-    const auto segment = std::max<std::int64_t>(1, std::llround(runaway_after / (3.0 * period_s_)));
-    if (++runaway_samples_ < segment) return false;
-    runaway_means_[0] = runaway_means_[1];
-    runaway_means_[1] = runaway_means_[2];
-    runaway_means_[2] = runaway_sum_ / static_cast<double>(segment);
-    runaway_samples_ = 0;
-    runaway_sum_ = 0.0;
-    if (++runaway_segments_ < 3) return false;
-    // A third difference of white noise of variance s^2 has variance 20 s^2; the means' second
-    // difference has 6 s^2 / segment.
-    const double noise_variance =
-        runaway_third_differences_ / (20.0 * static_cast<double>(std::max<std::int64_t>(1, runaway_run_samples_ - 3)));
-    const double margin = 3.0 * std::sqrt(6.0 * noise_variance / static_cast<double>(segment));
-    const double earlier = runaway_means_[1] - runaway_means_[0];
-    const double later = runaway_means_[2] - runaway_means_[1];
-    return earlier > 0.0 && later >= earlier + margin && later + earlier > SafetyConfig::kRunawayGrowth;
+    // Time in units of runaway_after from the run's start keeps the normal equations scaled.
+    const double t = static_cast<double>(runaway_samples_) * period_s_ / runaway_after;
+    const Eigen::Vector3d x(1.0, t, t * t);
+    runaway_moments_ += x * x.transpose();
+    runaway_sums_ += x * size;
+    ++runaway_samples_;
+    if (runaway_samples_ < kRunawayMinSamples || t < 1.0 || readings_ < kRunawayMinReadings) return false;
+    const Eigen::Matrix3d inverse = runaway_moments_.inverse();
+    const Eigen::Vector3d c = inverse * runaway_sums_;
+    // The run's own estimate, or the reading's over a longer past if larger: a few samples'
+    // third differences can come out far below the truth.
+    const double noise_variance = std::max(
+        runaway_third_differences_ / (20.0 * static_cast<double>(runaway_samples_ - 3)), reading_noise_variance_);
+    const double c2_error = std::sqrt(noise_variance * inverse(2, 2));
+    const bool accelerating = c(2) > kRunawayConfidence * c2_error;
+    const bool rising = c(1) + 2.0 * c(2) * t > 0.0;
+    const bool grew = c(1) * t + c(2) * t * t > SafetyConfig::kRunawayGrowth;
+    return accelerating && rising && grew;
   }
+
+  /// The reading's noise variance from third differences, averaged over about 2 s (at least
+  /// 50 samples): for the runaway check, whose run may be short.
+  void track_reading_noise(double y) {
+    if (!std::isfinite(y)) return;
+    if (readings_ >= 3) {
+      const double third = y - 3.0 * readings_last_[2] + 3.0 * readings_last_[1] - readings_last_[0];
+      // A plain mean until the window is full, so the start is not taken for silence.
+      const double window = std::min(static_cast<double>(readings_ - 2), std::max(50.0, 2.0 / period_s_));
+      reading_noise_variance_ += (third * third / 20.0 - reading_noise_variance_) / window;
+    }
+    readings_last_[0] = readings_last_[1];
+    readings_last_[1] = readings_last_[2];
+    readings_last_[2] = y;
+    ++readings_;
+  }
+
+  static constexpr std::int64_t kRunawayMinSamples = 12;
+  /// Readings before the noise estimate is trusted: below ~50 third differences it can come
+  /// out at half the truth, and a 5-error test then passes noise.
+  static constexpr std::int64_t kRunawayMinReadings = 50;
+  static constexpr double kRunawayConfidence = 5.0;
 
   double period_s_;
   FaultReason reason_ = FaultReason::none;
@@ -174,13 +203,14 @@ class SafetyMonitor {
   double last_y_ = NAN;  ///< the last good reading, for the jump and stuck checks
   std::int64_t stuck_samples_ = 0;
   // The runaway check's run of saturated samples of one output sign, error sign and setpoint.
-  std::int64_t runaway_segments_ = 0;  ///< whole segments in the run
-  std::int64_t runaway_samples_ = 0;   ///< samples in the current segment
-  std::int64_t runaway_run_samples_ = 0;  ///< samples in the run
-  double runaway_sum_ = 0.0;           ///< sum of |r - y| over the segment's, rad
+  std::int64_t runaway_samples_ = 0;
+  Eigen::Matrix3d runaway_moments_ = Eigen::Matrix3d::Zero();  ///< sum of x x', x = (1, t, t^2)
+  Eigen::Vector3d runaway_sums_ = Eigen::Vector3d::Zero();     ///< sum of x |r - y|
   double runaway_last_[3] = {0.0, 0.0, 0.0};  ///< the run's last three |r - y|, oldest first, rad
   double runaway_third_differences_ = 0.0;    ///< sum of squared third differences of |r - y|, rad^2
-  double runaway_means_[3] = {0.0, 0.0, 0.0};  ///< mean |r - y| of the last three segments, oldest first
+  double readings_last_[3] = {0.0, 0.0, 0.0};
+  std::int64_t readings_ = 0;
+  double reading_noise_variance_ = 0.0;
   int runaway_u_sign_ = 0;
   int runaway_error_sign_ = 0;
   double runaway_r_ = 0.0;

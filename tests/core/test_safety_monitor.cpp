@@ -196,6 +196,12 @@ TEST_CASE("runaway: the motor accelerates away for runaway_after under a saturat
   // Runs y(n) with the output saturated at u(n) (r = r(n)); the sample that faulted, -1 if none.
   const auto run = [&](SafetyMonitor& monitor, int samples, const auto& y, const auto& u, const auto& r,
                        const auto& saturated) {
+    // A second of regulation at y(0) first: the check trusts no noise estimate of fewer than
+    // 50 readings.
+    for (int n = 0; n < 100; ++n) {
+      monitor.check_reading(y(0), config);
+      monitor.check_output(output(r(0), 0.0, false), config);
+    }
     for (int n = 0; n < samples; ++n) {
       monitor.check_reading(y(n), config);
       if (monitor.check_output(output(r(n), u(n), saturated(n)), config)) return n;
@@ -207,22 +213,24 @@ TEST_CASE("runaway: the motor accelerates away for runaway_after under a saturat
   const auto plus_10 = [](int) { return 10.0; };
 
   // Accelerating from rest, y = -t^2, with +10 V: the error is 0 at n = 0 (no direction), so
-  // the segments are samples 1-10, 11-20 and 21-30 with mean errors 0.00385, 0.02485 and
-  // 0.06585 rad: rising, faster in the later one, 0.062 rad in all. It faults on sample 30.
+  // the run starts at n = 1 and has lasted runaway_after (30 samples) at n = 31. The parabola
+  // through |r - y| = (0.01 n)^2 is exact there: c2 = 0.09 rad per window squared, no noise,
+  // 0.09 rad of growth. It faults on sample 31.
   const auto accelerating = [&](int n) { return -std::pow(n * kFast, 2); };
   SafetyMonitor reversed(kFast);
-  CHECK(run(reversed, 100, accelerating, plus_10, at_zero, always) == 30);
+  CHECK(run(reversed, 100, accelerating, plus_10, at_zero, always) == 31);
   CHECK(reversed.reason() == FaultReason::runaway);
   // The output's sign does not matter: a controller pushing away (wrong sign) runs away too.
   SafetyMonitor pushing_away(kFast);
-  CHECK(run(pushing_away, 100, accelerating, [](int) { return -10.0; }, at_zero, always) == 30);
+  CHECK(run(pushing_away, 100, accelerating, [](int) { return -10.0; }, at_zero, always) == 31);
   // Towards a top speed from below, as any motor does that a load or a reversal drives away.
   SafetyMonitor overpowered(kFast);
   const auto towards_top_speed = [&](int n) { return -2.0 * (n * kFast - 0.1 * (1.0 - std::exp(-n * kFast / 0.1))); };
-  CHECK(run(overpowered, 100, towards_top_speed, plus_10, at_zero, always) == 30);
+  CHECK(run(overpowered, 100, towards_top_speed, plus_10, at_zero, always) == 31);
 
   // Braking from 2 rad/s at 4 rad/s^2 (an overshoot the saturated output stops in 0.5 s,
-  // 0.5 rad out) never faults, also with 10 mrad of sensor noise, on every one of 200 seeds.
+  // 0.5 rad out) never faults, also with 10 mrad of sensor noise, on every one of 200 seeds
+  // (the run is judged on every sample from 0.3 s on: 5 standard errors, not 3).
   const auto braking = [&](int n) {
     const double t = std::min(n * kFast, 0.5);
     return 2.0 * t - 2.0 * t * t;
@@ -247,10 +255,41 @@ TEST_CASE("runaway: the motor accelerates away for runaway_after under a saturat
   CHECK(run(speeding_up, 100, [&](int n) { return braking(50 - std::min(n, 50)) - 0.5; },
             [](int) { return -10.0; }, at_zero, always) >= 0);
 
+  // Slow plants under noise (found by an adversarial session): at Ts = 0.1 s and 20 mrad, a
+  // motor braking gently for 20 s never faults on any of 200 seeds, and one accelerating away
+  // as gently (0.02 rad/s^2) faults on every seed, later than a fast one but within 20 s.
+  SafetyConfig slow_config = config;
+  slow_config.runaway_after = 0.25;
+  int braking_faults = 0, accelerating_caught = 0;
+  for (unsigned seed = 1; seed <= 200; ++seed) {
+    std::mt19937 generator(seed);
+    std::normal_distribution<double> noise(0.0, 0.02);
+    SafetyMonitor braking_slowly(0.1), speeding_slowly(0.1);
+    bool braked = false, caught = false;
+    for (int n = 0; n < 60; ++n) {  // regulation at rest first, as in run()
+      braking_slowly.check_reading(noise(generator), slow_config);
+      braking_slowly.check_output(output(0.0, 0.0, false), slow_config);
+      speeding_slowly.check_reading(-0.1 + noise(generator), slow_config);
+      speeding_slowly.check_output(output(0.0, 0.0, false), slow_config);
+    }
+    for (int n = 0; n < 200; ++n) {
+      const double t = 0.1 * n;
+      const double away = 0.5 * t - 0.0125 * t * t;  // 0.5 rad/s, stopping at 20 s
+      braking_slowly.check_reading(-away + noise(generator), slow_config);
+      braked = braked || braking_slowly.check_output(output(0.0, 10.0, true), slow_config);
+      speeding_slowly.check_reading(-(0.1 + 0.01 * t * t) + noise(generator), slow_config);
+      caught = caught || speeding_slowly.check_output(output(0.0, 10.0, true), slow_config);
+    }
+    braking_faults += braked;
+    accelerating_caught += caught;
+  }
+  CHECK(braking_faults == 0);
+  CHECK(accelerating_caught == 200);
+
   // Creeping at 0.01 rad/s (a stall against a load): growth 0.003 rad over the window, not one.
   SafetyMonitor creeping(kFast);
   CHECK(run(creeping, 200, [&](int n) { return -0.01 * n * kFast; }, plus_10, at_zero, always) == -1);
-  // An unsaturated sample every 25 (fewer than three segments apart) starts it again each time.
+  // An unsaturated sample every 25 (runaway_after is 30) starts it again each time.
   SafetyMonitor interrupted(kFast);
   CHECK(run(interrupted, 200, accelerating, plus_10, at_zero, [](int n) { return n % 25 != 24; }) == -1);
   // So does a new setpoint, or an output that changes sign.

@@ -82,7 +82,7 @@ TEST_CASE("a plant that runs away from settings of the other gain sign is a runa
     if (s.t >= r.summary.fault->t - 1e-9) CHECK(s.u == 0.0);
   }
   MESSAGE("largest |y| " << largest << " rad");
-  CHECK(largest < 50.0);  // against 2164 rad; the motor turns at up to 90 rad/s at 10 V
+  CHECK(largest < 100.0);  // against 2164 rad: 51 rad at the fault, 70 coasting; 90 rad/s at 10 V
   // The same with 10 mrad of sensor noise, at 1 ms, 50 ms and 0.1 s: a runaway every time.
   for (const char* sample_time : {"0.001", "0.05", "0.1"}) {
     for (int seed = 1; seed <= 3; ++seed) {
@@ -199,4 +199,44 @@ TEST_CASE("at 1 kHz the controller's amplified sensor noise is not excitation: t
   // Without it (excitation_over_noise 0), the first reproducer's drift comes back.
   const Run without = run(long_run_cut(3, 1e-5, R"(,"excitation_over_noise":0)"));
   CHECK(drift(without, 120.0) > 0.5);
+}
+
+TEST_CASE("slow plants under noise: a braking overshoot is not a runaway, a slow runaway is one (adversarial session)") {
+  // Healthy loops the segment rule faulted: a tenfold or hundredfold inertia, 1-2 V, braking.
+  for (const char* healthy :
+       {R"({"duration":30,"sample_time":0.1,"mode":"pd","voltage_limit":1,"pd":{"kp":5,"kd":2.5},
+           "plant":{"motor":{"Jm":0.019},"noise_std":0.02,"seed":SEED},"events":[{"t":0,"setpoint":10}]})",
+        R"({"duration":40,"sample_time":0.1,"mode":"pd","voltage_limit":1,
+           "plant":{"motor":{"Jm":0.19},"noise_std":0.01,"seed":SEED},"events":[{"t":0,"setpoint":20}]})",
+        R"({"duration":60,"sample_time":0.01,"mode":"pd","voltage_limit":2,
+           "plant":{"motor":{"Jm":0.19},"noise_std":0.005,"seed":SEED},
+           "events":[{"t":0,"setpoint":20},{"t":30,"setpoint":-20}]})"}) {
+    for (int seed = 1; seed <= 5; ++seed) {
+      const std::string form = healthy;
+      const auto at = form.find("SEED");
+      const std::string document = form.substr(0, at) + std::to_string(seed) + form.substr(at + 4);
+      CAPTURE(document);
+      CHECK_FALSE(run(document).summary.fault);
+    }
+  }
+  // Runaways the segment rule missed: a wrong-sign PD on a hundredfold inertia at 1 V, and a
+  // load beyond the torque of 1 V on it.
+  for (const char* runaway :
+       {R"({"duration":60,"sample_time":0.1,"mode":"pd","voltage_limit":1,"supervisor":{"gain_sign":-1},
+           "pd":{"kp":-0.5,"kd":-2.5},"plant":{"motor":{"Jm":0.19},"noise_std":0.02,"seed":SEED},
+           "events":[{"t":0,"setpoint":1}]})",
+        R"({"duration":60,"sample_time":0.01,"mode":"pd","voltage_limit":1,
+           "plant":{"motor":{"Jm":0.19},"noise_std":0.01,"seed":SEED},
+           "events":[{"t":0,"setpoint":1},{"t":5,"plant":{"load_torque":0.1111}}]})"}) {
+    for (int seed = 1; seed <= 5; ++seed) {
+      const std::string form = runaway;
+      const auto at = form.find("SEED");
+      const std::string document = form.substr(0, at) + std::to_string(seed) + form.substr(at + 4);
+      CAPTURE(document);
+      const Run r = run(document);
+      REQUIRE(r.summary.fault);
+      CHECK(r.summary.fault->reason == "runaway");
+      CHECK(r.summary.fault->t < 20.0);
+    }
+  }
 }
