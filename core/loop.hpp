@@ -16,6 +16,7 @@
 #include "core/pd.hpp"
 #include "core/pole_placement.hpp"
 #include "core/prbs.hpp"
+#include "core/response_monitor.hpp"
 #include "core/sample.hpp"
 #include "core/settings.hpp"
 #include "core/supervisor.hpp"
@@ -44,7 +45,7 @@ class SelfTuningLoop {
   using Vector = Eigen::Matrix<double, kParams, 1>;
 
   /// `settings` must have passed validate() and have estimator.order == N.
-  explicit SelfTuningLoop(const LoopSettings& settings) : settings_(settings) {
+  explicit SelfTuningLoop(const LoopSettings& settings) : settings_(settings), monitor_(settings.sample_time) {
     r_past_.fill(settings.setpoint);  // a setpoint held since before the start: no step at n = 0
     erls_.configure(settings, theta0());
     prbs_.configure(settings.prbs.config);
@@ -88,6 +89,7 @@ class SelfTuningLoop {
     erls_.retune(next, theta0());
     pd_.set_config(next.pd);
     if (next.identification && !previous.identification) low_excitation_count_ = 0;
+    if (next.mode != previous.mode) supervisor_.clear_fallback();
     if (command.reset_estimator) reset_estimator();
     return true;
   }
@@ -106,7 +108,8 @@ class SelfTuningLoop {
     s.order = N;
     s.held = hold_off;
     const bool y_ok = std::isfinite(y);
-    const bool identify = settings_.identification && y_ok && !hold_off;
+    follow_reidentification();
+    const bool identify = (settings_.identification || supervisor_.reidentifying()) && y_ok && !hold_off;
 
     track_prbs_response(y, prbs_past_);
     identify_sample(y, identify, s);
@@ -147,7 +150,7 @@ class SelfTuningLoop {
     }
     held_u_friction_ = u_friction;
     const double limit = settings_.voltage_limit;
-    const double prbs = (settings_.prbs.enabled && active != ActiveController::off) ? prbs_.next() : 0.0;
+    const double prbs = (prbs_enabled() && active != ActiveController::off) ? prbs_.next() : 0.0;
     double u = u_c + u_friction + prbs;
     if (!std::isfinite(u)) u = 0.0;  // never let a NaN reach the motor
     s.saturated = std::abs(u) > limit;
@@ -159,6 +162,14 @@ class SelfTuningLoop {
     s.prbs = prbs;
     s.u_friction = u_friction;
     s.holding = holding_;
+    // Does the adaptive loop still behave like its design? If not, the PD from the next sample.
+    // Not judged while the PRBS moves the motor: that is no step response.
+    const MonitorVerdict found = monitor_.check(s.r, y, active == ActiveController::adaptive && !prbs_enabled(),
+                                                settings_.pole_placement.zeta, settings_.pole_placement.wn,
+                                                settings_.supervisor.oscillation_band);
+    supervisor_.model_mismatch(found, settings_.mode, settings_.supervisor);
+    s.fallback = supervisor_.fallback();
+    s.reidentifying = supervisor_.reidentifying();
     prbs_past_ = prbs;
 
     shift(y_past_, y_ok ? y : y_past_[0]);
@@ -255,7 +266,7 @@ class SelfTuningLoop {
     }
     const bool same_setpoint = settings_.setpoint == hold_setpoint_;
     const bool allowed = pp.hold_band > 0.0 && y_ok && active == ActiveController::adaptive &&
-                         !settings_.prbs.enabled && same_setpoint;
+                         !prbs_enabled() && same_setpoint;
     hold_setpoint_ = settings_.setpoint;
     if (!allowed) {
       holding_ = false;
@@ -306,7 +317,7 @@ class SelfTuningLoop {
   /// lasts the whole history. Starts again when the PRBS is switched off or the active
   /// controller changes, the two things that change what noise does to u.
   void track_noise_floor(double du) {
-    const bool prbs_on = settings_.prbs.enabled;
+    const bool prbs_on = prbs_enabled();
     const ActiveController active = supervisor_.active();
     if (prbs_on != floor_prbs_on_ || active != floor_active_) {
       floor_prbs_on_ = prbs_on;
@@ -360,7 +371,7 @@ class SelfTuningLoop {
     s.excitation = std::sqrt(excitation_ms_);
     track_noise_floor(du);
     // With the PRBS on its amplitude sets the threshold: the floor is for regulation without it.
-    s.excitation_floor = settings_.prbs.enabled ? 0.0 : std::sqrt(noise_floor_ms());
+    s.excitation_floor = prbs_enabled() ? 0.0 : std::sqrt(noise_floor_ms());
     // The output's response (EstimatorSettings::freeze_on_no_response): the average of
     // 2 dy(n) dy(n-1) / (dy(n)^2 + dy(n-1)^2), each sample's term scale-free, so a large motion
     // is forgotten within the window once it stops.
@@ -404,9 +415,28 @@ class SelfTuningLoop {
     }
   }
 
+  /// The PRBS runs: the settings', or auto's own while it identifies again after a fall-back.
+  [[nodiscard]] bool prbs_enabled() const { return settings_.prbs.enabled || supervisor_.reidentifying(); }
+
+  /// What apply() does when the settings switch the PRBS and identification, for auto's own
+  /// identification after a fall-back (Supervisor::model_mismatch) starting and ending.
+  void follow_reidentification() {
+    const bool now = supervisor_.reidentifying();
+    if (now == reidentifying_before_) return;
+    reidentifying_before_ = now;
+    if (settings_.prbs.enabled) return;  // the settings' PRBS runs either way
+    if (now) {
+      prbs_.restart();
+      reset_response_window();
+      if (!settings_.identification) low_excitation_count_ = 0;
+    } else {
+      prbs_response_measured_ = false;
+    }
+  }
+
   /// "amplitude": "auto" is raising the amplitude and the output has not responded yet.
   [[nodiscard]] bool awaiting_prbs_response() const {
-    return settings_.prbs.enabled && settings_.prbs.auto_amplitude && !prbs_responding_;
+    return prbs_enabled() && settings_.prbs.auto_amplitude && !prbs_responding_;
   }
 
   void reset_response_window() {
@@ -421,7 +451,7 @@ class SelfTuningLoop {
   /// that moves follows the PRBS through its mechanical lag; sensor noise does not. A window
   /// without response raises the amplitude a step.
   void track_prbs_response(double y, double prbs_before) {
-    if (!settings_.prbs.enabled || prbs_before == 0.0 || !std::isfinite(y)) return;
+    if (!prbs_enabled() || prbs_before == 0.0 || !std::isfinite(y)) return;
     const double dy = y - y_past_[0];
     response_sum_xy_ += prbs_before > 0.0 ? dy : -dy;
     response_sum_yy_ += dy * dy;
@@ -527,6 +557,8 @@ class SelfTuningLoop {
   bool prbs_response_measured_ = false;  ///< prbs_correlation_ is of the PRBS running now
 
   double excitation_ms_ = 0.0;
+  ResponseMonitor monitor_;
+  bool reidentifying_before_ = false;
   // The excitation measure's noise floor (track_noise_floor).
   static constexpr std::int64_t kNoiseFloorBlocks = 8;
   std::array<double, kNoiseFloorBlocks> floor_block_means_{};

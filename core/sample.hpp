@@ -31,6 +31,16 @@ enum class DesignVerdict : std::uint8_t {
 
 const char* to_string(DesignVerdict verdict);
 
+/// The performance monitor's finding (docs/algorithms.md section 8): the running adaptive loop
+/// no longer behaves like its design, so the model is wrong. Anything but `ok` falls back to the PD.
+enum class MonitorVerdict : std::uint8_t {
+  ok = 0,
+  overshoot,    ///< a step overshot far beyond the designed overshoot
+  oscillation,  ///< the error oscillates without dying out
+};
+
+const char* to_string(MonitorVerdict verdict);
+
 /// One sample. Plain data (trivially copyable) so it can cross threads through a ring.
 struct Sample {
   std::int64_t n = 0;  ///< sample index
@@ -63,6 +73,10 @@ struct Sample {
   bool commissioning = false;  ///< the output came from the commissioning check, not a controller
   double p_trace = 0.0;        ///< trace of the ERLS covariance
   double excitation = 0.0;     ///< RMS of the regressor's input increment (iv: its instrument's), V
+  /// Why the supervisor fell back from the adaptive controller and has not handed back yet
+  /// (ok: it has not); `reidentifying` while auto identifies again on its own because of it.
+  MonitorVerdict fallback = MonitorVerdict::ok;
+  bool reidentifying = false;
   double excitation_floor = 0.0;  ///< its noise floor with the PRBS off (estimator.excitation_over_noise), V
   /// How consecutive increments of the output agree, averaged (EstimatorSettings): about +1
   /// while the output moves, -0.27 when it carries white sensor noise only, -1 when it does not

@@ -57,6 +57,15 @@ const char* to_string(DesignVerdict verdict) {
   return "?";
 }
 
+const char* to_string(MonitorVerdict verdict) {
+  switch (verdict) {
+    case MonitorVerdict::ok: return "ok";
+    case MonitorVerdict::overshoot: return "overshoot";
+    case MonitorVerdict::oscillation: return "oscillation";
+  }
+  return "?";
+}
+
 std::optional<Mode> mode_from_string(const std::string& text) {
   for (Mode m : {Mode::off, Mode::pd, Mode::adaptive, Mode::automatic}) {
     if (text == to_string(m)) return m;
@@ -157,6 +166,7 @@ std::optional<ValidationError> LoopSettings::validate() const {
   if (auto e = check_range("supervisor.converge_tolerance", supervisor.converge_tolerance, 0.0, 1.0, false, true)) {
     return e;
   }
+  if (auto e = check_range("supervisor.oscillation_band", supervisor.oscillation_band, 0.0, 1e3, true, true)) return e;
   if (auto e = check_range("supervisor.converge_max_std", supervisor.converge_max_std, 0.0, 1e3, true, true)) return e;
   if (auto e = check_range("safety.position_min", safety.position_min, -1e4, 1e4, true, true)) return e;
   if (auto e = check_range("safety.position_max", safety.position_max, -1e4, 1e4, true, true)) return e;

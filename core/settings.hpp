@@ -138,6 +138,15 @@ struct SupervisorConfig {
   /// Converged also requires every estimate's standard deviation (docs/algorithms.md section 3.2)
   /// below this fraction of the largest magnitude of its part (a or b). 0: not required.
   double converge_max_std = 0.0;
+  /// The performance monitor (docs/algorithms.md section 8): errors within this band, rad (at
+  /// least 4 times the reading's noise), are neither overshoot nor oscillation. 0 turns the
+  /// monitor off. A step that overshoots by more than the designed overshoot plus a quarter of
+  /// the step, or an oscillation that does not die out, falls back to the PD.
+  double oscillation_band = 0.02;
+  /// In auto, after such a fall-back, identify again with the PRBS on (at the settings'
+  /// amplitude) until converged, then hand back; false: stay on the PD until identification
+  /// converges through the settings.
+  bool reidentify = true;
 };
 
 /// Limits the server checks every sample; crossing one is a fault (0 V until cleared).

@@ -104,7 +104,11 @@ class Supervisor {
       for (int k = 0; k < kParams; ++k) steady = steady && deviation(k) < max_std * (k < N ? a_scale : b_scale);
     }
     converge_good_windows_ = steady ? converge_good_windows_ + 1 : 0;
-    if (converge_good_windows_ >= 2) converged_ = true;
+    if (converge_good_windows_ >= 2) {
+      converged_ = true;
+      fallback_ = MonitorVerdict::ok;  // a model of the plant as it is now: hand back
+      reidentifying_ = false;
+    }
     snapshot_ = theta;
   }
 
@@ -123,9 +127,13 @@ class Supervisor {
     switch (hold_off ? Mode::off : mode) {
       case Mode::off: active = ActiveController::off; break;
       case Mode::pd: active = ActiveController::pd; break;
-      case Mode::adaptive: active = have_controller_ ? ActiveController::adaptive : ActiveController::pd; break;
+      case Mode::adaptive:
+        active = have_controller_ && fallback_ == MonitorVerdict::ok ? ActiveController::adaptive
+                                                                     : ActiveController::pd;
+        break;
       case Mode::automatic:
-        active = (converged_ && valid_) ? ActiveController::adaptive : ActiveController::pd;
+        active = (converged_ && valid_ && fallback_ == MonitorVerdict::ok) ? ActiveController::adaptive
+                                                                           : ActiveController::pd;
         break;
     }
     if (active == ActiveController::pd && active_ == ActiveController::adaptive) {
@@ -135,6 +143,26 @@ class Supervisor {
     }
     active_ = active;
     return active;
+  }
+
+  /// The performance monitor found the running adaptive loop unlike its design (`why`): the
+  /// model is wrong. Falls back to the PD until identification converges again; in auto with
+  /// config.reidentify, the loop identifies again on its own meanwhile (reidentifying()).
+  /// The convergence so far is history. Nothing when already fallen back.
+  void model_mismatch(MonitorVerdict why, Mode mode, const SupervisorConfig& config) {
+    if (why == MonitorVerdict::ok || fallback_ != MonitorVerdict::ok) return;
+    fallback_ = why;
+    reidentifying_ = mode == Mode::automatic && config.reidentify;
+    converged_ = false;
+    converge_count_ = 0;
+    converge_good_windows_ = 0;
+  }
+
+  /// The user chose a mode: a fall-back is over (in adaptive with identification off nothing
+  /// else would end it).
+  void clear_fallback() {
+    fallback_ = MonitorVerdict::ok;
+    reidentifying_ = false;
   }
 
   /// The estimator went back to theta0 (`theta`): identification has to converge again. The
@@ -155,6 +183,10 @@ class Supervisor {
   /// Identification confirms the plant's gain sign is the opposite of the settings' (observe_update).
   [[nodiscard]] bool plant_sign_contradicted() const { return sign_contradicted_; }
   [[nodiscard]] ActiveController active() const { return active_; }
+  /// Why the adaptive controller was left (model_mismatch), ok when it was not.
+  [[nodiscard]] MonitorVerdict fallback() const { return fallback_; }
+  /// Auto is identifying again, PRBS on, after a fall-back (model_mismatch).
+  [[nodiscard]] bool reidentifying() const { return reidentifying_; }
   /// Consecutive steady windows so far.
   [[nodiscard]] int steady_windows() const { return converge_good_windows_; }
 
@@ -186,6 +218,9 @@ class Supervisor {
   int sign_samples_needed_ = 0;   ///< two convergence windows, as of the last update
   double sign_gain_ = 0.0;        ///< B(1) at the last update
   bool sign_contradicted_ = false;
+
+  MonitorVerdict fallback_ = MonitorVerdict::ok;
+  bool reidentifying_ = false;
 
   bool converged_ = false;
   int converge_count_ = 0;

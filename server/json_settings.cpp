@@ -267,7 +267,9 @@ void read_supervisor(const json& j, SupervisorConfig& s, const std::string& pref
               {{"gain_sign", int_into(s.gain_sign)},
                {"converge_window", int_into(s.converge_window)},
                {"converge_tolerance", number_into(s.converge_tolerance)},
-               {"converge_max_std", number_into(s.converge_max_std)}});
+               {"converge_max_std", number_into(s.converge_max_std)},
+               {"oscillation_band", number_into(s.oscillation_band)},
+               {"reidentify", bool_into(s.reidentify)}});
 }
 
 Setter mode_into(Mode& target) {
@@ -655,7 +657,9 @@ json to_json(const LoopSettings& s) {
        {{"gain_sign", s.supervisor.gain_sign},
         {"converge_window", s.supervisor.converge_window},
         {"converge_tolerance", s.supervisor.converge_tolerance},
-        {"converge_max_std", s.supervisor.converge_max_std}}},
+        {"converge_max_std", s.supervisor.converge_max_std},
+        {"oscillation_band", s.supervisor.oscillation_band},
+        {"reidentify", s.supervisor.reidentify}}},
       {"safety",
        {{"position_min", s.safety.position_min},
         {"position_max", s.safety.position_max},

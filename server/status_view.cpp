@@ -207,6 +207,8 @@ json state_json(const StateInputs& in) {
                    {"converged", s.converged},
                    {"estimate_valid", s.estimate_valid},
                    {"design", to_string(s.design)},
+                   {"fallback", to_string(s.fallback)},
+                   {"reidentifying", s.reidentifying},
                    {"saturated", s.saturated},
                    {"p_trace", json_number(s.p_trace)},
                    {"excitation", json_number(s.excitation)},

@@ -240,3 +240,105 @@ TEST_CASE("slow plants under noise: a braking overshoot is not a runaway, a slow
     }
   }
 }
+
+namespace {
+
+/// Issue 14's second reproducer, in `mode`: identify, stop, the plant's inertia becomes
+/// `jm`, steps at 35 s and later. `extra` goes into the document's top level.
+std::string stale_model(const std::string& mode, double jm, const std::string& extra = "") {
+  const bool automatic = mode == "auto";
+  return R"({"duration":70,"mode":")" + std::string(automatic ? "auto" : "pd") +
+         R"(","pole_placement":{"zeta":0.9,"wn":4,"form":"2dof"},)" + extra +
+         R"("events":[{"t":0,"setpoint":1},{"t":5,"identification":true,"prbs":{"enabled":true}},
+          {"t":25,"identification":false,"prbs":{"enabled":false}},)" +
+         (automatic ? std::string() : std::string(R"({"t":26,"mode":"adaptive"},)")) +
+         R"({"t":30,"plant":{"Jm":)" + std::to_string(jm) + R"(}},{"t":35,"setpoint":2},{"t":50,"setpoint":0.5},
+          {"t":60,"setpoint":1.5}]})";
+}
+
+/// Sign changes of r - y beyond +-band over [from, to): a sustained oscillation has many.
+int crossings(const Run& r, double from, double to, double band = 0.05) {
+  int count = 0, side = 0;
+  for (const Sample& s : r.samples) {
+    if (s.t < from || s.t >= to) continue;
+    const double e = s.r - s.y;
+    const int now = e > band ? 1 : (e < -band ? -1 : 0);
+    if (now != 0 && now == -side) ++count;
+    if (now != 0) side = now;
+  }
+  return count;
+}
+
+}  // namespace
+
+TEST_CASE("a stale model is noticed: adaptive falls back to the PD, auto identifies again and hands back") {
+  // Before: Jm x10 after identification gave steps of 163 % and 278 % that never settled (a
+  // closed-loop pole at |z| = 1.0065), bounded only by saturation.
+  const Run adaptive = run(stale_model("adaptive", 0.019));
+  double fell_back_at = INFINITY;
+  for (const Sample& s : adaptive.samples) {
+    if (s.fallback != MonitorVerdict::ok && s.t < fell_back_at) fell_back_at = s.t;
+  }
+  MESSAGE("adaptive: fell back at " << fell_back_at << " s");
+  CHECK(fell_back_at > 35.0);
+  CHECK(fell_back_at < 37.0);  // the first overshoot, 1.3 s after the step
+  CHECK(adaptive.samples.back().fallback == MonitorVerdict::overshoot);
+  CHECK(adaptive.samples.back().active == ActiveController::pd);  // identification is off: the PD stays
+  CHECK_FALSE(adaptive.samples.back().reidentifying);
+  CHECK(crossings(adaptive, 40.0, 50.0) <= 3);  // the PD on the heavier motor: 36 % and settling
+  CHECK(std::abs(adaptive.samples.back().y - 1.5) < 0.05);
+  CHECK_FALSE(adaptive.summary.fault);
+
+  // Auto: the same, then identification with the PRBS on by itself, and the adaptive loop back
+  // with the new model, whose steps are as designed (1.1 s).
+  // (Jm x0.3 is not caught yet: its ringing at the Nyquist rate grows from below the band and
+  // is learnt as the reading's noise; docs/algorithms.md section 8.)
+  for (double jm : {0.019, 0.0095}) {  // x10, x5
+    CAPTURE(jm);
+    const Run automatic = run(stale_model("auto", jm));
+    double back_at = INFINITY, fell = INFINITY;
+    bool prbs_by_itself = false;
+    for (const Sample& s : automatic.samples) {
+      if (s.t > 35.0 && s.fallback != MonitorVerdict::ok && s.t < fell) fell = s.t;
+      prbs_by_itself = prbs_by_itself || (s.reidentifying && s.prbs != 0.0 && s.ident == IdentState::updating);
+      if (s.t > fell && s.fallback == MonitorVerdict::ok && s.active == ActiveController::adaptive && s.t < back_at) {
+        back_at = s.t;
+      }
+    }
+    MESSAGE("Jm " << jm << ": fell back at " << fell << " s, adaptive again at " << back_at << " s");
+    CHECK(fell < 40.0);
+    CHECK(prbs_by_itself);
+    CHECK(back_at < 50.0);
+    REQUIRE(automatic.summary.steps.size() == 4);
+    for (std::size_t i = 2; i < 4; ++i) {
+      CAPTURE(i);
+      CHECK(automatic.summary.steps[i].overshoot_pct < 5.0);
+      CHECK(automatic.summary.steps[i].settling_time.value_or(INFINITY) < 2.0);
+    }
+    CHECK(crossings(automatic, 50.0, 70.0) <= 2);
+    CHECK_FALSE(automatic.summary.fault);
+  }
+
+  // reidentify false: auto stays on the PD.
+  const Run manual = run(stale_model("auto", 0.019, R"("supervisor":{"reidentify":false},)"));
+  CHECK(manual.samples.back().fallback == MonitorVerdict::overshoot);
+  CHECK(manual.samples.back().active == ActiveController::pd);
+  // oscillation_band 0 turns the monitor off: the old behaviour, a step that does not settle.
+  const Run off = run(stale_model("adaptive", 0.019, R"("supervisor":{"oscillation_band":0},)"));
+  CHECK(off.samples.back().fallback == MonitorVerdict::ok);
+  CHECK(crossings(off, 36.0, 50.0) >= 6);
+}
+
+TEST_CASE("the monitor leaves healthy loops alone: shipped adaptive scenarios and noisy seeds never fall back") {
+  for (int seed = 1; seed <= 5; ++seed) {
+    CAPTURE(seed);
+    const Run noisy = run(R"({"duration":50,"mode":"auto","plant":{"noise_std":0.002,"seed":)" + std::to_string(seed) +
+                          R"(},"pole_placement":{"zeta":0.9,"wn":4,"form":"2dof"},"events":[{"t":0,"setpoint":1},
+       {"t":5,"identification":true,"prbs":{"enabled":true}},{"t":25,"prbs":{"enabled":false}},
+       {"t":30,"setpoint":2},{"t":35,"setpoint":0.5},{"t":40,"setpoint":0.55},{"t":45,"plant":{"load_torque":0.02}}]})");
+    for (const Sample& s : noisy.samples) {
+      CAPTURE(s.t);
+      REQUIRE(s.fallback == MonitorVerdict::ok);
+    }
+  }
+}
