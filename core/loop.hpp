@@ -164,7 +164,7 @@ class SelfTuningLoop {
     s.holding = holding_;
     // Does the adaptive loop still behave like its design? If not, the PD from the next sample.
     // Not judged while the PRBS moves the motor: that is no step response.
-    const MonitorVerdict found = monitor_.check(s.r, y, active == ActiveController::adaptive && !prbs_enabled(),
+    const MonitorVerdict found = monitor_.check(s.r, y, u, s.saturated, active == ActiveController::adaptive, prbs_enabled(),
                                                 settings_.pole_placement.zeta, settings_.pole_placement.wn,
                                                 settings_.supervisor.oscillation_band);
     supervisor_.model_mismatch(found, settings_.mode, settings_.supervisor);

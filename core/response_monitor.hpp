@@ -8,6 +8,7 @@
 #include <cmath>
 #include <cstdint>
 
+#include "core/noise_estimate.hpp"
 #include "core/sample.hpp"
 
 namespace selftune {
@@ -29,9 +30,29 @@ class ResponseMonitor {
   /// How long after a setpoint change an overshoot counts, in designed settling times.
   static constexpr double kOvershootSettlings = 3.0;
 
+  /// How long the error must stay within the band for the loop to be at rest, in designed
+  /// settling times and at least kRestSeconds: only a step from rest is judged by its overshoot
+  /// (a setpoint changed while the motor still moves overshoots however good the model), and
+  /// only until its response first comes to rest (a load later pushes it, not the model).
+  static constexpr double kRestSettlings = 0.1;
+  static constexpr double kRestSeconds = 0.1;
+  /// Chatter: in a block of kChatterSeconds (at least kChatterMinSamples samples), the output
+  /// saturated at the other limit than the last time it saturated at least kChatterShare of the
+  /// block's samples and kChatterMinSwitches times. A model whose gain or inertia is off by a
+  /// factor of three can leave a loop switching rail to rail at a period of a few samples, the
+  /// motor stuck far from the setpoint with its error never crossing it; a step braking at the
+  /// other limit switches once or twice, and a designed loop at rest never saturates.
+  static constexpr double kChatterSeconds = 0.5;
+  static constexpr std::int64_t kChatterMinSamples = 20;
+  static constexpr double kChatterShare = 0.1;
+  static constexpr std::int64_t kChatterMinSwitches = 6;
+  /// Third differences learnt before the noise estimate is kept fixed under the adaptive loop.
+  static constexpr std::int64_t kNoiseSamples = 50;
+
   explicit ResponseMonitor(double period_s) : period_s_(period_s) {}
 
-  /// Forget everything: the adaptive controller is not running, or has just started.
+  /// Forget the step and the half-cycles: the adaptive controller is not running, or has just
+  /// started. The noise estimate stays.
   void reset() {
     have_setpoint_ = false;
     step_size_ = 0.0;
@@ -39,27 +60,39 @@ class ResponseMonitor {
     half_cycles_ = 0;
     peak_ = 0.0;
     overshoot_samples_ = 0;
+    rest_samples_ = 0;
+    block_samples_ = 0;
+    rail_switches_ = 0;
+    last_rail_ = 0;
   }
 
-  /// Every sample: setpoint r, reading y (rad), whether the adaptive controller ran it
-  /// (`adaptive`; otherwise only the noise is tracked and the rest forgotten), the design's
-  /// damping `zeta` and `band` (supervisor.oscillation_band, rad; 0 turns the monitor off).
-  /// Returns what it found at this sample; the caller acts on it.
-  MonitorVerdict check(double r, double y, bool adaptive, double zeta, double wn, double band) {
-    // The noise is learnt only from errors within the band, so that the loop's own ringing
-    // (at the Nyquist rate a stale model can alternate sample by sample) is not taken for noise
-    // and does not widen the band past itself.
-    const bool quiet = std::isfinite(r) && std::abs(r - y) <= std::max(band, kNoiseBands * noise_std());
-    track_noise(y, quiet);
-    if (!adaptive) {
+  /// Every sample: setpoint r, reading y (rad), the output u (V) and whether it `saturated`;
+  /// `adaptive`: the adaptive controller runs this sample; `excited`: the PRBS is on (no step
+  /// response to judge). The design's damping
+  /// `zeta`, natural frequency `wn` (rad/s) and `band` (supervisor.oscillation_band, rad; 0
+  /// turns the monitor off). Only an adaptive sample without the PRBS is judged; returns what it
+  /// found at this sample, the caller acts on it.
+  MonitorVerdict check(double r, double y, double u, bool saturated, bool adaptive, bool excited, double zeta,
+                       double wn, double band) {
+    // The noise is learnt from errors within the band, and not under the adaptive loop once
+    // known: a stale model's ringing (at the Nyquist rate it alternates sample by sample) grows
+    // from below the band, and learning it as noise would widen the band past it.
+    const double effective_band = std::max(band, kNoiseBands * noise_std());
+    const bool quiet = std::isfinite(r) && std::abs(r - y) <= effective_band;
+    noise_.push(y, quiet && (!adaptive || noise_.learnt() < kNoiseSamples), std::max(20.0, 2.0 / period_s_));
+    if (!adaptive || excited) {
       reset();
       return MonitorVerdict::ok;
     }
     if (!(band > 0.0) || !std::isfinite(y) || !std::isfinite(r)) return MonitorVerdict::ok;
+    if (check_chatter(u, saturated)) return MonitorVerdict::chatter;
     const double e = r - y;
-    const double effective_band = std::max(band, kNoiseBands * noise_std());
-    if (!have_setpoint_ || r != setpoint_) {  // a new step (not the monitor's start): its size, a fresh count
-      step_size_ = have_setpoint_ ? std::abs(e) : 0.0;
+    const double settling_time = 4.0 / (std::max(zeta, 0.1) * wn);
+    const auto rest_needed =
+        std::max<std::int64_t>(3, std::llround(std::max(kRestSeconds, kRestSettlings * settling_time) / period_s_));
+    if (!have_setpoint_ || r != setpoint_) {  // a new step: judged by its overshoot if from rest
+      const bool from_rest = have_setpoint_ && rest_samples_ >= rest_needed;
+      step_size_ = from_rest ? std::abs(e) : 0.0;
       step_sign_ = e > 0.0 ? 1 : -1;
       step_samples_ = 0;
       have_setpoint_ = true;
@@ -69,10 +102,11 @@ class ResponseMonitor {
       peak_ = 0.0;
       overshoot_samples_ = 0;
     }
-    // The overshoot: the error past the setpoint, against the step, while the step's response
-    // lasts (kOvershootSettlings designed settling times, 4 / (zeta wn)); a load later is no overshoot.
-    const double response_time = kOvershootSettlings * 4.0 / (std::max(zeta, 0.1) * wn);
-    if (static_cast<double>(step_samples_++) * period_s_ > response_time) step_size_ = 0.0;
+    rest_samples_ = std::abs(e) <= effective_band ? rest_samples_ + 1 : 0;
+    // The overshoot: the error past the setpoint, against the step, until the response comes
+    // to rest, within kOvershootSettlings designed settling times.
+    const bool response_over = static_cast<double>(step_samples_++) * period_s_ > kOvershootSettlings * settling_time;
+    if (rest_samples_ >= rest_needed || response_over) step_size_ = 0.0;
     if (step_size_ > 2.0 * effective_band) {
       const double overshoot = -e * step_sign_;
       const double allowed = effective_band + (designed_overshoot(zeta) + kOvershootMargin) * step_size_;
@@ -111,22 +145,24 @@ class ResponseMonitor {
     return zeta < 1.0 ? std::exp(-M_PI * zeta / std::sqrt(1.0 - zeta * zeta)) : 0.0;
   }
 
-  /// The reading's noise, rad: from third differences (which a constant acceleration does not
-  /// reach; white noise's has variance 20 s^2), averaged over about 2 s of quiet samples.
-  [[nodiscard]] double noise_std() const { return std::sqrt(noise_variance_); }
+  /// The reading's noise, rad: from third differences (core/noise_estimate.hpp) over about
+  /// 2 s of quiet samples.
+  [[nodiscard]] double noise_std() const { return noise_.std_dev(); }
 
  private:
-  void track_noise(double y, bool update) {
-    if (!std::isfinite(y)) return;
-    if (readings_ >= 3 && update) {
-      const double third = y - 3.0 * last_[2] + 3.0 * last_[1] - last_[0];
-      const double window = std::max(20.0, 2.0 / period_s_);
-      noise_variance_ += (third * third / 20.0 - noise_variance_) / window;
+  bool check_chatter(double u, bool saturated) {
+    if (saturated && u != 0.0) {
+      const int rail = u > 0.0 ? 1 : -1;
+      if (rail == -last_rail_) ++rail_switches_;
+      last_rail_ = rail;
     }
-    last_[0] = last_[1];
-    last_[1] = last_[2];
-    last_[2] = y;
-    ++readings_;
+    const auto block = std::max<std::int64_t>(kChatterMinSamples, std::llround(kChatterSeconds / period_s_));
+    if (++block_samples_ < block) return false;
+    const bool chatters = rail_switches_ >= std::max<std::int64_t>(
+                                                kChatterMinSwitches, std::llround(kChatterShare * static_cast<double>(block)));
+    block_samples_ = 0;
+    rail_switches_ = 0;
+    return chatters;
   }
 
   double period_s_;
@@ -140,9 +176,11 @@ class ResponseMonitor {
   double peak_ = 0.0;       ///< the largest |e| of the current half-cycle
   double peaks_[4] = {0.0, 0.0, 0.0, 0.0};  ///< the last four half-cycles' peaks, oldest first
   int half_cycles_ = 0;
-  double last_[3] = {0.0, 0.0, 0.0};
-  std::int64_t readings_ = 0;
-  double noise_variance_ = 0.0;
+  std::int64_t rest_samples_ = 0;  ///< consecutive adaptive samples with |e| within the band
+  std::int64_t block_samples_ = 0;  ///< samples in the chatter check's block so far
+  std::int64_t rail_switches_ = 0;  ///< saturations at the other limit than the last, this block
+  int last_rail_ = 0;               ///< the last saturation's sign, 0 for none
+  NoiseEstimate noise_;
 };
 
 }  // namespace selftune

@@ -11,6 +11,7 @@
 #include <cmath>
 #include <cstdint>
 
+#include "core/noise_estimate.hpp"
 #include "core/sample.hpp"
 #include "core/settings.hpp"
 
@@ -49,7 +50,8 @@ class SafetyMonitor {
   /// the loop was in fault already: the first reason is kept). Real-time safe.
   FaultReason check_reading(double y, const SafetyConfig& config) {
     y_ = y;
-    track_reading_noise(y);
+    // About 2 s, at least 50 samples: the runaway check's run may be short.
+    reading_noise_.push(y, true, std::max(50.0, 2.0 / period_s_));
     if (!std::isfinite(y)) return enter(FaultReason::sensor_read);
     FaultReason entered = FaultReason::none;
     if (y < config.position_min || y > config.position_max) entered = enter(FaultReason::soft_limit);
@@ -129,7 +131,7 @@ class SafetyMonitor {
   /// output of the right sign the motor decelerates, c2 < 0, however slowly; a reversed plant, a
   /// wrong-sign controller or an overpowering load accelerates it, and the evidence grows with
   /// the run, so a slow plant is caught later rather than never. The noise is the run's third
-  /// differences of |r - y| (which a constant acceleration does not reach), variance 20 s^2.
+  /// differences of |r - y| (core/noise_estimate.hpp).
   bool check_runaway(const Sample& s, double runaway_after) {
     const double error = s.r - y_;
     const int u_sign = s.u > 0.0 ? 1 : -1;
@@ -141,6 +143,7 @@ class SafetyMonitor {
       runaway_samples_ = 0;
       runaway_sums_.setZero();
       runaway_moments_.setZero();
+      runaway_differences_.reset();
       runaway_third_differences_ = 0.0;
     }
     if (!usable) return false;
@@ -148,26 +151,25 @@ class SafetyMonitor {
     runaway_error_sign_ = error_sign;
     runaway_r_ = s.r;
     const double size = std::abs(error);
-    if (runaway_samples_ >= 3) {
-      const double third = size - 3.0 * runaway_last_[2] + 3.0 * runaway_last_[1] - runaway_last_[0];
+    if (const double third = runaway_differences_.push(size); std::isfinite(third)) {
       runaway_third_differences_ += third * third;
     }
-    runaway_last_[0] = runaway_last_[1];
-    runaway_last_[1] = runaway_last_[2];
-    runaway_last_[2] = size;
     // Time in units of runaway_after from the run's start keeps the normal equations scaled.
     const double t = static_cast<double>(runaway_samples_) * period_s_ / runaway_after;
     const Eigen::Vector3d x(1.0, t, t * t);
     runaway_moments_ += x * x.transpose();
     runaway_sums_ += x * size;
     ++runaway_samples_;
-    if (runaway_samples_ < kRunawayMinSamples || t < 1.0 || readings_ < kRunawayMinReadings) return false;
+    if (runaway_samples_ < kRunawayMinSamples || t < 1.0 || reading_noise_.learnt() < kRunawayMinReadings) {
+      return false;
+    }
     const Eigen::Matrix3d inverse = runaway_moments_.inverse();
     const Eigen::Vector3d c = inverse * runaway_sums_;
     // The run's own estimate, or the reading's over a longer past if larger: a few samples'
     // third differences can come out far below the truth.
-    const double noise_variance = std::max(
-        runaway_third_differences_ / (20.0 * static_cast<double>(runaway_samples_ - 3)), reading_noise_variance_);
+    const double noise_variance =
+        std::max(runaway_third_differences_ / (ThirdDifference::kWhiteNoiseGain * static_cast<double>(runaway_samples_ - 3)),
+                 reading_noise_.variance());
     const double c2_error = std::sqrt(noise_variance * inverse(2, 2));
     const bool accelerating = c(2) > kRunawayConfidence * c2_error;
     const bool rising = c(1) + 2.0 * c(2) * t > 0.0;
@@ -175,25 +177,9 @@ class SafetyMonitor {
     return accelerating && rising && grew;
   }
 
-  /// The reading's noise variance from third differences, averaged over about 2 s (at least
-  /// 50 samples): for the runaway check, whose run may be short.
-  void track_reading_noise(double y) {
-    if (!std::isfinite(y)) return;
-    if (readings_ >= 3) {
-      const double third = y - 3.0 * readings_last_[2] + 3.0 * readings_last_[1] - readings_last_[0];
-      // A plain mean until the window is full, so the start is not taken for silence.
-      const double window = std::min(static_cast<double>(readings_ - 2), std::max(50.0, 2.0 / period_s_));
-      reading_noise_variance_ += (third * third / 20.0 - reading_noise_variance_) / window;
-    }
-    readings_last_[0] = readings_last_[1];
-    readings_last_[1] = readings_last_[2];
-    readings_last_[2] = y;
-    ++readings_;
-  }
-
   static constexpr std::int64_t kRunawayMinSamples = 12;
-  /// Readings before the noise estimate is trusted: below ~50 third differences it can come
-  /// out at half the truth, and a 5-error test then passes noise.
+  /// Third differences of the reading before its noise estimate is trusted: below ~50 it can
+  /// come out at half the truth, and a 5-error test then passes noise.
   static constexpr std::int64_t kRunawayMinReadings = 50;
   static constexpr double kRunawayConfidence = 5.0;
 
@@ -206,11 +192,9 @@ class SafetyMonitor {
   std::int64_t runaway_samples_ = 0;
   Eigen::Matrix3d runaway_moments_ = Eigen::Matrix3d::Zero();  ///< sum of x x', x = (1, t, t^2)
   Eigen::Vector3d runaway_sums_ = Eigen::Vector3d::Zero();     ///< sum of x |r - y|
-  double runaway_last_[3] = {0.0, 0.0, 0.0};  ///< the run's last three |r - y|, oldest first, rad
-  double runaway_third_differences_ = 0.0;    ///< sum of squared third differences of |r - y|, rad^2
-  double readings_last_[3] = {0.0, 0.0, 0.0};
-  std::int64_t readings_ = 0;
-  double reading_noise_variance_ = 0.0;
+  ThirdDifference runaway_differences_;     ///< of the run's |r - y|
+  double runaway_third_differences_ = 0.0;  ///< sum of their squares, rad^2
+  NoiseEstimate reading_noise_;
   int runaway_u_sign_ = 0;
   int runaway_error_sign_ = 0;
   double runaway_r_ = 0.0;

@@ -37,6 +37,7 @@ enum class MonitorVerdict : std::uint8_t {
   ok = 0,
   overshoot,    ///< a step overshot far beyond the designed overshoot
   oscillation,  ///< the error oscillates without dying out
+  chatter,      ///< the output switches between its limits every few samples
 };
 
 const char* to_string(MonitorVerdict verdict);

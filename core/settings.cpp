@@ -62,6 +62,7 @@ const char* to_string(MonitorVerdict verdict) {
     case MonitorVerdict::ok: return "ok";
     case MonitorVerdict::overshoot: return "overshoot";
     case MonitorVerdict::oscillation: return "oscillation";
+    case MonitorVerdict::chatter: return "chatter";
   }
   return "?";
 }

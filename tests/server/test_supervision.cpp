@@ -243,17 +243,22 @@ TEST_CASE("slow plants under noise: a braking overshoot is not a runaway, a slow
 
 namespace {
 
-/// Issue 14's second reproducer, in `mode`: identify, stop, the plant's inertia becomes
-/// `jm`, steps at 35 s and later. `extra` goes into the document's top level.
-std::string stale_model(const std::string& mode, double jm, const std::string& extra = "") {
+/// Issue 14's second reproducer, in `mode`: identify, stop, the plant changes by `change` (a
+/// plant event's body) at 30 s, steps at 35 s and later. `extra` goes into the document's top level.
+std::string stale_plant(const std::string& mode, const std::string& change, const std::string& extra = "") {
   const bool automatic = mode == "auto";
   return R"({"duration":70,"mode":")" + std::string(automatic ? "auto" : "pd") +
          R"(","pole_placement":{"zeta":0.9,"wn":4,"form":"2dof"},)" + extra +
          R"("events":[{"t":0,"setpoint":1},{"t":5,"identification":true,"prbs":{"enabled":true}},
           {"t":25,"identification":false,"prbs":{"enabled":false}},)" +
          (automatic ? std::string() : std::string(R"({"t":26,"mode":"adaptive"},)")) +
-         R"({"t":30,"plant":{"Jm":)" + std::to_string(jm) + R"(}},{"t":35,"setpoint":2},{"t":50,"setpoint":0.5},
+         R"({"t":30,"plant":)" + change + R"(},{"t":35,"setpoint":2},{"t":50,"setpoint":0.5},
           {"t":60,"setpoint":1.5}]})";
+}
+
+/// The same with the inertia becoming `jm`.
+std::string stale_model(const std::string& mode, double jm, const std::string& extra = "") {
+  return stale_plant(mode, R"({"Jm":)" + std::to_string(jm) + "}", extra);
 }
 
 /// Sign changes of r - y beyond +-band over [from, to): a sustained oscillation has many.
@@ -291,8 +296,6 @@ TEST_CASE("a stale model is noticed: adaptive falls back to the PD, auto identif
 
   // Auto: the same, then identification with the PRBS on by itself, and the adaptive loop back
   // with the new model, whose steps are as designed (1.1 s).
-  // (Jm x0.3 is not caught yet: its ringing at the Nyquist rate grows from below the band and
-  // is learnt as the reading's noise; docs/algorithms.md section 8.)
   for (double jm : {0.019, 0.0095}) {  // x10, x5
     CAPTURE(jm);
     const Run automatic = run(stale_model("auto", jm));
@@ -339,6 +342,73 @@ TEST_CASE("the monitor leaves healthy loops alone: shipped adaptive scenarios an
     for (const Sample& s : noisy.samples) {
       CAPTURE(s.t);
       REQUIRE(s.fallback == MonitorVerdict::ok);
+    }
+  }
+}
+
+TEST_CASE("a stale model that leaves the output chattering between its limits is noticed (lighter motor, stronger torque)") {
+  // Jm x0.3 or x0.2, Km x3 after identification: the stale design switched the output rail to
+  // rail every few samples with the motor stuck 0.3-1.3 rad from the setpoint, its error never
+  // crossing it, so neither the overshoot nor the ringing check saw it.
+  struct Case {
+    const char* sample_time;
+    const char* change;
+  };
+  for (const Case c : {Case{"0.002", R"({"Jm":0.00057})"}, Case{"0.002", R"({"Km":0.3})"}, Case{"0.01", R"({"Jm":0.00038})"}}) {
+    const std::string sample_time = c.sample_time, change = c.change;
+    CAPTURE(sample_time);
+    CAPTURE(change);
+    const std::string ts = std::string(R"("sample_time":)") + c.sample_time + ",";
+    const Run adaptive = run(stale_plant("adaptive", c.change, ts));
+    double fell = INFINITY;
+    for (const Sample& s : adaptive.samples) {
+      if (s.fallback != MonitorVerdict::ok && s.t < fell) fell = s.t;
+    }
+    MESSAGE("adaptive: fell back at " << fell << " s");
+    CHECK(fell < 33.5);
+    CHECK(adaptive.samples.back().fallback == MonitorVerdict::chatter);
+    CHECK(std::abs(adaptive.samples.back().y - 1.5) < 0.05);  // the PD holds the last setpoint
+    CHECK_FALSE(adaptive.summary.fault);
+
+    const Run automatic = run(stale_plant("auto", c.change, ts));
+    double auto_fell = INFINITY, back_at = INFINITY;
+    for (const Sample& s : automatic.samples) {
+      if (s.fallback == MonitorVerdict::chatter && s.t < auto_fell) auto_fell = s.t;
+      if (s.t > auto_fell && s.fallback == MonitorVerdict::ok && s.active == ActiveController::adaptive && s.t < back_at) {
+        back_at = s.t;
+      }
+    }
+    MESSAGE("auto: fell back at " << auto_fell << " s, adaptive again at " << back_at << " s");
+    CHECK(auto_fell < 33.5);
+    CHECK(back_at < 35.0);
+    REQUIRE(automatic.summary.steps.size() == 4);
+    for (std::size_t i = 1; i < 4; ++i) {  // steps as designed with the new model: 0.15 %, 1.18 s
+      CAPTURE(i);
+      CHECK(automatic.summary.steps[i].overshoot_pct < 1.0);
+      CHECK(automatic.summary.steps[i].settling_time.value_or(INFINITY) < 1.5);
+    }
+    CHECK_FALSE(automatic.summary.fault);
+  }
+}
+
+TEST_CASE("the monitor leaves disturbances and interrupted steps alone (adversarial session)") {
+  // A load while a step is still settling (0.5 s in, at rest by 1 s) and a setpoint changed
+  // 0.3 s into a step: the motor's motion carries it past the new setpoint. Both fell back to
+  // the PD with an exact model, the load leaving 0.5 rad of steady error.
+  for (const std::string sample_time : {"0.01", "0.002", "0.001"}) {
+    CAPTURE(sample_time);
+    for (const std::string events : {R"({"t":35,"setpoint":2},{"t":36.5,"plant":{"load_torque":0.1}},{"t":38,"setpoint":1})",
+                               R"({"t":35,"setpoint":2},{"t":35.3,"setpoint":1.5},{"t":36,"setpoint":1},{"t":36.2,"setpoint":3})"}) {
+      CAPTURE(events);
+      const Run r = run(std::string(R"({"duration":42,"sample_time":)") + sample_time +
+                        R"(,"mode":"pd","plant":{"noise_std":0.001},"pole_placement":{"zeta":0.9,"wn":4,"form":"2dof"},
+        "events":[{"t":0,"setpoint":1},{"t":5,"identification":true,"prbs":{"enabled":true}},
+        {"t":25,"identification":false,"prbs":{"enabled":false}},{"t":26,"mode":"adaptive"},)" + events + "]}");
+      for (const Sample& s : r.samples) {
+        CAPTURE(s.t);
+        REQUIRE(s.fallback == MonitorVerdict::ok);
+      }
+      CHECK(r.samples.back().active == ActiveController::adaptive);
     }
   }
 }
