@@ -97,6 +97,7 @@ RunSummary run_experiment(const Experiment& ex, const std::function<void(const S
   bool reading_differed = false;  // from the true angle, at some sample
 
   std::optional<IdentificationEpisode> episode;
+  MonitorVerdict last_fallback = MonitorVerdict::ok;
   // Last time the error was at or above each bound; -inf: never.
   constexpr double kNever = -INFINITY;
   double last_above_5 = kNever, last_above_2 = kNever;
@@ -189,6 +190,12 @@ RunSummary run_experiment(const Experiment& ex, const std::function<void(const S
       if (!(last_error < 0.05)) last_above_5 = t;
       if (!(last_error < 0.02)) last_above_2 = t;
     }
+    if (s.fallback != last_fallback) {
+      if (last_fallback != MonitorVerdict::ok) summary.fallbacks.back().until = t;
+      if (s.fallback != MonitorVerdict::ok) summary.fallbacks.push_back({t, to_string(s.fallback), std::nullopt, false});
+      last_fallback = s.fallback;
+    }
+    if (s.reidentifying && !summary.fallbacks.empty()) summary.fallbacks.back().reidentified = true;
     if (s.converged && !summary.converged_at) summary.converged_at = t;
     if (s.active == ActiveController::adaptive && !summary.adaptive_at) summary.adaptive_at = t;
     ++summary.ident_samples[static_cast<std::size_t>(s.ident)];
@@ -251,6 +258,10 @@ json to_json(const RunSummary& s) {
     }
     ident.push_back(episode);
   }
+  json fallbacks = json::array();
+  for (const auto& f : s.fallbacks) {
+    fallbacks.push_back({{"t", f.t}, {"reason", f.reason}, {"until", optional(f.until)}, {"reidentified", f.reidentified}});
+  }
   json steps = json::array();
   for (std::size_t i = 0; i < s.steps.size(); ++i) {
     const StepFigures& st = s.steps[i];
@@ -296,6 +307,7 @@ json to_json(const RunSummary& s) {
              {"adaptive_at", optional(s.adaptive_at)},
              {"ident_samples", ident_samples},
              {"identification", ident},
+             {"fallbacks", fallbacks},
              {"steps", steps},
              {"max_abs_u", s.max_abs_u},
              {"saturated_samples", s.saturated_samples},

@@ -28,6 +28,16 @@ struct IdentificationEpisode {
   double final_relative_error = 0.0;  ///< these three only when the true plant is known
 };
 
+/// One fall-back from the adaptive controller (core/response_monitor.hpp): the monitor found
+/// the loop unlike its design at `t` for `reason`, and the supervisor handed back at `until`
+/// (unset: not by the end of the run).
+struct FallbackEpisode {
+  double t = 0.0;  ///< s
+  std::string reason;  ///< to_string(MonitorVerdict)
+  std::optional<double> until;  ///< s
+  bool reidentified = false;  ///< auto identified again on its own meanwhile (supervisor.reidentify)
+};
+
 /// The run's first fault. A safety check's (soft_limit, sensor_jump, sensor_stuck: core/
 /// safety_monitor.hpp) holds the output at 0 V, as the server does, until an event clears it;
 /// a plant that failed to answer (sensor_read, actuator_write) ends the run there.
@@ -53,6 +63,7 @@ struct RunSummary {
   /// adaptive_at, why mode auto never handed over (frozen for want of excitation, no response).
   std::array<std::int64_t, 5> ident_samples{};
   std::vector<IdentificationEpisode> identification;
+  std::vector<FallbackEpisode> fallbacks;
   std::vector<StepFigures> steps;
   /// The same steps on the simulator's true angle (BatchPlant::true_angle), kept only when some
   /// reading differed from it: what the motor did, beside what the sensor said.

@@ -367,6 +367,11 @@ TEST_CASE("a stale model that leaves the output chattering between its limits is
     MESSAGE("adaptive: fell back at " << fell << " s");
     CHECK(fell < 33.5);
     CHECK(adaptive.samples.back().fallback == MonitorVerdict::chatter);
+    REQUIRE(adaptive.summary.fallbacks.size() == 1);  // the summary says so
+    CHECK(adaptive.summary.fallbacks[0].t == fell);
+    CHECK(adaptive.summary.fallbacks[0].reason == "chatter");
+    CHECK_FALSE(adaptive.summary.fallbacks[0].until.has_value());
+    CHECK_FALSE(adaptive.summary.fallbacks[0].reidentified);
     CHECK(std::abs(adaptive.samples.back().y - 1.5) < 0.05);  // the PD holds the last setpoint
     CHECK_FALSE(adaptive.summary.fault);
 
@@ -381,6 +386,12 @@ TEST_CASE("a stale model that leaves the output chattering between its limits is
     MESSAGE("auto: fell back at " << auto_fell << " s, adaptive again at " << back_at << " s");
     CHECK(auto_fell < 33.5);
     CHECK(back_at < 35.0);
+    const nlohmann::json fallbacks = to_json(automatic.summary)["fallbacks"];
+    REQUIRE(fallbacks.size() == 1);
+    CHECK(fallbacks[0]["t"] == auto_fell);
+    CHECK(fallbacks[0]["reason"] == "chatter");
+    CHECK(fallbacks[0]["until"] == back_at);
+    CHECK(fallbacks[0]["reidentified"] == true);
     REQUIRE(automatic.summary.steps.size() == 4);
     for (std::size_t i = 1; i < 4; ++i) {  // steps as designed with the new model: 0.15 %, 1.18 s
       CAPTURE(i);
