@@ -421,6 +421,14 @@ class SelfTuningLoop {
   /// What apply() does when the settings switch the PRBS and identification, for auto's own
   /// identification after a fall-back (Supervisor::model_mismatch) starting and ending.
   void follow_reidentification() {
+    if (supervisor_.reidentifying()) {
+      const double timeout = settings_.supervisor.reidentify_timeout;
+      if (timeout > 0.0 && static_cast<double>(++reidentifying_samples_) * settings_.sample_time > timeout) {
+        supervisor_.stop_reidentifying();
+      }
+    } else {
+      reidentifying_samples_ = 0;
+    }
     const bool now = supervisor_.reidentifying();
     if (now == reidentifying_before_) return;
     reidentifying_before_ = now;
@@ -559,6 +567,7 @@ class SelfTuningLoop {
   double excitation_ms_ = 0.0;
   ResponseMonitor monitor_;
   bool reidentifying_before_ = false;
+  std::int64_t reidentifying_samples_ = 0;  ///< samples of the current re-identification (supervisor.reidentify_timeout)
   // The excitation measure's noise floor (track_noise_floor).
   static constexpr std::int64_t kNoiseFloorBlocks = 8;
   std::array<double, kNoiseFloorBlocks> floor_block_means_{};

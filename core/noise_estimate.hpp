@@ -34,18 +34,21 @@ class ThirdDifference {
 
 /// The noise variance of a reading, averaged over the last `window` third differences that
 /// were learnt: a plain mean until that many, so that the start is not taken for silence, then
-/// exponential.
+/// exponential. With a shorter `attack` window it rises faster than it falls: an envelope that
+/// follows a noise that grows.
 class NoiseEstimate {
  public:
   /// Feeds the reading y(n) (a NaN is skipped); `learn` says whether this sample's third
   /// difference may count (a caller leaves out what is not noise: a step, the loop's ringing).
-  void push(double y, bool learn, double window) {
+  void push(double y, bool learn, double window, double attack = 0.0) {
     if (!std::isfinite(y)) return;
     const double third = differences_.push(y);
     if (!learn || !std::isfinite(third)) return;
     ++learnt_;
-    const double weight = std::min(static_cast<double>(learnt_), std::max(1.0, window));
-    variance_ += (third * third / ThirdDifference::kWhiteNoiseGain - variance_) / weight;
+    const double sample = third * third / ThirdDifference::kWhiteNoiseGain;
+    const double span = attack > 0.0 && sample > variance_ ? std::min(attack, window) : window;
+    const double weight = std::min(static_cast<double>(learnt_), std::max(1.0, span));
+    variance_ += (sample - variance_) / weight;
   }
 
   [[nodiscard]] double variance() const { return variance_; }

@@ -24,7 +24,7 @@ class ResponseMonitor {
   static constexpr double kRingRatio = 0.35;
   static double ring_ratio(double zeta) { return std::max(kRingRatio, 0.2 + 2.0 * designed_overshoot(zeta)); }
   /// The noise level's multiple that the band is at least, and how long an overshoot must
-  /// last (noise spikes do not).
+  /// last (noise spikes do not; at least 2 samples, which at 4 deviations noise never is).
   static constexpr double kNoiseBands = 4.0;
   static constexpr double kPersistSeconds = 0.1;
   /// How long after a setpoint change an overshoot counts, in designed settling times.
@@ -46,8 +46,6 @@ class ResponseMonitor {
   static constexpr std::int64_t kChatterMinSamples = 20;
   static constexpr double kChatterShare = 0.1;
   static constexpr std::int64_t kChatterMinSwitches = 6;
-  /// Third differences learnt before the noise estimate is kept fixed under the adaptive loop.
-  static constexpr std::int64_t kNoiseSamples = 50;
 
   explicit ResponseMonitor(double period_s) : period_s_(period_s) {}
 
@@ -74,23 +72,27 @@ class ResponseMonitor {
   /// found at this sample, the caller acts on it.
   MonitorVerdict check(double r, double y, double u, bool saturated, bool adaptive, bool excited, double zeta,
                        double wn, double band) {
-    // The noise is learnt from errors within the band, and not under the adaptive loop once
-    // known: a stale model's ringing (at the Nyquist rate it alternates sample by sample) grows
-    // from below the band, and learning it as noise would widen the band past it.
+    // The noise is learnt from errors within the band, under any controller: a sensor's noise
+    // can rise while the adaptive loop runs, and a fixed estimate then takes it for ringing. A
+    // stale model's ringing at the Nyquist rate, which grows from below the band, is learnt
+    // with it until the output saturates, and then is chatter.
     const double effective_band = std::max(band, kNoiseBands * noise_std());
     const bool quiet = std::isfinite(r) && std::abs(r - y) <= effective_band;
-    noise_.push(y, quiet && (!adaptive || noise_.learnt() < kNoiseSamples), std::max(20.0, 2.0 / period_s_));
+    noise_.push(y, quiet, std::max(20.0, 2.0 / period_s_), std::max(5.0, 0.2 / period_s_));
     if (!adaptive || excited) {
       reset();
       return MonitorVerdict::ok;
     }
     if (!(band > 0.0) || !std::isfinite(y) || !std::isfinite(r)) return MonitorVerdict::ok;
-    if (check_chatter(u, saturated)) return MonitorVerdict::chatter;
     const double e = r - y;
     const double settling_time = 4.0 / (std::max(zeta, 0.1) * wn);
     const auto rest_needed =
         std::max<std::int64_t>(3, std::llround(std::max(kRestSeconds, kRestSettlings * settling_time) / period_s_));
     if (!have_setpoint_ || r != setpoint_) {  // a new step: judged by its overshoot if from rest
+      // The output's answer to a setpoint change (the paper form's kick on the error's jump
+      // switches rail to rail for a few samples) is no chatter: a fresh block.
+      block_samples_ = 0;
+      rail_switches_ = 0;
       const bool from_rest = have_setpoint_ && rest_samples_ >= rest_needed;
       step_size_ = from_rest ? std::abs(e) : 0.0;
       step_sign_ = e > 0.0 ? 1 : -1;
@@ -102,6 +104,7 @@ class ResponseMonitor {
       peak_ = 0.0;
       overshoot_samples_ = 0;
     }
+    if (check_chatter(u, saturated)) return MonitorVerdict::chatter;
     rest_samples_ = std::abs(e) <= effective_band ? rest_samples_ + 1 : 0;
     // The overshoot: the error past the setpoint, against the step, until the response comes
     // to rest, within kOvershootSettlings designed settling times.
@@ -111,7 +114,7 @@ class ResponseMonitor {
       const double overshoot = -e * step_sign_;
       const double allowed = effective_band + (designed_overshoot(zeta) + kOvershootMargin) * step_size_;
       overshoot_samples_ = overshoot > allowed ? overshoot_samples_ + 1 : 0;
-      const auto persist = std::max<std::int64_t>(3, std::llround(kPersistSeconds / period_s_));
+      const auto persist = std::max<std::int64_t>(2, std::llround(kPersistSeconds / period_s_));
       if (overshoot_samples_ >= persist) {
         step_size_ = 0.0;  // once per step
         return MonitorVerdict::overshoot;
@@ -146,7 +149,7 @@ class ResponseMonitor {
   }
 
   /// The reading's noise, rad: from third differences (core/noise_estimate.hpp) over about
-  /// 2 s of quiet samples.
+  /// 2 s of quiet samples, rising over 0.2 s.
   [[nodiscard]] double noise_std() const { return noise_.std_dev(); }
 
  private:

@@ -123,8 +123,10 @@ class SafetyMonitor {
     return reason;
   }
 
-  /// The runaway check (docs/algorithms.md section 8): over the run of saturated samples (one
-  /// output sign, one setpoint, r - y of one sign), the least-squares parabola
+  /// The runaway check (docs/algorithms.md section 8): over a run of samples from a saturated
+  /// one (one setpoint, r - y of one sign, the output at one limit on at least
+  /// kRunawayLimitShare of them: under sensor noise the controller's output dips off the limit
+  /// every few samples, and a run of saturated samples only would never last), the least-squares parabola
   /// |r - y| = c0 + c1 t + c2 t^2. It faults when the run has lasted runaway_after (and
   /// kRunawayMinSamples), c2 > 0 by kRunawayConfidence standard errors (the motor accelerates
   /// away), the fit rose by more than kRunawayGrowth and is still rising. Under a saturated
@@ -134,20 +136,24 @@ class SafetyMonitor {
   /// differences of |r - y| (core/noise_estimate.hpp).
   bool check_runaway(const Sample& s, double runaway_after) {
     const double error = s.r - y_;
-    const int u_sign = s.u > 0.0 ? 1 : -1;
     const int error_sign = error > 0.0 ? 1 : -1;
-    const bool usable = s.saturated && s.u != 0.0 && error != 0.0;
-    const bool continues = usable && runaway_samples_ > 0 && u_sign == runaway_u_sign_ &&
-                           error_sign == runaway_error_sign_ && s.r == runaway_r_;
+    const bool high = s.saturated && s.u > 0.0, low = s.saturated && s.u < 0.0;
+    const std::int64_t at_limit = std::max(runaway_at_high_ + high, runaway_at_low_ + low);
+    const bool continues = runaway_samples_ > 0 && error != 0.0 && error_sign == runaway_error_sign_ &&
+                           s.r == runaway_r_ &&
+                           static_cast<double>(at_limit) >= kRunawayLimitShare * static_cast<double>(runaway_samples_ + 1);
     if (!continues) {
       runaway_samples_ = 0;
+      runaway_at_high_ = 0;
+      runaway_at_low_ = 0;
       runaway_sums_.setZero();
       runaway_moments_.setZero();
       runaway_differences_.reset();
       runaway_third_differences_ = 0.0;
+      if (!(high || low) || error == 0.0) return false;  // a run starts at a saturated sample
     }
-    if (!usable) return false;
-    runaway_u_sign_ = u_sign;
+    runaway_at_high_ += high;
+    runaway_at_low_ += low;
     runaway_error_sign_ = error_sign;
     runaway_r_ = s.r;
     const double size = std::abs(error);
@@ -182,6 +188,7 @@ class SafetyMonitor {
   /// come out at half the truth, and a 5-error test then passes noise.
   static constexpr std::int64_t kRunawayMinReadings = 50;
   static constexpr double kRunawayConfidence = 5.0;
+  static constexpr double kRunawayLimitShare = 0.6;
 
   double period_s_;
   FaultReason reason_ = FaultReason::none;
@@ -195,7 +202,8 @@ class SafetyMonitor {
   ThirdDifference runaway_differences_;     ///< of the run's |r - y|
   double runaway_third_differences_ = 0.0;  ///< sum of their squares, rad^2
   NoiseEstimate reading_noise_;
-  int runaway_u_sign_ = 0;
+  std::int64_t runaway_at_high_ = 0;  ///< the run's samples saturated at the upper limit
+  std::int64_t runaway_at_low_ = 0;   ///< ... at the lower limit
   int runaway_error_sign_ = 0;
   double runaway_r_ = 0.0;
   std::uint32_t missed_since_last_y_ = 0;

@@ -168,6 +168,9 @@ std::optional<ValidationError> LoopSettings::validate() const {
     return e;
   }
   if (auto e = check_range("supervisor.oscillation_band", supervisor.oscillation_band, 0.0, 1e3, true, true)) return e;
+  if (auto e = check_range("supervisor.reidentify_timeout", supervisor.reidentify_timeout, 0.0, 1e6, true, true)) {
+    return e;
+  }
   if (auto e = check_range("supervisor.converge_max_std", supervisor.converge_max_std, 0.0, 1e3, true, true)) return e;
   if (auto e = check_range("safety.position_min", safety.position_min, -1e4, 1e4, true, true)) return e;
   if (auto e = check_range("safety.position_max", safety.position_max, -1e4, 1e4, true, true)) return e;

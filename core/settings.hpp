@@ -147,6 +147,11 @@ struct SupervisorConfig {
   /// amplitude) until converged, then hand back; false: stay on the PD until identification
   /// converges through the settings.
   bool reidentify = true;
+  /// ... for at most this long, s (0: no limit): under noise that identification cannot see
+  /// through it may never converge, and a PRBS shaking the rig for ever is worse than the PD.
+  /// Then the PRBS stops and the PD stays until a mode is chosen or identification converges
+  /// through the settings.
+  double reidentify_timeout = 60.0;
 };
 
 /// Limits the server checks every sample; crossing one is a fault (0 V until cleared).
@@ -159,8 +164,8 @@ struct SafetyConfig {
   /// A reading that does not change at all for this long while the output is saturated means
   /// a stuck sensor or a stalled motor: a fault. s; 0 turns the check off.
   double stuck_after = 0.0;
-  /// The output saturated with one sign for this long at one setpoint while the error, of one
-  /// sign, grew by more than kRunawayGrowth without slowing down, s: the motor accelerates away
+  /// The output at one limit (on most samples: noise dips it off) for this long at one setpoint
+  /// while the error, of one sign, grew by more than kRunawayGrowth without slowing down, s: the motor accelerates away
   /// under full output (a reversed motor or sensor, a controller of the wrong sign, a load
   /// beyond the motor's torque), a fault. A motor braking from an overshoot slows down and is
   /// not one. 0 turns the check off.

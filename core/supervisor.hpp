@@ -158,6 +158,10 @@ class Supervisor {
     converge_good_windows_ = 0;
   }
 
+  /// Auto has identified again for config.reidentify_timeout without converging: the PRBS
+  /// stops, the fall-back stays (the PD runs).
+  void stop_reidentifying() { reidentifying_ = false; }
+
   /// The user chose a mode: a fall-back is over (in adaptive with identification off nothing
   /// else would end it).
   void clear_fallback() {

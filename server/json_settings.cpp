@@ -269,7 +269,8 @@ void read_supervisor(const json& j, SupervisorConfig& s, const std::string& pref
                {"converge_tolerance", number_into(s.converge_tolerance)},
                {"converge_max_std", number_into(s.converge_max_std)},
                {"oscillation_band", number_into(s.oscillation_band)},
-               {"reidentify", bool_into(s.reidentify)}});
+               {"reidentify", bool_into(s.reidentify)},
+               {"reidentify_timeout", number_into(s.reidentify_timeout)}});
 }
 
 Setter mode_into(Mode& target) {
@@ -659,7 +660,8 @@ json to_json(const LoopSettings& s) {
         {"converge_tolerance", s.supervisor.converge_tolerance},
         {"converge_max_std", s.supervisor.converge_max_std},
         {"oscillation_band", s.supervisor.oscillation_band},
-        {"reidentify", s.supervisor.reidentify}}},
+        {"reidentify", s.supervisor.reidentify},
+        {"reidentify_timeout", s.supervisor.reidentify_timeout}}},
       {"safety",
        {{"position_min", s.safety.position_min},
         {"position_max", s.safety.position_max},

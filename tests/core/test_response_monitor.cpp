@@ -113,6 +113,16 @@ TEST_CASE("the monitor passes the designed response: steps, noise, loads after t
       };
       CHECK(bench.run(5.0, true, [t1](double t) { return t - t1 < 0.3 ? 4.0 : 3.0; }, y2, kQuiet).verdict ==
             MonitorVerdict::ok);
+      // Setpoint changes every 0.2 s, each answered by a few samples rail to rail (the paper
+      // form's kick): no chatter, as no block passes without a change.
+      const double t3 = bench.t();
+      auto kicks = [t3, period](double t) {
+        const long k = std::lround(std::fmod(t - t3, 0.2) / period);
+        return k < 6 ? (k % 2 == 0 ? 12.0 : -12.0) : 0.0;
+      };
+      CHECK(bench.run(3.0, true, [t3](double t) { return 2.0 + std::floor((t - t3) / 0.2) * 0.01; },
+                      [t3](double t) { return 2.0 + std::floor((t - t3) / 0.2) * 0.01; }, kicks)
+                .verdict == MonitorVerdict::ok);
       // A big step braking at the other limit: one switch between the rails is no chatter.
       const double t2 = bench.t();
       auto u = [t2](double t) { return t - t2 < 0.5 ? 20.0 : (t - t2 < 0.9 ? -20.0 : 0.0); };
@@ -150,25 +160,9 @@ TEST_CASE("the monitor finds an overshoot beyond the design, a ringing that does
       CHECK(f.verdict == MonitorVerdict::oscillation);
       CHECK(f.t - t0 < 4.0);
     }
-    // Ringing at the Nyquist rate growing from below the band under the adaptive loop: the
-    // noise estimate (learnt under the PD) does not learn it, so it is found once out of the band.
-    {
-      Bench bench(period, 0.002);
-      bench.run(3.0, false, [](double) { return 1.0; }, [](double) { return 1.0; }, kQuiet);
-      const double noise_before = bench.monitor().noise_std();
-      const double t0 = bench.t();
-      const Found f = bench.run(20.0, true, [](double) { return 1.0; },
-                                [t0, period](double t) {
-                                  const long k = std::lround((t - t0) / period);
-                                  return 1.0 + 0.002 * std::exp(0.5 * (t - t0)) * (k % 2 == 0 ? 1.0 : -1.0);
-                                },
-                                kQuiet);
-      CHECK(f.verdict == MonitorVerdict::oscillation);
-      CHECK(f.t - t0 < 6.0);  // the amplitude passes 4 noise deviations (8 mrad) at 2.8 s
-      CHECK(bench.monitor().noise_std() == noise_before);
-    }
     // The output switching between its limits every three samples, the motor stuck 1 rad from
-    // the setpoint: found within two of the check's blocks.
+    // the setpoint: found within two of the check's blocks. (A stale model's ringing at the
+    // Nyquist rate grows from below the band and is learnt as noise until it saturates.)
     {
       Bench bench(period, 0.001);
       bench.run(3.0, false, [](double) { return 1.0; }, [](double) { return 1.0; }, kQuiet);
@@ -181,6 +175,24 @@ TEST_CASE("the monitor finds an overshoot beyond the design, a ringing that does
                                 });
       CHECK(f.verdict == MonitorVerdict::chatter);
       CHECK(f.t - t0 <= 2.0 * std::max(0.5, 20 * period) + period);
+    }
+  }
+}
+
+TEST_CASE("a sensor's noise rising under the adaptive loop is learnt, not taken for ringing (adversarial session)") {
+  // 2 mrad learnt under the PD, then 10 mrad at rest under the adaptive loop: with the estimate
+  // kept fixed it fell back for "oscillation" on 20 of 20 seeds within 1-19 s.
+  for (double period : {0.005, 0.01, 0.05}) {
+    for (unsigned seed = 1; seed <= 10; ++seed) {
+      CAPTURE(period);
+      CAPTURE(seed);
+      Bench bench(period, 0.002, seed);
+      bench.run(5.0, false, [](double) { return 1.0; }, [](double) { return 1.0; }, kQuiet);
+      std::mt19937 random(seed + 100);
+      std::normal_distribution<double> noise(0.0, 0.008);  // 0.002 from the bench: 8.2 mrad in all
+      CHECK(bench.run(60.0, true, [](double) { return 1.0; }, [&](double) { return 1.0 + noise(random); }, kQuiet)
+                .verdict == MonitorVerdict::ok);
+      CHECK(bench.monitor().noise_std() == doctest::Approx(0.0082).epsilon(0.15));
     }
   }
 }

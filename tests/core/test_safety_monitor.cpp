@@ -289,10 +289,17 @@ TEST_CASE("runaway: the motor accelerates away for runaway_after under a saturat
   // Creeping at 0.01 rad/s (a stall against a load): growth 0.003 rad over the window, not one.
   SafetyMonitor creeping(kFast);
   CHECK(run(creeping, 200, [&](int n) { return -0.01 * n * kFast; }, plus_10, at_zero, always) == -1);
-  // An unsaturated sample every 25 (runaway_after is 30) starts it again each time.
+  // Sensor noise dips the output off the limit every few samples (adversarial session: under
+  // 10 mrad a load beyond the motor's torque never faulted, its longest saturated run 17
+  // samples): the run goes on while the output is at one limit on 60 % of its samples.
   SafetyMonitor interrupted(kFast);
-  CHECK(run(interrupted, 200, accelerating, plus_10, at_zero, [](int n) { return n % 25 != 24; }) == -1);
-  // So does a new setpoint, or an output that changes sign.
+  CHECK(run(interrupted, 200, accelerating, plus_10, at_zero, [](int n) { return n % 25 != 24; }) >= 0);
+  SafetyMonitor dipping(kFast);
+  CHECK(run(dipping, 200, accelerating, plus_10, at_zero, [](int n) { return n % 4 != 3; }) >= 0);
+  // At the limit on half the samples only, it starts again: the controller is not held at full output.
+  SafetyMonitor half_saturated(kFast);
+  CHECK(run(half_saturated, 200, accelerating, plus_10, at_zero, [](int n) { return n % 2 == 0; }) == -1);
+  // So does a new setpoint, or an output at either limit in turn.
   SafetyMonitor new_setpoints(kFast);
   CHECK(run(new_setpoints, 200, accelerating, plus_10, [](int n) { return 1e-9 * (n / 25); }, always) == -1);
   SafetyMonitor reversing_output(kFast);

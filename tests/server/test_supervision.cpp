@@ -423,3 +423,72 @@ TEST_CASE("the monitor leaves disturbances and interrupted steps alone (adversar
     }
   }
 }
+
+TEST_CASE("a load beyond the motor's torque under sensor noise is a runaway, though noise dips the output off the limit") {
+  // Found by an adversarial session: at 2 mrad the controller's output fell off the 5 V limit
+  // every few samples (its longest saturated run 17 samples), every run was too short to judge,
+  // and the motor ran 362 rad away with no fault. The exact model, adaptive, 0.5 N m at 10 s.
+  // (At 10 mrad 4 of 5 seeds fault, some only at top speed, 80-120 rad out: docs/algorithms.md 8.)
+  for (int seed = 1; seed <= 5; ++seed) {
+    CAPTURE(seed);
+    const Run r = run(R"({"sample_time":0.005,"duration":14,"mode":"pd","voltage_limit":5,
+      "plant":{"noise_std":0.002,"seed":)" + std::to_string(seed) + R"(,"voltage_limit":5},
+      "estimator":{"order":2,"theta0":[-1.978625410548183,0.9786312221423638,0.00041097864540882436,0.0005481767406402121]},
+      "pole_placement":{"zeta":1.0,"wn":2,"form":"2dof","observer_pole":0.7},
+      "events":[{"t":0,"setpoint":1.0},{"t":5.0,"mode":"adaptive"},{"t":10.0,"plant":{"load_torque":0.5}}]})");
+    REQUIRE(r.summary.fault);
+    CHECK(r.summary.fault->reason == "runaway");
+    CHECK(r.summary.fault->t > 10.0);
+    CHECK(r.summary.fault->t < 11.0);  // 10.29-10.8 s
+  }
+}
+
+TEST_CASE("healthy loops the monitor used to fall back on (adversarial session)") {
+  // The sensor's noise rising from 2 to 8 mrad under the adaptive loop: "oscillation" on 20 of
+  // 20 seeds when the noise estimate was kept fixed. Exact model, 50 ms.
+  for (int seed = 1; seed <= 5; ++seed) {
+    CAPTURE(seed);
+    const Run r = run(R"({"sample_time":0.05,"duration":40,"mode":"adaptive","plant":{"noise_std":0.002,"seed":)" +
+                      std::to_string(seed) + R"(},
+      "estimator":{"theta0":[-1.80563537652512,0.80563537652512,0.04475349765659821,0.04303630589213116]},"pole_placement":{"zeta":0.9,"wn":4,"form":"2dof"},
+      "events":[{"t":0,"setpoint":1},{"t":10,"plant":{"noise_std":0.008}},{"t":20,"setpoint":2},{"t":30,"setpoint":1}]})");
+    CHECK(r.summary.fallbacks.empty());
+    CHECK(r.samples.back().active == ActiveController::adaptive);
+  }
+  // The paper form with setpoints changed every 0.1-0.5 s: each change kicks the output rail to
+  // rail for a few samples (the paper form's derivative on the error's jump), which is no
+  // stale model. It fell back for "chatter".
+  for (const std::string period : {"0.1", "0.2", "0.3"}) {
+    CAPTURE(period);
+    std::string events = R"([{"t":0,"setpoint":0}, {"t":4,"mode":"adaptive"})";
+    const double dt = std::stod(period);
+    for (int k = 0; k < 20; ++k) {
+      events += R"(,{"t":)" + std::to_string(10.0 + dt * k) + R"(,"setpoint":)" + std::to_string(k % 2 == 0 ? 2.0 : -1.0) + "}";
+    }
+    const Run r = run(R"({"duration":20,"mode":"pd","voltage_limit":3,"plant":{"voltage_limit":3},
+      "estimator":{"theta0":[-1.80563537652512,0.80563537652512,0.04475349765659821,0.04303630589213116]},"pole_placement":{"zeta":0.9,"wn":4,"form":"paper"},
+      "events":)" + events + "]}");
+    CHECK(r.summary.fallbacks.empty());
+  }
+}
+
+TEST_CASE("auto's own re-identification gives up after supervisor.reidentify_timeout: the PRBS stops, the PD stays") {
+  // Jm x10 and 20 mrad of noise: identification does not converge again, and the PRBS would
+  // shake the rig for ever.
+  const Run r = run(stale_plant("auto", R"({"Jm":0.019,"noise_std":0.02})", R"("supervisor":{"reidentify_timeout":10},)"));
+  REQUIRE(r.summary.fallbacks.size() == 1);
+  const double fell = r.summary.fallbacks[0].t;
+  CHECK(r.summary.fallbacks[0].reidentified);
+  CHECK_FALSE(r.summary.fallbacks[0].until);
+  int prbs_late = 0, prbs_during = 0;
+  for (const Sample& s : r.samples) {
+    if (s.t > fell + 0.1 && s.t < fell + 9.9) prbs_during += s.prbs != 0.0;
+    if (s.t > fell + 10.1) {
+      prbs_late += s.prbs != 0.0;
+      REQUIRE(s.active == ActiveController::pd);
+      REQUIRE_FALSE(s.reidentifying);
+    }
+  }
+  CHECK(prbs_during > 100);
+  CHECK(prbs_late == 0);
+}
