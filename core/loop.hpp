@@ -151,12 +151,16 @@ class SelfTuningLoop {
     held_u_friction_ = u_friction;
     const double limit = settings_.voltage_limit;
     const double prbs = (prbs_enabled() && active != ActiveController::off) ? prbs_.next() : 0.0;
-    double u = u_c + u_friction + prbs;
-    if (!std::isfinite(u)) u = 0.0;  // never let a NaN reach the motor
-    s.saturated = std::abs(u) > limit;
-    u = std::clamp(u, -limit, limit);
+    // While the PRBS runs the control keeps the PRBS's amplitude clear of the limit, so that the
+    // PRBS still moves the input where the control saturates (sat(u_c + prbs) at the limit is
+    // the limit: no excitation). Saturated is then the control at its reduced limit.
+    const double control_limit = prbs != 0.0 ? std::max(limit - std::abs(prbs), 0.0) : limit;
+    double control = u_c + u_friction;
+    if (!std::isfinite(control)) control = 0.0;  // never let a NaN reach the motor
+    s.saturated = std::abs(control) > control_limit || std::abs(control + prbs) > limit;
+    double u = std::clamp(std::clamp(control, -control_limit, control_limit) + prbs, -limit, limit);
     // Anti-windup: the controller's recursion continues from what it could actually apply.
-    const double u_c_held = std::isfinite(u_c) ? std::clamp(u_c, -limit, limit) : 0.0;
+    const double u_c_held = std::isfinite(u_c) ? std::clamp(u_c, -control_limit, control_limit) : 0.0;
     s.u_c = u_c;
     s.u = u;
     s.prbs = prbs;
@@ -174,6 +178,7 @@ class SelfTuningLoop {
 
     shift(y_past_, y_ok ? y : y_past_[0]);
     shift(u_past_, u);
+    shift(input_known_, std::abs(u) < limit);  // at the limit: unknown until record_applied()
     shift(u_c_past_, u_c_held);
     shift(err_past_, err);
     shift(r_past_, s.r);
@@ -191,6 +196,19 @@ class SelfTuningLoop {
     copy_friction(s);
     ++n_;
     return s;
+  }
+
+  /// What went to the actuator for the last step()'s u, the regressor's u(n-1) from now on:
+  /// `measured`, the voltage the driver knows it applied (Driver::applied_voltage), even at the
+  /// loop's limit; else the voltage written, when the server wrote another than step()'s (0 V in
+  /// a fault, the commissioning check's), known only below the limit. A sample whose input is
+  /// not known is left out of the updates while it is in the regressor: an amplifier that
+  /// saturates below the loop's limit makes the command wrong there. Call after step(), before
+  /// the next. Real-time safe.
+  void record_applied(double volts, bool measured = true) {
+    if (!std::isfinite(volts)) return;
+    u_past_[0] = volts;
+    input_known_[0] = measured || std::abs(volts) < settings_.voltage_limit;
   }
 
   /// Back to theta0 and P(0); identification has to converge again.
@@ -221,6 +239,7 @@ class SelfTuningLoop {
     prbs_past_ = std::isfinite(prbs) ? prbs : 0.0;
     shift(y_past_, y_ok ? y : y_past_[0]);
     shift(u_past_, std::isfinite(u) ? u : 0.0);
+    shift(input_known_, true);  // the log's u is what was applied
     erls_.record_input(r, prbs);
     for (int k = 0; k < kParams; ++k) s.theta[k] = erls_.theta()(k);
     if (s.ident != IdentState::updating) copy_theta_std(s);
@@ -396,6 +415,11 @@ class SelfTuningLoop {
         s.e = y - erls_.theta().dot(phi);
         return;
       }
+      if (!inputs_known()) {  // the regressor holds a voltage the actuator may not have applied
+        s.ident = IdentState::saturated;
+        s.e = y - erls_.theta().dot(phi);
+        return;
+      }
       const bool freeze = (est.freeze_on_low_excitation && low) || unresponsive;
       if (freeze && low_excitation_count_ >= est.freeze_after) {
         s.ident = low && est.freeze_on_low_excitation ? IdentState::frozen : IdentState::no_response;
@@ -413,6 +437,11 @@ class SelfTuningLoop {
         }
       }
     }
+  }
+
+  /// Every input in the regressor is the voltage applied (record_applied, or below the limit).
+  [[nodiscard]] bool inputs_known() const {
+    return std::all_of(input_known_.begin(), input_known_.end(), [](bool known) { return known; });
   }
 
   /// The PRBS runs: the settings', or auto's own while it identifies again after a fall-back.
@@ -480,7 +509,14 @@ class SelfTuningLoop {
   }
 
   template <std::size_t M>
-  static void shift(std::array<double, M>& past, double newest) {
+  static std::array<bool, M> make_filled(bool value) {
+    std::array<bool, M> a{};
+    a.fill(value);
+    return a;
+  }
+
+  template <class T, std::size_t M>
+  static void shift(std::array<T, M>& past, T newest) {
     for (std::size_t k = M - 1; k > 0; --k) past[k] = past[k - 1];
     past[0] = newest;
   }
@@ -551,6 +587,7 @@ class SelfTuningLoop {
   std::int64_t n_ = 0;
   std::array<double, N> y_past_{};    ///< y(n-1) ..
   std::array<double, N> u_past_{};    ///< applied u(n-1) .. (the regressor's input)
+  std::array<bool, N> input_known_ = make_filled<N>(true);  ///< u_past_[k] is what the actuator applied
   std::array<double, N> u_c_past_{};  ///< controller output, saturated, (n-1) ..
   std::array<double, N> err_past_{};  ///< r - y at (n-1) ..
   std::array<double, 2 * N - 2> r_past_{};  ///< r(n-1) .. for the 2dof reference filter T = t0 Ao
@@ -604,6 +641,10 @@ class AnyLoop {
   }
   Sample replay(double y, double u, bool identify, double r = 0.0, double prbs = 0.0) {
     return std::visit([=](auto& loop) { return loop.replay(y, u, identify, r, prbs); }, loop_);
+  }
+  /// Real-time safe.
+  void record_applied(double volts, bool measured = true) {
+    std::visit([=](auto& loop) { loop.record_applied(volts, measured); }, loop_);
   }
   /// Real-time safe.
   bool apply(const LoopCommand& command) {

@@ -15,6 +15,7 @@ enum class IdentState : std::uint8_t {
   frozen = 2,    ///< enabled, but held: excitation lost
   rejected = 3,  ///< enabled, but the update was not finite and was dropped
   no_response = 4,  ///< enabled, but held: the output does not respond to the input above its noise
+  saturated = 5,    ///< enabled, but held: the regressor holds an output at the voltage limit the actuator may not have applied
 };
 
 const char* to_string(IdentState state);

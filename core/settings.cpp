@@ -42,6 +42,7 @@ const char* to_string(IdentState state) {
     case IdentState::frozen: return "frozen";
     case IdentState::rejected: return "rejected";
     case IdentState::no_response: return "no_response";
+    case IdentState::saturated: return "saturated";
   }
   return "?";
 }

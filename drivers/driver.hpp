@@ -67,6 +67,11 @@ class Driver {
   virtual Reading read() = 0;
   /// Real-time safe. `volts` is the motor voltage the controller wants.
   virtual IoStatus write(double volts) = 0;
+  /// The voltage the actuator applied for the last write(), when the driver knows it (the
+  /// simulator knows its saturation); none otherwise. The loop identifies from it; without it,
+  /// from its own command, and not from samples at its own voltage limit, where an amplifier
+  /// that saturates elsewhere would make the command wrong. Real-time safe.
+  [[nodiscard]] virtual std::optional<double> applied_voltage() const noexcept { return std::nullopt; }
   /// Puts the output at 0 V. Never throws; safe to call twice.
   virtual void deactivate() noexcept = 0;
 

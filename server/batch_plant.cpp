@@ -15,14 +15,17 @@ class SimulatedPlant final : public BatchPlant {
   Reading measure() override { return {IoStatus::ok, motor_.read()}; }
   IoStatus advance(double u) override {
     motor_.write(u);
+    applied_ = motor_.saturated_input(u);
     return IoStatus::ok;
   }
+  [[nodiscard]] std::optional<double> applied_voltage() const override { return applied_; }
   void set_parameters(const SimPlantSettings& plant) override { motor_.set_parameters(plant); }
   [[nodiscard]] std::optional<DiscreteModel> true_model() const override { return motor_.true_model(); }
   [[nodiscard]] std::optional<double> true_angle() const override { return motor_.output_angle(); }
 
  private:
   SimMotor motor_;
+  double applied_ = 0.0;
 };
 
 /// The child answers each u with its next y, so advance() sends u and measure() waits for y.

@@ -25,6 +25,8 @@ class BatchPlant {
   virtual Reading measure() = 0;
   /// Holds u (V) for one sample period: the plant moves on to the next sample.
   virtual IoStatus advance(double u) = 0;
+  /// The voltage the plant applied for the last advance(), when it is known (Driver::applied_voltage).
+  [[nodiscard]] virtual std::optional<double> applied_voltage() const { return std::nullopt; }
   /// A plant command ({"plant": {...}} event). The experiment parser accepts them only for
   /// the simulator; other plants ignore them.
   virtual void set_parameters(const SimPlantSettings& /*plant*/) {}

@@ -61,7 +61,7 @@ struct RunSummary {
   std::optional<double> adaptive_at;    ///< first sample the pole-placement law ran, s
   /// Samples in each identification state (IdentState order): with converged_at and
   /// adaptive_at, why mode auto never handed over (frozen for want of excitation, no response).
-  std::array<std::int64_t, 5> ident_samples{};
+  std::array<std::int64_t, 6> ident_samples{};
   std::vector<IdentificationEpisode> identification;
   std::vector<FallbackEpisode> fallbacks;
   std::vector<StepFigures> steps;

@@ -40,6 +40,8 @@ class SimDriver final : public Driver, public PlantSimulation {
     held_ = active_ ? volts : 0.0;
     return IoStatus::ok;
   }
+  /// The held voltage through the simulated amplifier's saturation. Real-time safe.
+  [[nodiscard]] std::optional<double> applied_voltage() const noexcept override { return motor_.saturated_input(held_); }
   void deactivate() noexcept override {
     active_ = false;
     held_ = 0.0;

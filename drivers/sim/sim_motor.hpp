@@ -6,6 +6,8 @@
 
 #include <Eigen/Core>
 
+#include <algorithm>
+#include <cmath>
 #include <cstdint>
 #include <optional>
 #include <random>
@@ -75,6 +77,14 @@ class SimMotor {
   /// Holds voltage u (V, through the dead zone, clipped to the actuator limit) for one sample
   /// period and advances the state. Real-time safe.
   void write(double u);
+  /// The voltage of u that the actuator's saturation lets through, as an input before the dead
+  /// zone: clamp(u, +-(voltage_limit + dead_zone)), 0 for a non-finite u. The dead zone is left
+  /// in, it belongs to the plant the loop identifies; only the limit is the amplifier's.
+  [[nodiscard]] double saturated_input(double u) const {
+    if (!std::isfinite(u)) return 0.0;
+    const double limit = settings_.voltage_limit + settings_.dead_zone;
+    return std::clamp(u, -limit, limit);
+  }
 
   /// Changes the plant while it runs (for example Jm or the load); the state carries over.
   void set_parameters(const SimPlantSettings& settings);

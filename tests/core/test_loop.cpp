@@ -493,3 +493,113 @@ TEST_CASE("order-3 loop identifies the full ZOH model of a motor with a slow ele
     CHECK(s.theta[3 + k] == doctest::Approx(m.num[k + 1]).epsilon(1e-6).scale(m.num[1]));
   }
 }
+
+namespace {
+
+/// How the test tells the loop what the actuator applied.
+enum class AppliedReport {
+  measured,        ///< the driver knows (the simulator's saturation): record_applied(v, true)
+  unknown,         ///< a driver that does not: nothing recorded, the loop's own command stands
+  command_trusted  ///< the command claimed as applied, saturation or not: identification before it knew
+};
+
+struct SaturatedIdentification {
+  double relative_error = 0.0;  ///< the largest |theta_i - true_i| / max |true part|
+  int saturated_samples = 0;    ///< samples held out of the update (IdentState::saturated)
+  int updates = 0;
+};
+
+/// PD steps of +-6 rad with the PRBS and identification on, the loop limited to `loop_limit`,
+/// the amplifier to `actuator_limit`.
+SaturatedIdentification identify_through_saturation(double loop_limit, double actuator_limit, AppliedReport report) {
+  LoopSettings settings;
+  settings.voltage_limit = loop_limit;
+  settings.identification = true;
+  settings.prbs.enabled = true;
+  settings.prbs.config.amplitude = 0.2;
+  SimPlantSettings plant;
+  plant.voltage_limit = actuator_limit;
+  SelfTuningLoop<2> loop(settings);
+  SimMotor sim(plant, settings.sample_time);
+  SaturatedIdentification out;
+  for (int n = 0; n < 1200; ++n) {
+    if (n % 100 == 0) {
+      LoopCommand command{loop.settings()};
+      command.settings.setpoint = (n / 100) % 2 == 0 ? 6.0 : -6.0;
+      REQUIRE(loop.apply(command));
+    }
+    const Sample s = loop.step(sim.read());
+    sim.write(s.u);
+    if (report == AppliedReport::measured) loop.record_applied(sim.saturated_input(s.u), true);
+    if (report == AppliedReport::command_trusted) loop.record_applied(s.u, true);
+    out.saturated_samples += s.ident == IdentState::saturated;
+    out.updates += s.ident == IdentState::updating;
+  }
+  const DiscreteModel truth = zoh_transfer_function(plant.motor, settings.sample_time);
+  const std::array<double, 4> exact = {truth.den[1], truth.den[2], truth.num[1], truth.num[2]};
+  const auto& theta = loop.estimator().theta();
+  const double a_scale = std::max(std::abs(exact[0]), std::abs(exact[1]));
+  const double b_scale = std::max(std::abs(exact[2]), std::abs(exact[3]));
+  for (int k = 0; k < 4; ++k) {
+    out.relative_error = std::max(out.relative_error, std::abs(theta(k) - exact[k]) / (k < 2 ? a_scale : b_scale));
+  }
+  return out;
+}
+
+}  // namespace
+
+TEST_CASE("identification from the voltage applied: an amplifier saturating below the loop's limit biases nothing") {
+  // The loop may command 10 V, the amplifier gives 2 V: every step commands far more than it gets.
+  const auto measured = identify_through_saturation(10.0, 2.0, AppliedReport::measured);
+  const auto trusted = identify_through_saturation(10.0, 2.0, AppliedReport::command_trusted);
+  MESSAGE("amplifier at 2 V, loop at 10 V: relative error " << measured.relative_error << " from the applied voltage, "
+                                                            << trusted.relative_error << " from the command");
+  CHECK(measured.relative_error < 0.01);
+  CHECK(trusted.relative_error > 0.3);  // the bias the issue measured (77-85 %): what the applied voltage removes
+  CHECK(measured.saturated_samples == 0);  // a known voltage is learnt from, at the limit too
+
+  // A driver that cannot say: samples at the loop's limit are left out. Loop at 2.2 V, amplifier
+  // at 2 V: the saturated samples, which carry the wrong voltage, no longer bias the estimate.
+  const auto unknown = identify_through_saturation(2.2, 2.0, AppliedReport::unknown);
+  const auto unknown_trusted = identify_through_saturation(2.2, 2.0, AppliedReport::command_trusted);
+  MESSAGE("amplifier at 2 V, loop at 2.2 V, applied voltage unknown: relative error " << unknown.relative_error
+          << " with " << unknown.saturated_samples << " of " << unknown.saturated_samples + unknown.updates
+          << " samples left out, " << unknown_trusted.relative_error << " learning from them");
+  CHECK(unknown.saturated_samples > 50);
+  CHECK(unknown.relative_error < 0.05);
+  CHECK(unknown_trusted.relative_error > 3.0 * unknown.relative_error);
+  // With the loop's limit the amplifier's, nothing is wrong at the limit, and samples there are
+  // only left out when the driver cannot confirm it.
+  const auto matched = identify_through_saturation(2.0, 2.0, AppliedReport::unknown);
+  CHECK(matched.saturated_samples > 50);
+  CHECK(matched.relative_error < 0.01);
+}
+
+TEST_CASE("the PRBS keeps clear of the voltage limit: a saturated control still excites") {
+  LoopSettings settings;
+  settings.voltage_limit = 2.0;
+  settings.identification = true;
+  settings.prbs.enabled = true;
+  settings.prbs.config.amplitude = 0.3;
+  settings.setpoint = 200.0;  // the PD saturates for seconds
+  SelfTuningLoop<2> loop(settings);
+  SimMotor sim(SimPlantSettings{}, settings.sample_time);
+  int saturated = 0, below_limit = 0, updates = 0;
+  for (int n = 0; n < 100; ++n) {
+    const Sample s = loop.step(sim.read());
+    sim.write(s.u);
+    loop.record_applied(sim.saturated_input(s.u), true);
+    CHECK(std::abs(s.u) <= settings.voltage_limit);
+    if (!s.saturated) continue;
+    ++saturated;
+    // The control at 2 - 0.3 V, the PRBS on top: 2 V or 1.4 V, never the limit alone.
+    CHECK(std::abs(std::abs(s.u - s.prbs) - 1.7) < 1e-12);
+    below_limit += std::abs(s.u) < 1.5;
+    updates += s.ident == IdentState::updating;
+  }
+  MESSAGE(saturated << " saturated samples, " << below_limit << " of them 2 PRBS amplitudes below the limit, "
+                    << updates << " updates");
+  CHECK(saturated > 80);
+  CHECK(below_limit > saturated / 4);
+  CHECK(updates == saturated);
+}

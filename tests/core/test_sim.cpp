@@ -2,6 +2,7 @@
 
 #include <cmath>
 
+#include "drivers/sim/sim_driver.hpp"
 #include "drivers/sim/sim_motor.hpp"
 
 using namespace selftune;
@@ -107,4 +108,30 @@ TEST_CASE("plant validation names the field") {
   p = SimPlantSettings{};
   p.load_torque = INFINITY;
   CHECK(p.validate()->field == "plant.load_torque");
+}
+
+TEST_CASE("the input the amplifier's saturation lets through moves the motor exactly as the command does") {
+  // saturated_input(u) is what the simulator reports as applied (Driver::applied_voltage): the
+  // loop identifies from it, so it must be the command's equivalent, dead zone and limit included.
+  SimPlantSettings plant;
+  plant.voltage_limit = 1.5;
+  plant.dead_zone = 0.4;
+  SimMotor commanded(plant, 0.01), reported(plant, 0.01);
+  for (int n = 0; n < 300; ++n) {
+    const double u = 6.0 * std::sin(0.05 * n) * std::cos(0.013 * n);
+    const double applied = commanded.saturated_input(u);
+    CHECK(std::abs(applied) <= 1.9 + 1e-15);
+    if (std::abs(u) <= 1.9) CHECK(applied == u);
+    commanded.write(u);
+    reported.write(applied);
+    REQUIRE(reported.angle() == commanded.angle());
+  }
+  CHECK(commanded.saturated_input(NAN) == 0.0);
+  SimDriver driver(plant, 0.01);
+  driver.activate();
+  (void)driver.read();
+  CHECK(driver.write(5.0) == IoStatus::ok);
+  CHECK(driver.applied_voltage() == 1.9);
+  driver.deactivate();
+  CHECK(driver.applied_voltage() == 0.0);
 }

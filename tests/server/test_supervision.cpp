@@ -492,3 +492,17 @@ TEST_CASE("auto's own re-identification gives up after supervisor.reidentify_tim
   CHECK(prbs_during > 100);
   CHECK(prbs_late == 0);
 }
+
+TEST_CASE("an amplifier that saturates below the loop's voltage limit biases nothing: the simulator reports what it applied") {
+  // Issue 14 item 5: plant.voltage_limit 1 V under the loop's 10 V biased the estimates by 77-85 %.
+  const Run r = run(R"({"duration":12,"mode":"pd","plant":{"voltage_limit":1},
+    "events":[{"t":0,"setpoint":3},{"t":2,"identification":true,"prbs":{"enabled":true}},{"t":6,"setpoint":-3},
+    {"t":11,"identification":false}]})");
+  int beyond = 0;
+  for (const Sample& s : r.samples) beyond += std::abs(s.u) > 1.0;
+  MESSAGE(beyond << " samples commanded beyond the amplifier's 1 V; final relative error "
+                 << r.summary.identification.at(0).final_relative_error);
+  CHECK(beyond > 8);
+  CHECK(r.summary.final_relative_error_below(1e-3));
+  CHECK(r.summary.ident_samples[static_cast<std::size_t>(IdentState::saturated)] == 0);
+}
