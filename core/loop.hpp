@@ -222,8 +222,10 @@ class SelfTuningLoop {
   /// place of a computed one. `identify` is whether the recording identified at this sample; a
   /// start of identification restarts the excitation count, as switching it on does live.
   /// `r` and `prbs` are the recorded setpoint and PRBS part of u(n): they drive the iv method's
-  /// instrument and "amplitude": "auto"'s response test. Real-time safe, though it is meant for logs.
-  Sample replay(double y, double u, bool identify, double r = 0.0, double prbs = 0.0) {
+  /// instrument and "amplitude": "auto"'s response test. `held_saturated`: the recording held this
+  /// sample's update for an input at the limit its driver could not confirm (ident saturated);
+  /// the log's u is taken as applied everywhere else. Real-time safe, though it is meant for logs.
+  Sample replay(double y, double u, bool identify, double r = 0.0, double prbs = 0.0, bool held_saturated = false) {
     Sample s;
     s.n = n_;
     s.t = static_cast<double>(n_) * settings_.sample_time;
@@ -235,7 +237,9 @@ class SelfTuningLoop {
     if (identify && !replay_identifying_) low_excitation_count_ = 0;
     replay_identifying_ = identify;
     track_prbs_response(y, prbs_past_);
+    if (held_saturated) input_known_[0] = false;
     identify_sample(y, identify && y_ok, s);
+    input_known_[0] = true;
     prbs_past_ = std::isfinite(prbs) ? prbs : 0.0;
     shift(y_past_, y_ok ? y : y_past_[0]);
     shift(u_past_, std::isfinite(u) ? u : 0.0);
@@ -639,8 +643,8 @@ class AnyLoop {
   Sample step(double y, bool hold_off = false) {
     return std::visit([y, hold_off](auto& loop) { return loop.step(y, hold_off); }, loop_);
   }
-  Sample replay(double y, double u, bool identify, double r = 0.0, double prbs = 0.0) {
-    return std::visit([=](auto& loop) { return loop.replay(y, u, identify, r, prbs); }, loop_);
+  Sample replay(double y, double u, bool identify, double r = 0.0, double prbs = 0.0, bool held_saturated = false) {
+    return std::visit([=](auto& loop) { return loop.replay(y, u, identify, r, prbs, held_saturated); }, loop_);
   }
   /// Real-time safe.
   void record_applied(double volts, bool measured = true) {

@@ -172,8 +172,8 @@ RecordedLog read_recorded_log(const std::string& path) {
       const double t = finite(t_col), r = r_col ? finite(*r_col) : 0.0, y = finite(y_col, fault_row),
                    u = finite(u_col), prbs = prbs_col ? finite(*prbs_col) : 0.0;
       const double ident = number(ident_col);
-      if (ident != 0 && ident != 1 && ident != 2 && ident != 3 && ident != 4) {
-        throw InputError("log", where + " column ident: " + std::string(fields[ident_col]) + " is not 0, 1, 2, 3 or 4");
+      if (!(ident >= 0 && ident <= 5 && ident == std::floor(ident))) {
+        throw InputError("log", where + " column ident: " + std::string(fields[ident_col]) + " is not 0, 1, 2, 3, 4 or 5");
       }
       std::array<double, 6> theta{};
       for (std::size_t k = 0; k < theta_columns.size(); ++k) theta[k] = number(theta_columns[k]);
@@ -183,6 +183,7 @@ RecordedLog read_recorded_log(const std::string& path) {
       log.u.push_back(u);
       log.prbs.push_back(prbs);
       log.identified.push_back(ident != 0);
+      log.held_saturated.push_back(ident == 5);
       log.theta.insert(log.theta.end(), theta.begin(), theta.begin() + static_cast<std::ptrdiff_t>(theta_columns.size()));
       if (std::isnan(y)) ++log.fault_samples;
     } catch (const InputError& e) {
@@ -250,7 +251,7 @@ ReplayResult replay_log(const RecordedLog& log, const json& settings_patch,
       running = command.loop.settings;
       if (command.plant) plant = *command.plant;
     }
-    Sample s = loop.replay(log.y[n], log.u[n], log.identified[n], log.r[n], log.prbs[n]);
+    Sample s = loop.replay(log.y[n], log.u[n], log.identified[n], log.r[n], log.prbs[n], log.held_saturated[n]);
     s.t = log.t[n];
     s.r = log.r[n];
     if (s.ident == IdentState::updating) ++result.identified_samples;

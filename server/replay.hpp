@@ -24,6 +24,8 @@ struct RecordedLog {
   std::vector<double> t, r, y, u;  ///< r is 0 where the log has no r column
   std::vector<double> prbs;        ///< the PRBS part of u (iv's instrument); 0 without the column
   std::vector<bool> identified;  ///< ident column not 0 (off)
+  /// ident column 5: the loop held the update for an input at its limit it could not confirm
+  std::vector<bool> held_saturated;
   std::vector<double> theta;     ///< the logged estimates, [a1..aN, b1..bN] row after row
   /// From "# plant:": the simulator's settings the run started with (null for an external plant).
   nlohmann::json plant;

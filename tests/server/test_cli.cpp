@@ -289,6 +289,27 @@ TEST_CASE("selftune replay reproduces a run's estimates from its log, exactly, a
   std::filesystem::remove(csv);
 }
 
+TEST_CASE("selftune replay holds the updates the run held for inputs at the limit its plant could not confirm") {
+  // An external plant cannot say what it applied: samples at the loop's 1 V limit stay out of
+  // the updates (ident 5), and replay holds the same rows, so its estimates are the run's.
+  const std::string experiment = temp_path("selftune_replay_saturated.json");
+  std::ofstream(experiment) << R"({"duration":12,"mode":"pd","voltage_limit":1,
+    "plant":{"external":{"command":["python3",")" << SELFTUNE_SOURCE_DIR << R"(/tests/plants/ideal_motor.py"]}},
+    "events":[{"t":0,"setpoint":6},{"t":1,"identification":true,"prbs":{"enabled":true}},{"t":6,"setpoint":-6}]})";
+  const std::string csv = temp_path("selftune_replay_saturated.csv");
+  const Result run = selftune("run " + experiment + " --csv " + csv);
+  REQUIRE_MESSAGE(run.status == 0, run.out);
+  const json summary = json::parse(run.out);
+  MESSAGE("ident_samples " << summary["ident_samples"].dump());
+  CHECK(summary["ident_samples"]["saturated"].get<int>() > 20);
+  const Result replay = selftune("replay " + csv);
+  REQUIRE_MESSAGE(replay.status == 0, replay.out);
+  const json j = json::parse(replay.out);
+  CHECK(j["max_difference_from_log"].get<double>() <= 1e-12);
+  std::filesystem::remove(csv);
+  std::filesystem::remove(experiment);
+}
+
 TEST_CASE("selftune replay: an iv run's log replays exactly (its instrument from the log's r and prbs), and an older log still reads") {
   const std::string experiment = temp_path("selftune_replay_iv.json");
   json document = json::parse(std::ifstream(std::string(SELFTUNE_SOURCE_DIR) + "/experiments/adaptive-step.json"));
