@@ -88,7 +88,10 @@ class SelfTuningLoop {
 
     erls_.retune(next, theta0());
     pd_.set_config(next.pd);
-    if (next.identification && !previous.identification) low_excitation_count_ = 0;
+    if (next.identification && !previous.identification) {
+      low_excitation_count_ = 0;
+      supervisor_.restart_identification();
+    }
     if (next.mode != previous.mode) supervisor_.clear_fallback();
     if (command.reset_estimator) reset_estimator();
     return true;
@@ -127,6 +130,7 @@ class SelfTuningLoop {
     s.design = supervisor_.observe_design(design, erls_.theta(), settings_.supervisor, identify);
     s.estimate_valid = s.design == DesignVerdict::ok;
     s.plant_sign_contradicted = supervisor_.plant_sign_contradicted();
+    s.suggested_order = supervisor_.suggested_order();
     s.rcond = design.rcond;
     s.converged = supervisor_.converged();
 
@@ -151,16 +155,16 @@ class SelfTuningLoop {
     held_u_friction_ = u_friction;
     const double limit = settings_.voltage_limit;
     const double prbs = (prbs_enabled() && active != ActiveController::off) ? prbs_.next() : 0.0;
-    // While the PRBS runs the control keeps the PRBS's amplitude clear of the limit, so that the
-    // PRBS still moves the input where the control saturates (sat(u_c + prbs) at the limit is
-    // the limit: no excitation). Saturated is then the control at its reduced limit.
-    const double control_limit = prbs != 0.0 ? std::max(limit - std::abs(prbs), 0.0) : limit;
-    double control = u_c + u_friction;
-    if (!std::isfinite(control)) control = 0.0;  // never let a NaN reach the motor
-    s.saturated = std::abs(control) > control_limit || std::abs(control + prbs) > limit;
-    double u = std::clamp(std::clamp(control, -control_limit, control_limit) + prbs, -limit, limit);
+    double u = u_c + u_friction + prbs;
+    if (!std::isfinite(u)) u = 0.0;  // never let a NaN reach the motor
+    s.saturated = std::abs(u) > limit;
+    // The limit cut into the PRBS: where the control saturates the input barely moves and the
+    // PRBS does not excite (the control keeps its full authority: a held load comes first).
+    const double prbs_applied = std::clamp(u, -limit, limit) - std::clamp(u - prbs, -limit, limit);
+    s.prbs_clipped = prbs != 0.0 && std::abs(prbs_applied) < std::abs(prbs) * (1.0 - 1e-9);
+    u = std::clamp(u, -limit, limit);
     // Anti-windup: the controller's recursion continues from what it could actually apply.
-    const double u_c_held = std::isfinite(u_c) ? std::clamp(u_c, -control_limit, control_limit) : 0.0;
+    const double u_c_held = std::isfinite(u_c) ? std::clamp(u_c, -limit, limit) : 0.0;
     s.u_c = u_c;
     s.u = u;
     s.prbs = prbs;

@@ -70,7 +70,10 @@ struct Sample {
   /// Identification confirms a DC gain of the sign opposite to supervisor.gain_sign: the PD
   /// and the design assume the other one (positive feedback). The safety path faults on it.
   bool plant_sign_contradicted = false;
+  /// The model order identification suggests instead of this one (Supervisor::suggested_order), 0 none.
+  int suggested_order = 0;
   bool saturated = false;      ///< the output hit the voltage limit
+  bool prbs_clipped = false;   ///< ... and cut into the PRBS: this sample's input carries less than the PRBS
   bool held = false;           ///< the output was held at 0 V (the server's fault state)
   bool commissioning = false;  ///< the output came from the commissioning check, not a controller
   double p_trace = 0.0;        ///< trace of the ERLS covariance

@@ -32,6 +32,9 @@ class Supervisor {
   /// ... and the PRBS response's correlation at least this far on the other side of 0: the
   /// auto amplitude's "responding" level (PrbsSettings::kRespondingCorrelation).
   static constexpr double kSignCorrelation = PrbsSettings::kRespondingCorrelation;
+  /// suggested_order(): the share of refused designs, and the windows it is averaged over.
+  static constexpr double kMisfitShare = 0.75;
+  static constexpr double kMisfitWindows = 4.0;
 
   /// Judges this sample's design from the estimate theta = [a1 .. aN, b1 .. bN] in the order of
   /// DesignVerdict: ok when theta and the design are finite, rcond >= min_rcond, the DC gain B(1)
@@ -76,6 +79,28 @@ class Supervisor {
     sign_samples_ = contradicts ? sign_samples_ + 1 : 0;
     sign_gain_ = gain;
     sign_samples_needed_ = 2 * (config.converge_window > 0 ? config.converge_window : default_window);
+    // The design of the sample before this update: accepted, or refused for an unstable
+    // controller? Other refusals (ill-conditioned, gain sign) say nothing about the order.
+    if (verdict_ == DesignVerdict::ok || verdict_ == DesignVerdict::unstable_controller) {
+      const double unstable = verdict_ == DesignVerdict::unstable_controller ? 1.0 : 0.0;
+      misfit_share_ += (unstable - misfit_share_) / (kMisfitWindows * 0.5 * sign_samples_needed_);
+      misfit_found_ = misfit_found_ || misfit_share_ >= kMisfitShare;
+    }
+  }
+
+  /// The order to identify instead, or 0: at order 2, when the designs of the updates were
+  /// refused as unstable_controller on kMisfitShare of those accepted or refused so (an average
+  /// over about the last kMisfitWindows convergence windows of them). An order-2 fit of a motor with a visible
+  /// electrical pole (La at fast sampling) puts the controller's own root outside the unit
+  /// circle on nearly every update; order 3 describes it and designs a stable controller. Holds
+  /// until the estimator is reset or identification is switched on again (restart_identification):
+  /// a few later updates that happen to find a stable controller do not make the fit right.
+  [[nodiscard]] int suggested_order() const { return N == 2 && misfit_found_ ? 3 : 0; }
+
+  /// Identification was switched on: the order suggestion is for this run's evidence.
+  void restart_identification() {
+    misfit_share_ = 0.0;
+    misfit_found_ = false;
   }
 
   /// After each estimator update. Converged when two consecutive windows each moved the a- and
@@ -175,6 +200,8 @@ class Supervisor {
     converged_ = false;
     sign_samples_ = 0;
     sign_contradicted_ = false;
+    misfit_share_ = 0.0;
+    misfit_found_ = false;
     converge_count_ = 0;
     converge_good_windows_ = 0;
     snapshot_ = theta;
@@ -222,6 +249,8 @@ class Supervisor {
   int sign_samples_needed_ = 0;   ///< two convergence windows, as of the last update
   double sign_gain_ = 0.0;        ///< B(1) at the last update
   bool sign_contradicted_ = false;
+  double misfit_share_ = 0.0;  ///< average of updates after a design refused as unstable_controller
+  bool misfit_found_ = false;  ///< misfit_share_ reached kMisfitShare in this identification run
 
   MonitorVerdict fallback_ = MonitorVerdict::ok;
   bool reidentifying_ = false;

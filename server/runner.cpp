@@ -200,6 +200,7 @@ RunSummary run_experiment(const Experiment& ex, const std::function<void(const S
     if (s.reidentifying && !summary.fallbacks.empty()) summary.fallbacks.back().reidentified = true;
     if (s.converged && !summary.converged_at) summary.converged_at = t;
     if (s.active == ActiveController::adaptive && !summary.adaptive_at) summary.adaptive_at = t;
+    summary.suggested_order = s.suggested_order != 0 ? std::optional<int>(s.suggested_order) : std::nullopt;
     ++summary.ident_samples[static_cast<std::size_t>(s.ident)];
     steps.observe(s);
     if (true_angle) {
@@ -210,6 +211,7 @@ RunSummary run_experiment(const Experiment& ex, const std::function<void(const S
     }
     summary.max_abs_u = std::max(summary.max_abs_u, std::abs(s.u));
     summary.saturated_samples += s.saturated ? 1 : 0;
+    summary.prbs_clipped_samples += s.prbs_clipped ? 1 : 0;
     summary.holding_samples += s.holding ? 1 : 0;
     summary.max_p_trace = std::max(summary.max_p_trace, s.p_trace);
     for (int i = 0; i < 2 * order; ++i) summary.max_abs_estimate = std::max(summary.max_abs_estimate, std::abs(s.theta[i]));
@@ -310,9 +312,11 @@ json to_json(const RunSummary& s) {
              {"ident_samples", ident_samples},
              {"identification", ident},
              {"fallbacks", fallbacks},
+             {"suggested_order", s.suggested_order ? json(*s.suggested_order) : json(nullptr)},
              {"steps", steps},
              {"max_abs_u", s.max_abs_u},
              {"saturated_samples", s.saturated_samples},
+             {"prbs_clipped_samples", s.prbs_clipped_samples},
              {"holding_samples", s.holding_samples},
              {"final_friction", s.final_friction ? json{{"friction", (*s.final_friction)[0]}, {"offset", (*s.final_friction)[1]}}
                                                  : json(nullptr)},

@@ -64,12 +64,18 @@ struct RunSummary {
   std::array<std::int64_t, 6> ident_samples{};
   std::vector<IdentificationEpisode> identification;
   std::vector<FallbackEpisode> fallbacks;
+  /// At the end, the order identification suggests instead (Supervisor::suggested_order): set
+  /// when an order-2 fit kept designing unstable controllers.
+  std::optional<int> suggested_order;
   std::vector<StepFigures> steps;
   /// The same steps on the simulator's true angle (BatchPlant::true_angle), kept only when some
   /// reading differed from it: what the motor did, beside what the sensor said.
   std::vector<StepFigures> true_angle_steps;
   double max_abs_u = 0.0;
   std::int64_t saturated_samples = 0;
+  /// Samples whose PRBS the voltage limit cut into (Sample::prbs_clipped): identification there
+  /// learns from less excitation than the settings give.
+  std::int64_t prbs_clipped_samples = 0;
   std::int64_t holding_samples = 0;  ///< samples under the hold near the setpoint (pole_placement.hold_band)
   /// The friction-aware model's final Coulomb friction and offset, V; unset without the model.
   std::optional<std::array<double, 2>> final_friction;

@@ -575,31 +575,38 @@ TEST_CASE("identification from the voltage applied: an amplifier saturating belo
   CHECK(matched.relative_error < 0.01);
 }
 
-TEST_CASE("the PRBS keeps clear of the voltage limit: a saturated control still excites") {
+TEST_CASE("a saturated control clips the PRBS at the limit with its full authority, and the sample says so") {
   LoopSettings settings;
   settings.voltage_limit = 2.0;
   settings.identification = true;
   settings.prbs.enabled = true;
   settings.prbs.config.amplitude = 0.3;
-  settings.setpoint = 200.0;  // the PD saturates for seconds
+  settings.setpoint = 40.0;  // the PD saturates for a while, then comes off the limit
   SelfTuningLoop<2> loop(settings);
   SimMotor sim(SimPlantSettings{}, settings.sample_time);
-  int saturated = 0, below_limit = 0, updates = 0;
+  int saturated = 0, clipped = 0, full_prbs = 0;
   for (int n = 0; n < 100; ++n) {
     const Sample s = loop.step(sim.read());
     sim.write(s.u);
     loop.record_applied(sim.saturated_input(s.u), true);
     CHECK(std::abs(s.u) <= settings.voltage_limit);
-    if (!s.saturated) continue;
-    ++saturated;
-    // The control at 2 - 0.3 V, the PRBS on top: 2 V or 1.4 V, never the limit alone.
-    CHECK(std::abs(std::abs(s.u - s.prbs) - 1.7) < 1e-12);
-    below_limit += std::abs(s.u) < 1.5;
-    updates += s.ident == IdentState::updating;
+    const double control = s.u_c + s.u_friction;
+    const double prbs_applied = s.u - std::clamp(control, -2.0, 2.0);  // what the PRBS moved u by
+    CHECK(s.prbs_clipped == (std::abs(control + s.prbs) > 2.0));
+    if (s.prbs_clipped) {
+      ++clipped;
+      CHECK(std::abs(s.u) == 2.0);  // the control keeps the whole limit
+      CHECK(std::abs(control) > 2.0 - 0.3);
+    } else {
+      ++full_prbs;
+      CHECK(std::abs(s.u - control - s.prbs) < 1e-12);
+      CHECK(std::abs(prbs_applied - s.prbs) < 1e-12);
+    }
+    saturated += s.saturated;
   }
-  MESSAGE(saturated << " saturated samples, " << below_limit << " of them 2 PRBS amplitudes below the limit, "
-                    << updates << " updates");
-  CHECK(saturated > 80);
-  CHECK(below_limit > saturated / 4);
-  CHECK(updates == saturated);
+  MESSAGE(saturated << " saturated samples, " << clipped << " with the PRBS clipped");
+  CHECK(saturated > 20);
+  CHECK(full_prbs > 20);
+  CHECK(clipped == saturated);  // every saturated sample loses some of its PRBS
+  CHECK(full_prbs == 100 - clipped);
 }

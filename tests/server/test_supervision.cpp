@@ -53,6 +53,9 @@ TEST_CASE("an order-2 fit whose controller is unstable on its own is refused: th
   CHECK_FALSE(r.summary.fault);
   REQUIRE(r.summary.steps.size() == 3);
   CHECK(std::abs(r.samples.back().y - 0.5) < 0.01);  // the PD reaches the last setpoint
+  // ... and the status says what would fit: order 3.
+  CHECK(r.summary.suggested_order == 3);
+  CHECK(r.samples.back().suggested_order == 3);
   // Order 3 fits this motor, and its design is accepted and runs.
   const Run order3 = run(R"({"sample_time":0.001,"duration":50,"mode":"pd","estimator":{"order":3},
     "pole_placement":{"zeta":0.9,"wn":4,"form":"2dof"},
@@ -61,6 +64,7 @@ TEST_CASE("an order-2 fit whose controller is unstable on its own is refused: th
   CHECK(order3.samples.back().active == ActiveController::adaptive);
   REQUIRE(order3.summary.steps.size() == 3);
   CHECK(order3.summary.steps[2].settling_time.value_or(INFINITY) < 3.0);
+  CHECK_FALSE(order3.summary.suggested_order);
 }
 
 TEST_CASE("a plant that runs away from settings of the other gain sign is a runaway fault at 0 V, not 2164 rad out") {
@@ -343,6 +347,7 @@ TEST_CASE("the monitor leaves healthy loops alone: shipped adaptive scenarios an
       CAPTURE(s.t);
       REQUIRE(s.fallback == MonitorVerdict::ok);
     }
+    CHECK_FALSE(noisy.summary.suggested_order);  // order 2 fits this motor
   }
 }
 
