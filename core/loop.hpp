@@ -167,6 +167,7 @@ class SelfTuningLoop {
     const double u_c_held = std::isfinite(u_c) ? std::clamp(u_c, -limit, limit) : 0.0;
     s.u_c = u_c;
     s.u = u;
+    s.u_applied = u;
     s.prbs = prbs;
     s.u_friction = u_friction;
     s.holding = holding_;
@@ -235,6 +236,7 @@ class SelfTuningLoop {
     s.t = static_cast<double>(n_) * settings_.sample_time;
     s.y = y;
     s.u = u;
+    s.u_applied = u;
     s.mode = settings_.mode;
     s.order = N;
     const bool y_ok = std::isfinite(y);

@@ -72,6 +72,9 @@ struct Sample {
   bool plant_sign_contradicted = false;
   /// The model order identification suggests instead of this one (Supervisor::suggested_order), 0 none.
   int suggested_order = 0;
+  /// What the actuator applied for u, as the driver reports it (Driver::applied_voltage), else
+  /// what was written: the regressor's input. Set by the server after the write; u until then.
+  double u_applied = 0.0;
   bool saturated = false;      ///< the output hit the voltage limit
   bool prbs_clipped = false;   ///< ... and cut into the PRBS: this sample's input carries less than the PRBS
   bool held = false;           ///< the output was held at 0 V (the server's fault state)

@@ -29,6 +29,9 @@ std::vector<std::string> csv_columns(int order) {
       columns.push_back(std::move(name));
     }
   }
+  // What the actuator applied (the regressor's input; u is what the loop wrote), the
+  // supervisor's verdict on the design and why it fell back to the PD (docs/algorithms.md section 8).
+  for (const char* extra : {"u_applied", "design", "fallback"}) columns.emplace_back(extra);
   return columns;
 }
 
@@ -91,6 +94,9 @@ std::size_t format_csv_row(const Sample& s, char* out, std::size_t capacity) {
     w.number(s.alpha[1]);
   }
   for (int k = 0; k < 2 * N; ++k) w.number(s.theta_std[k]);
+  w.number(s.u_applied);
+  w.text(to_string(s.design));
+  w.text(to_string(s.fallback));
   return static_cast<std::size_t>(w.p - out);
 }
 

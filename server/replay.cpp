@@ -136,7 +136,8 @@ RecordedLog read_recorded_log(const std::string& path) {
       }
       t_col = index["t"];
       y_col = index["y"];
-      u_col = index["u"];
+      // The regressor's input: what the actuator applied, in logs that record it.
+      u_col = index.contains("u_applied") ? index["u_applied"] : index["u"];
       ident_col = index["ident"];
       if (index.contains("r")) r_col = index["r"];
       if (index.contains("prbs")) prbs_col = index["prbs"];

@@ -247,7 +247,8 @@ void RealtimeLoop::run() {
       driver_.write(0.0);
     }
     const std::optional<double> applied = driver_.applied_voltage();
-    loop_.record_applied(applied.value_or(written == IoStatus::ok ? u : 0.0), applied.has_value());
+    record.sample.u_applied = applied.value_or(written == IoStatus::ok ? u : 0.0);
+    loop_.record_applied(record.sample.u_applied, applied.has_value());
 
     if (const std::int64_t stall = stall_ns_.exchange(0); stall > 0) {
       const timespec until = to_timespec(now_ns() + stall);

@@ -184,7 +184,8 @@ RunSummary run_experiment(const Experiment& ex, const std::function<void(const S
     if (safety.faulted()) s.u = 0.0;  // what the server writes in fault
     const IoStatus written = plant->advance(s.u);
     const std::optional<double> applied = plant->applied_voltage();
-    loop.record_applied(applied.value_or(s.u), applied.has_value());
+    s.u_applied = applied.value_or(s.u);
+    loop.record_applied(s.u_applied, applied.has_value());
 
     if (episode && !truth.empty()) {
       for (int i = 0; i < 2 * order; ++i) estimate[i] = s.theta[i];

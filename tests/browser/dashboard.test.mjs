@@ -13,7 +13,7 @@ import { OUT_DIR, api, lastPlotted, launchBrowser, openDashboard, sleep, startSe
 // The paper's sample time: on a loaded 2-core machine without SCHED_FIFO a 10 ms loop can
 // stall for three periods and fault, which is not what these tests are about.
 const PERIOD = Number(process.env.SELFTUNE_BROWSER_PERIOD || 0.05);
-const CSV_COLUMNS = 't,r,y,u,prbs,e,a1,a2,b1,b2,beta0,beta1,beta2,alpha,mode,ident,p_trace,a1_std,a2_std,b1_std,b2_std';
+const CSV_COLUMNS = 't,r,y,u,prbs,e,a1,a2,b1,b2,beta0,beta1,beta2,alpha,mode,ident,p_trace,a1_std,a2_std,b1_std,b2_std,u_applied,design,fallback';
 
 let server, browser, page, errors;
 const report = {};
@@ -197,6 +197,9 @@ describe('dashboard', { timeout: 120000 }, () => {
       assert.ok(Math.abs(est.v - truth[p]) <= 0.02 * Math.abs(truth[p]), `${p} plotted ${est.v}, true ${truth[p]}`);
     }
     await waitFor('converged shown', () => page.locator('#st-converged').textContent().then((x) => x.startsWith('yes')), { timeoutMs: 15000 });
+    // The supervisor's row: a converged model of this motor designs a controller it accepts.
+    await waitFor('supervisor shows the design accepted', async () => (await state()).status.design === 'ok'
+      && (await page.locator('#st-supervisor').textContent()) === 'design ok', { timeoutMs: 15000 });
     t.diagnostic(`estimates within 2 % after ${report.converge_s} s: ${JSON.stringify(shown)}`);
     await page.uncheck('#in-prbs-enabled');
     await page.uncheck('#in-ident');

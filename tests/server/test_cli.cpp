@@ -135,7 +135,7 @@ TEST_CASE("selftune run prints the summary and writes the CSV only when asked") 
     else ++rows;
   }
   CHECK(comments >= 3);
-  CHECK(header == "t,r,y,u,prbs,e,a1,a2,b1,b2,beta0,beta1,beta2,alpha,mode,ident,p_trace,a1_std,a2_std,b1_std,b2_std");
+  CHECK(header == "t,r,y,u,prbs,e,a1,a2,b1,b2,beta0,beta1,beta2,alpha,mode,ident,p_trace,a1_std,a2_std,b1_std,b2_std,u_applied,design,fallback");
   CHECK(rows == 601);
   std::filesystem::remove(csv);
 }
@@ -289,7 +289,7 @@ TEST_CASE("selftune replay reproduces a run's estimates from its log, exactly, a
   std::filesystem::remove(csv);
 }
 
-TEST_CASE("selftune replay holds the updates the run held for inputs at the limit its plant could not confirm") {
+TEST_CASE("selftune replay reproduces runs whose actuator saturated: held updates held again, the applied voltage read") {
   // An external plant cannot say what it applied: samples at the loop's 1 V limit stay out of
   // the updates (ident 5), and replay holds the same rows, so its estimates are the run's.
   const std::string experiment = temp_path("selftune_replay_saturated.json");
@@ -306,6 +306,14 @@ TEST_CASE("selftune replay holds the updates the run held for inputs at the limi
   REQUIRE_MESSAGE(replay.status == 0, replay.out);
   const json j = json::parse(replay.out);
   CHECK(j["max_difference_from_log"].get<double>() <= 1e-12);
+
+  // The simulator's amplifier at 2 V under the loop's 10 V: the log's u is the command, its
+  // u_applied what the regressor took, and replay reads that (it differed by 0.78 reading u).
+  std::ofstream(experiment) << R"({"duration":20,"voltage_limit":10,"plant":{"voltage_limit":2},"mode":"pd",
+    "events":[{"t":0,"setpoint":6,"identification":true,"prbs":{"enabled":true}},{"t":10,"setpoint":-6}]})";
+  REQUIRE(selftune("run " + experiment + " --csv " + csv).status == 0);
+  const json below = json::parse(selftune("replay " + csv).out);
+  CHECK(below["max_difference_from_log"].get<double>() <= 1e-12);
   std::filesystem::remove(csv);
   std::filesystem::remove(experiment);
 }
@@ -327,7 +335,7 @@ TEST_CASE("selftune replay: an iv run's log replays exactly (its instrument from
   CHECK(replay["final_estimates_std"] == summary["final_estimates_std"]);
   CHECK(summary["final_estimates_std"]["b1"].get<double>() > 0.0);
 
-  // A log from before the deviations: no *_std columns, no method in its settings.
+  // A log from before the deviations: no *_std columns (nor the later ones), no method in its settings.
   std::ifstream in(csv);
   const std::string old_csv = temp_path("selftune_replay_old.csv");
   std::ofstream out(old_csv);
@@ -340,7 +348,7 @@ TEST_CASE("selftune replay: an iv run's log replays exactly (its instrument from
       settings["supervisor"].erase("converge_max_std");
       line = "# settings: " + settings.dump();
     } else if (line.rfind("#", 0) != 0) {
-      for (int k = 0; k < 4; ++k) line = line.substr(0, line.rfind(','));  // the four *_std
+      for (int k = 0; k < 7; ++k) line = line.substr(0, line.rfind(','));  // the four *_std, u_applied, design, fallback
       if (header) CHECK(line == "t,r,y,u,prbs,e,a1,a2,b1,b2,beta0,beta1,beta2,alpha,mode,ident,p_trace");
       header = false;
     }
@@ -379,7 +387,7 @@ TEST_CASE("selftune replay refuses what is not a selftune log, naming the line, 
     std::string file, expected;
     std::function<void(std::vector<std::string>&)> change;
   } cases[] = {
-      {"selftune_replay_short.csv", "line 20: 20 fields, the header has 21",
+      {"selftune_replay_short.csv", "line 20: 23 fields, the header has 24",
        [](auto& l) { l[19] = l[19].substr(0, l[19].rfind(',')); }},
       {"selftune_replay_number.csv", "line 10 column y: \"x\" is not a number",
        [](auto& l) {
@@ -681,7 +689,7 @@ TEST_CASE("selftune replay: one rule for non-finite values, a log cut mid-row, t
 
   // nan or inf where replay uses it: refused with the line and the column.
   for (const auto& [name, value] : std::vector<std::pair<std::string, std::string>>{
-           {"y", "nan"}, {"y", "inf"}, {"u", "-inf"}, {"u", "nan"}, {"t", "nan"}, {"r", "inf"}}) {
+           {"y", "nan"}, {"y", "inf"}, {"u_applied", "-inf"}, {"u_applied", "nan"}, {"t", "nan"}, {"r", "inf"}}) {
     CAPTURE(name);
     CAPTURE(value);
     std::vector<std::string> copy = lines;

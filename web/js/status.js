@@ -32,7 +32,9 @@ export class StatusPanel {
       : `${st.converged ? 'yes' : 'no'}${st.estimate_valid === false ? ' (estimate not valid)' : ''}`,
       st.converged ? 'ok' : undefined);
     set('st-ptrace', fmt(st.p_trace));
-    set('st-excitation', fmt(st.excitation, 'V'));
+    set('st-excitation', `${fmt(st.excitation, 'V')}${st.prbs_clipped ? ' (PRBS clipped at the voltage limit)' : ''}`,
+      st.prbs_clipped ? 'warn' : undefined);
+    this.renderSupervisor(st);
     const fault = st.fault;
     set('st-fault', fault ? `${fault.reason}${fault.io && fault.io !== 'none' && fault.io !== 'ok' ? ` (${fault.io})` : ''}` : 'none',
       fault ? 'bad' : 'ok');
@@ -63,6 +65,37 @@ export class StatusPanel {
     badgeHealth.textContent = fault ? `FAULT: ${fault.reason}` : (st.health ?? '–');
     badgeHealth.dataset.state = fault ? 'bad' : 'ok';
     document.getElementById('clear-fault').dataset.state = fault ? 'bad' : '';
+  }
+
+  /** The supervisor's judgement: a fall-back and its reason, a refused design, an order to try. */
+  renderSupervisor(st) {
+    if (st.design === undefined) return;
+    const fallbackWhy = {
+      overshoot: 'a step overshot far beyond the design',
+      oscillation: 'an oscillation that does not die out',
+      chatter: 'the output chattering between its limits',
+    };
+    const designWhy = {
+      not_finite: 'estimate not finite',
+      ill_conditioned: 'ill-conditioned (a pole-zero cancellation)',
+      wrong_gain_sign: 'the estimate has the wrong gain sign',
+      unstable_controller: 'the controller would be unstable on its own',
+    };
+    const parts = [];
+    let state = 'ok';
+    if (st.fallback && st.fallback !== 'ok') {
+      parts.push(`fell back to the PD: ${fallbackWhy[st.fallback] || st.fallback}${st.reidentifying ? '; identifying again' : ''}`);
+      state = 'warn';
+    }
+    if (st.design !== 'ok') {
+      parts.push(`design refused: ${designWhy[st.design] || st.design}`);
+      state = 'warn';
+    }
+    if (st.suggested_order) {
+      parts.push(`try estimator order ${st.suggested_order}: order ${st.suggested_order - 1} keeps designing unstable controllers`);
+      state = 'warn';
+    }
+    set('st-supervisor', parts.length ? parts.join('; ') : 'design ok', state);
   }
 
   /** The commissioning check: running, its last verdict with the figures, or what it unlocks. */
