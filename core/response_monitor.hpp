@@ -46,6 +46,13 @@ class ResponseMonitor {
   static constexpr std::int64_t kChatterMinSamples = 20;
   static constexpr double kChatterShare = 0.1;
   static constexpr std::int64_t kChatterMinSwitches = 6;
+  /// ... or the output swung by more than the voltage limit (half its range: the limit is |u|
+  /// where it last saturated) from one sample to the next on kSwingShare of the block's samples
+  /// and kChatterMinSwitches times. A stale model (Ra x0.3 after identification, an adversarial
+  /// session) left the output swinging +-10 V every sample at a period of about 3 samples,
+  /// at a rail on only a third of them: too few switches between the rails, and the motor's
+  /// jitter learnt as noise widened the band past the ringing.
+  static constexpr double kSwingShare = 0.3;
 
   explicit ResponseMonitor(double period_s) : period_s_(period_s) {}
 
@@ -61,6 +68,7 @@ class ResponseMonitor {
     rest_samples_ = 0;
     block_samples_ = 0;
     rail_switches_ = 0;
+    swings_ = 0;
     last_rail_ = 0;
   }
 
@@ -93,6 +101,7 @@ class ResponseMonitor {
       // switches rail to rail for a few samples) is no chatter: a fresh block.
       block_samples_ = 0;
       rail_switches_ = 0;
+      swings_ = 0;
       const bool from_rest = have_setpoint_ && rest_samples_ >= rest_needed;
       step_size_ = from_rest ? std::abs(e) : 0.0;
       step_sign_ = e > 0.0 ? 1 : -1;
@@ -158,13 +167,19 @@ class ResponseMonitor {
       const int rail = u > 0.0 ? 1 : -1;
       if (rail == -last_rail_) ++rail_switches_;
       last_rail_ = rail;
+      limit_ = std::abs(u);
     }
+    if (block_samples_ > 0 && limit_ > 0.0 && std::abs(u - last_u_) > limit_) ++swings_;
+    last_u_ = u;
     const auto block = std::max<std::int64_t>(kChatterMinSamples, std::llround(kChatterSeconds / period_s_));
     if (++block_samples_ < block) return false;
-    const bool chatters = rail_switches_ >= std::max<std::int64_t>(
-                                                kChatterMinSwitches, std::llround(kChatterShare * static_cast<double>(block)));
+    const auto needed = [block](double share) {
+      return std::max<std::int64_t>(kChatterMinSwitches, std::llround(share * static_cast<double>(block)));
+    };
+    const bool chatters = rail_switches_ >= needed(kChatterShare) || swings_ >= needed(kSwingShare);
     block_samples_ = 0;
     rail_switches_ = 0;
+    swings_ = 0;
     return chatters;
   }
 
@@ -183,6 +198,9 @@ class ResponseMonitor {
   std::int64_t block_samples_ = 0;  ///< samples in the chatter check's block so far
   std::int64_t rail_switches_ = 0;  ///< saturations at the other limit than the last, this block
   int last_rail_ = 0;               ///< the last saturation's sign, 0 for none
+  std::int64_t swings_ = 0;         ///< steps of u larger than limit_, this block
+  double last_u_ = 0.0;
+  double limit_ = 0.0;              ///< |u| where it last saturated: the voltage limit, 0 before
   NoiseEstimate noise_;
 };
 

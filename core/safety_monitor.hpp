@@ -124,23 +124,24 @@ class SafetyMonitor {
   }
 
   /// The runaway check (docs/algorithms.md section 8): over a run of samples from a saturated
-  /// one (one setpoint, r - y of one sign, the output at one limit on at least
+  /// one (r - y of one sign, the setpoint free to move, the output at one limit on at least
   /// kRunawayLimitShare of them: under sensor noise the controller's output dips off the limit
   /// every few samples, and a run of saturated samples only would never last), the least-squares parabola
-  /// |r - y| = c0 + c1 t + c2 t^2. It faults when the run has lasted runaway_after (and
-  /// kRunawayMinSamples), c2 > 0 by kRunawayConfidence standard errors (the motor accelerates
+  /// of the position away from the setpoint's side, -sign(r - y) y = c0 + c1 t + c2 t^2 (|r - y|
+  /// less a constant at one setpoint). It faults when the run has lasted runaway_after (and
+  /// kRunawayMinSamples), c2 > 0 by kRunawayConfidence standard errors (twice that before the
+  /// reading's noise has kRunawayMinReadings third differences) (the motor accelerates
   /// away), the fit rose by more than kRunawayGrowth and is still rising. Under a saturated
   /// output of the right sign the motor decelerates, c2 < 0, however slowly; a reversed plant, a
   /// wrong-sign controller or an overpowering load accelerates it, and the evidence grows with
   /// the run, so a slow plant is caught later rather than never. The noise is the run's third
-  /// differences of |r - y| (core/noise_estimate.hpp).
+  /// differences of that position (core/noise_estimate.hpp).
   bool check_runaway(const Sample& s, double runaway_after) {
     const double error = s.r - y_;
     const int error_sign = error > 0.0 ? 1 : -1;
     const bool high = s.saturated && s.u > 0.0, low = s.saturated && s.u < 0.0;
     const std::int64_t at_limit = std::max(runaway_at_high_ + high, runaway_at_low_ + low);
     const bool continues = runaway_samples_ > 0 && error != 0.0 && error_sign == runaway_error_sign_ &&
-                           s.r == runaway_r_ &&
                            static_cast<double>(at_limit) >= kRunawayLimitShare * static_cast<double>(runaway_samples_ + 1);
     if (!continues) {
       runaway_samples_ = 0;
@@ -155,8 +156,10 @@ class SafetyMonitor {
     runaway_at_high_ += high;
     runaway_at_low_ += low;
     runaway_error_sign_ = error_sign;
-    runaway_r_ = s.r;
-    const double size = std::abs(error);
+    // The position away from the setpoint's side: |r - y| less a constant while r holds, and
+    // still the motor's own motion while r moves (a trajectory), so the run survives setpoint
+    // changes that keep the error's sign.
+    const double size = -static_cast<double>(error_sign) * y_;
     if (const double third = runaway_differences_.push(size); std::isfinite(third)) {
       runaway_third_differences_ += third * third;
     }
@@ -166,9 +169,7 @@ class SafetyMonitor {
     runaway_moments_ += x * x.transpose();
     runaway_sums_ += x * size;
     ++runaway_samples_;
-    if (runaway_samples_ < kRunawayMinSamples || t < 1.0 || reading_noise_.learnt() < kRunawayMinReadings) {
-      return false;
-    }
+    if (runaway_samples_ < kRunawayMinSamples || t < 1.0) return false;
     const Eigen::Matrix3d inverse = runaway_moments_.inverse();
     const Eigen::Vector3d c = inverse * runaway_sums_;
     // The run's own estimate, or the reading's over a longer past if larger: a few samples'
@@ -177,7 +178,9 @@ class SafetyMonitor {
         std::max(runaway_third_differences_ / (ThirdDifference::kWhiteNoiseGain * static_cast<double>(runaway_samples_ - 3)),
                  reading_noise_.variance());
     const double c2_error = std::sqrt(noise_variance * inverse(2, 2));
-    const bool accelerating = c(2) > kRunawayConfidence * c2_error;
+    // Before kRunawayMinReadings the noise can come out at half the truth: twice the confidence.
+    const double confidence = (reading_noise_.learnt() < kRunawayMinReadings ? 2.0 : 1.0) * kRunawayConfidence;
+    const bool accelerating = c(2) > confidence * c2_error;
     const bool rising = c(1) + 2.0 * c(2) * t > 0.0;
     const bool grew = c(1) * t + c(2) * t * t > SafetyConfig::kRunawayGrowth;
     return accelerating && rising && grew;
@@ -195,7 +198,7 @@ class SafetyMonitor {
   double y_ = NAN;       ///< this sample's reading, between the two checks
   double last_y_ = NAN;  ///< the last good reading, for the jump and stuck checks
   std::int64_t stuck_samples_ = 0;
-  // The runaway check's run of saturated samples of one output sign, error sign and setpoint.
+  // The runaway check's run of saturated samples of one output sign and error sign.
   std::int64_t runaway_samples_ = 0;
   Eigen::Matrix3d runaway_moments_ = Eigen::Matrix3d::Zero();  ///< sum of x x', x = (1, t, t^2)
   Eigen::Vector3d runaway_sums_ = Eigen::Vector3d::Zero();     ///< sum of x |r - y|
@@ -205,7 +208,6 @@ class SafetyMonitor {
   std::int64_t runaway_at_high_ = 0;  ///< the run's samples saturated at the upper limit
   std::int64_t runaway_at_low_ = 0;   ///< ... at the lower limit
   int runaway_error_sign_ = 0;
-  double runaway_r_ = 0.0;
   std::uint32_t missed_since_last_y_ = 0;
   std::uint32_t faults_entered_ = 0;
 };

@@ -299,9 +299,19 @@ TEST_CASE("runaway: the motor accelerates away for runaway_after under a saturat
   // At the limit on half the samples only, it starts again: the controller is not held at full output.
   SafetyMonitor half_saturated(kFast);
   CHECK(run(half_saturated, 200, accelerating, plus_10, at_zero, [](int n) { return n % 2 == 0; }) == -1);
-  // So does a new setpoint, or an output at either limit in turn.
+  // A setpoint that moves (a trajectory) does not start it again: the motor's own motion away
+  // from the setpoint's side is fitted (adversarial session: a reversed loop following a
+  // setpoint changed every 0.05-1 s, even by 10 mrad, reached -1754 rad with no fault).
   SafetyMonitor new_setpoints(kFast);
-  CHECK(run(new_setpoints, 200, accelerating, plus_10, [](int n) { return 1e-9 * (n / 25); }, always) == -1);
+  CHECK(run(new_setpoints, 200, accelerating, plus_10, [](int n) { return 1e-9 * (n / 25); }, always) == 31);
+  SafetyMonitor ramp(kFast);
+  CHECK(run(ramp, 200, accelerating, plus_10, [](int n) { return 0.02 * n; }, always) == 31);
+  // A motor accelerating after a setpoint that ramps away faster than it can follow (output at
+  // the limit toward it, the error growing): it moves toward the setpoint, not a runaway.
+  SafetyMonitor chasing(kFast);
+  CHECK(run(chasing, 200, [&](int n) { return std::pow(n * kFast, 2); }, plus_10, [](int n) { return 1.0 + 0.05 * n; },
+            always) == -1);
+  // An output at either limit in turn starts it again.
   SafetyMonitor reversing_output(kFast);
   CHECK(run(reversing_output, 200, accelerating, [](int n) { return n % 25 < 12 ? 10.0 : -10.0; }, at_zero,
             always) == -1);

@@ -358,8 +358,15 @@ TEST_CASE("a stale model that leaves the output chattering between its limits is
   struct Case {
     const char* sample_time;
     const char* change;
+    double fall_by = 33.5;            ///< s: the change is at 30 s
+    double back_by = 35.0;            ///< s, in auto
+    std::size_t first_designed = 1;   ///< the first step as designed again (steps at 0, 35, 50, 60 s)
   };
-  for (const Case c : {Case{"0.002", R"({"Jm":0.00057})"}, Case{"0.002", R"({"Km":0.3})"}, Case{"0.01", R"({"Jm":0.00038})"}}) {
+  // Ra x0.3 at 50 ms (an adversarial session) swings the output +-10 V at a period of about 3
+  // samples, at a rail on a third of them only: the swings are chatter too. That loop stays at
+  // rest until the step at 35 s.
+  for (const Case c : {Case{"0.002", R"({"Jm":0.00057})"}, Case{"0.002", R"({"Km":0.3})"}, Case{"0.01", R"({"Jm":0.00038})"},
+                       Case{"0.05", R"({"Ra":0.405})", 39.5, 45.0, 2}}) {
     const std::string sample_time = c.sample_time, change = c.change;
     CAPTURE(sample_time);
     CAPTURE(change);
@@ -370,7 +377,7 @@ TEST_CASE("a stale model that leaves the output chattering between its limits is
       if (s.fallback != MonitorVerdict::ok && s.t < fell) fell = s.t;
     }
     MESSAGE("adaptive: fell back at " << fell << " s");
-    CHECK(fell < 33.5);
+    CHECK(fell < c.fall_by);
     CHECK(adaptive.samples.back().fallback == MonitorVerdict::chatter);
     REQUIRE(adaptive.summary.fallbacks.size() == 1);  // the summary says so
     CHECK(adaptive.summary.fallbacks[0].t == fell);
@@ -389,8 +396,8 @@ TEST_CASE("a stale model that leaves the output chattering between its limits is
       }
     }
     MESSAGE("auto: fell back at " << auto_fell << " s, adaptive again at " << back_at << " s");
-    CHECK(auto_fell < 33.5);
-    CHECK(back_at < 35.0);
+    CHECK(auto_fell < c.fall_by);
+    CHECK(back_at < c.back_by);
     const nlohmann::json fallbacks = to_json(automatic.summary)["fallbacks"];
     REQUIRE(fallbacks.size() == 1);
     CHECK(fallbacks[0]["t"] == auto_fell);
@@ -398,7 +405,7 @@ TEST_CASE("a stale model that leaves the output chattering between its limits is
     CHECK(fallbacks[0]["until"] == back_at);
     CHECK(fallbacks[0]["reidentified"] == true);
     REQUIRE(automatic.summary.steps.size() == 4);
-    for (std::size_t i = 1; i < 4; ++i) {  // steps as designed with the new model: 0.15 %, 1.18 s
+    for (std::size_t i = c.first_designed; i < 4; ++i) {  // steps as designed with the new model: 0.15 %, 1.18 s
       CAPTURE(i);
       CHECK(automatic.summary.steps[i].overshoot_pct < 1.0);
       CHECK(automatic.summary.steps[i].settling_time.value_or(INFINITY) < 1.5);
@@ -510,4 +517,30 @@ TEST_CASE("an amplifier that saturates below the loop's voltage limit biases not
   CHECK(beyond > 8);
   CHECK(r.summary.final_relative_error_below(1e-3));
   CHECK(r.summary.ident_samples[static_cast<std::size_t>(IdentState::saturated)] == 0);
+}
+
+TEST_CASE("a reversed loop is a runaway while its setpoint moves, and at slow sampling within seconds (adversarial session)") {
+  // Setpoint changed by 10 mrad every 0.5 s: every change started the runaway check again and
+  // the motor reached -1754 rad with no fault. At 0.1 s the check waited for 50 readings: 5.2 s.
+  std::string ramp = R"({"duration":20,"supervisor":{"gain_sign":-1},"pd":{"kp":-0.5,"kd":-2.5},"events":[)";
+  for (int k = 0; k < 40; ++k) {  // appended piece by piece: GCC 12 warns falsely on a + chain (PR 105329)
+    if (k > 0) ramp += ',';
+    ramp += R"({"t":)";
+    ramp += std::to_string(0.5 * k);
+    ramp += R"(,"setpoint":)";
+    ramp += std::to_string(1.0 + 0.01 * k);
+    ramp += '}';
+  }
+  ramp += "]}";
+  const Run moving = run(ramp);
+  REQUIRE(moving.summary.fault);
+  CHECK(moving.summary.fault->reason == "runaway");
+  CHECK(moving.summary.fault->t < 1.5);
+  const Run slow = run(R"({"duration":30,"sample_time":0.1,"supervisor":{"gain_sign":-1},"pd":{"kp":-0.5,"kd":-2.5},
+    "events":[{"t":0,"setpoint":1}]})");
+  REQUIRE(slow.summary.fault);
+  CHECK(slow.summary.fault->reason == "runaway");
+  CHECK(slow.summary.fault->t < 2.0);
+  MESSAGE("runaway fault at " << moving.summary.fault->t << " s with the setpoint moving, at " << slow.summary.fault->t
+                              << " s at Ts 0.1 s");
 }
