@@ -283,9 +283,12 @@ describe('dashboard', { timeout: 120000 }, () => {
       assert.equal(r.length, cols.length);
       // A deviation is nan until the estimator's first update.
       for (const [k, name] of cols.entries()) {
-        if (name !== 'mode' && !(name.endsWith('_std') && r[k] === 'nan')) assert.ok(Number.isFinite(Number(r[k])), `${name} = ${r[k]}`);
+        if (['mode', 'design', 'fallback'].includes(name)) continue;  // the text columns
+        if (!(name.endsWith('_std') && r[k] === 'nan')) assert.ok(Number.isFinite(Number(r[k])), `${name} = ${r[k]}`);
       }
       assert.equal(Number(r[cols.indexOf('r')]), 0.5);
+      assert.equal(r[cols.indexOf('fallback')], 'ok');
+      assert.ok(['ok', 'not_finite', 'ill_conditioned', 'wrong_gain_sign', 'unstable_controller'].includes(r[cols.indexOf('design')]));
     }
     assert.equal(download.suggestedFilename(), `run-${id}-step.csv`);
   });
