@@ -154,14 +154,16 @@ class SelfTuningLoop {
     }
     held_u_friction_ = u_friction;
     const double limit = settings_.voltage_limit;
-    const double prbs = (prbs_enabled() && active != ActiveController::off) ? prbs_.next() : 0.0;
-    double u = u_c + u_friction + prbs;
+    const double drawn = (prbs_enabled() && active != ActiveController::off) ? prbs_.next() : 0.0;
+    // Where the control and the PRBS together would pass the limit, the PRBS is withheld: the
+    // limit would cut its one side only, which takes the PRBS's half amplitude off the control's
+    // average (a load held near the limit was lost) and excites next to nothing.
+    const double control = u_c + u_friction;
+    s.prbs_withheld = drawn != 0.0 && std::abs(control) + std::abs(drawn) > limit;
+    const double prbs = s.prbs_withheld ? 0.0 : drawn;
+    double u = control + prbs;
     if (!std::isfinite(u)) u = 0.0;  // never let a NaN reach the motor
     s.saturated = std::abs(u) > limit;
-    // The limit cut into the PRBS: where the control saturates the input barely moves and the
-    // PRBS does not excite (the control keeps its full authority: a held load comes first).
-    const double prbs_applied = std::clamp(u, -limit, limit) - std::clamp(u - prbs, -limit, limit);
-    s.prbs_clipped = prbs != 0.0 && std::abs(prbs_applied) < std::abs(prbs) * (1.0 - 1e-9);
     u = std::clamp(u, -limit, limit);
     // Anti-windup: the controller's recursion continues from what it could actually apply.
     const double u_c_held = std::isfinite(u_c) ? std::clamp(u_c, -limit, limit) : 0.0;

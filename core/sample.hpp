@@ -76,7 +76,7 @@ struct Sample {
   /// what was written: the regressor's input. Set by the server after the write; u until then.
   double u_applied = 0.0;
   bool saturated = false;      ///< the output hit the voltage limit
-  bool prbs_clipped = false;   ///< ... and cut into the PRBS: this sample's input carries less than the PRBS
+  bool prbs_withheld = false;  ///< the PRBS was left out: with it the output would have passed the limit
   bool held = false;           ///< the output was held at 0 V (the server's fault state)
   bool commissioning = false;  ///< the output came from the commissioning check, not a controller
   double p_trace = 0.0;        ///< trace of the ERLS covariance

@@ -212,7 +212,7 @@ RunSummary run_experiment(const Experiment& ex, const std::function<void(const S
     }
     summary.max_abs_u = std::max(summary.max_abs_u, std::abs(s.u));
     summary.saturated_samples += s.saturated ? 1 : 0;
-    summary.prbs_clipped_samples += s.prbs_clipped ? 1 : 0;
+    summary.prbs_withheld_samples += s.prbs_withheld ? 1 : 0;
     summary.holding_samples += s.holding ? 1 : 0;
     summary.max_p_trace = std::max(summary.max_p_trace, s.p_trace);
     for (int i = 0; i < 2 * order; ++i) summary.max_abs_estimate = std::max(summary.max_abs_estimate, std::abs(s.theta[i]));
@@ -317,7 +317,7 @@ json to_json(const RunSummary& s) {
              {"steps", steps},
              {"max_abs_u", s.max_abs_u},
              {"saturated_samples", s.saturated_samples},
-             {"prbs_clipped_samples", s.prbs_clipped_samples},
+             {"prbs_withheld_samples", s.prbs_withheld_samples},
              {"holding_samples", s.holding_samples},
              {"final_friction", s.final_friction ? json{{"friction", (*s.final_friction)[0]}, {"offset", (*s.final_friction)[1]}}
                                                  : json(nullptr)},

@@ -73,9 +73,9 @@ struct RunSummary {
   std::vector<StepFigures> true_angle_steps;
   double max_abs_u = 0.0;
   std::int64_t saturated_samples = 0;
-  /// Samples whose PRBS the voltage limit cut into (Sample::prbs_clipped): identification there
-  /// learns from less excitation than the settings give.
-  std::int64_t prbs_clipped_samples = 0;
+  /// Samples whose PRBS was withheld at the voltage limit (Sample::prbs_withheld): identification
+  /// there learns from less excitation than the settings give.
+  std::int64_t prbs_withheld_samples = 0;
   std::int64_t holding_samples = 0;  ///< samples under the hold near the setpoint (pole_placement.hold_band)
   /// The friction-aware model's final Coulomb friction and offset, V; unset without the model.
   std::optional<std::array<double, 2>> final_friction;

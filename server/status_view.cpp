@@ -211,7 +211,7 @@ json state_json(const StateInputs& in) {
                    {"reidentifying", s.reidentifying},
                    {"suggested_order", s.suggested_order != 0 ? json(s.suggested_order) : json(nullptr)},
                    {"saturated", s.saturated},
-                   {"prbs_clipped", s.prbs_clipped},
+                   {"prbs_withheld", s.prbs_withheld},
                    {"p_trace", json_number(s.p_trace)},
                    {"excitation", json_number(s.excitation)},
                    {"health", to_string(r.health)},

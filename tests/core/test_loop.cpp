@@ -575,7 +575,7 @@ TEST_CASE("identification from the voltage applied: an amplifier saturating belo
   CHECK(matched.relative_error < 0.01);
 }
 
-TEST_CASE("a saturated control clips the PRBS at the limit with its full authority, and the sample says so") {
+TEST_CASE("a control near the limit withholds the PRBS and keeps the whole limit, and the sample says so") {
   LoopSettings settings;
   settings.voltage_limit = 2.0;
   settings.identification = true;
@@ -584,29 +584,27 @@ TEST_CASE("a saturated control clips the PRBS at the limit with its full authori
   settings.setpoint = 40.0;  // the PD saturates for a while, then comes off the limit
   SelfTuningLoop<2> loop(settings);
   SimMotor sim(SimPlantSettings{}, settings.sample_time);
-  int saturated = 0, clipped = 0, full_prbs = 0;
+  int withheld = 0, with_prbs = 0, saturated = 0;
   for (int n = 0; n < 100; ++n) {
     const Sample s = loop.step(sim.read());
     sim.write(s.u);
     loop.record_applied(sim.saturated_input(s.u), true);
     CHECK(std::abs(s.u) <= settings.voltage_limit);
     const double control = s.u_c + s.u_friction;
-    const double prbs_applied = s.u - std::clamp(control, -2.0, 2.0);  // what the PRBS moved u by
-    CHECK(s.prbs_clipped == (std::abs(control + s.prbs) > 2.0));
-    if (s.prbs_clipped) {
-      ++clipped;
-      CHECK(std::abs(s.u) == 2.0);  // the control keeps the whole limit
-      CHECK(std::abs(control) > 2.0 - 0.3);
+    CHECK(s.prbs_withheld == (std::abs(control) + 0.3 > 2.0));
+    if (s.prbs_withheld) {
+      ++withheld;
+      CHECK(s.prbs == 0.0);  // logged as applied: none
+      CHECK(s.u == std::clamp(control, -2.0, 2.0));  // the control alone, up to the whole limit
     } else {
-      ++full_prbs;
-      CHECK(std::abs(s.u - control - s.prbs) < 1e-12);
-      CHECK(std::abs(prbs_applied - s.prbs) < 1e-12);
+      ++with_prbs;
+      CHECK(std::abs(s.prbs) == 0.3);
+      CHECK(s.u == control + s.prbs);  // the PRBS whole
     }
     saturated += s.saturated;
   }
-  MESSAGE(saturated << " saturated samples, " << clipped << " with the PRBS clipped");
-  CHECK(saturated > 20);
-  CHECK(full_prbs > 20);
-  CHECK(clipped == saturated);  // every saturated sample loses some of its PRBS
-  CHECK(full_prbs == 100 - clipped);
+  MESSAGE(withheld << " samples with the PRBS withheld, " << with_prbs << " with it, " << saturated << " saturated");
+  CHECK(withheld > 20);
+  CHECK(with_prbs > 20);
+  CHECK(saturated <= withheld);  // the PRBS never pushes the output into the limit
 }

@@ -544,3 +544,22 @@ TEST_CASE("a reversed loop is a runaway while its setpoint moves, and at slow sa
   MESSAGE("runaway fault at " << moving.summary.fault->t << " s with the setpoint moving, at " << slow.summary.fault->t
                               << " s at Ts 0.1 s");
 }
+
+TEST_CASE("the PRBS switched on under a load held near the limit: withheld there, the load stays held (adversarial session)") {
+  // 0.21 N m at a 3 V limit needs 2.835 V. The PRBS (0.3 V) kept clear of the limit left the
+  // control 2.7 V, clipped it took 3 V and 2.54 V in turn: both lost the load, a runaway fault
+  // at -0.46 rad, then 318-347 rad at 0 V.
+  const Run r = run(R"({"duration":50,"voltage_limit":3,"mode":"auto","pole_placement":{"zeta":0.9,"wn":4.0,"form":"2dof"},
+    "events":[{"t":0,"setpoint":1},{"t":2,"identification":true,"prbs":{"enabled":true}},
+    {"t":22,"prbs":{"enabled":false},"identification":false},{"t":23,"mode":"adaptive"},
+    {"t":25,"plant":{"load_torque":0.21}},{"t":35,"identification":true,"prbs":{"enabled":true}}]})");
+  double lowest = INFINITY;
+  for (const Sample& s : r.samples) {
+    if (s.t >= 35.0) lowest = std::min(lowest, s.y);
+  }
+  MESSAGE("lowest y after the PRBS came on: " << lowest << " rad; PRBS withheld on " << r.summary.prbs_withheld_samples
+                                              << " samples");
+  CHECK_FALSE(r.summary.fault);
+  CHECK(lowest > 0.5);
+  CHECK(r.summary.prbs_withheld_samples > 0);
+}

@@ -32,8 +32,8 @@ export class StatusPanel {
       : `${st.converged ? 'yes' : 'no'}${st.estimate_valid === false ? ' (estimate not valid)' : ''}`,
       st.converged ? 'ok' : undefined);
     set('st-ptrace', fmt(st.p_trace));
-    set('st-excitation', `${fmt(st.excitation, 'V')}${st.prbs_clipped ? ' (PRBS clipped at the voltage limit)' : ''}`,
-      st.prbs_clipped ? 'warn' : undefined);
+    set('st-excitation', `${fmt(st.excitation, 'V')}${st.prbs_withheld ? ' (PRBS withheld at the voltage limit)' : ''}`,
+      st.prbs_withheld ? 'warn' : undefined);
     this.renderSupervisor(st);
     const fault = st.fault;
     set('st-fault', fault ? `${fault.reason}${fault.io && fault.io !== 'none' && fault.io !== 'ok' ? ` (${fault.io})` : ''}` : 'none',
