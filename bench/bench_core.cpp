@@ -9,6 +9,7 @@
 #include <vector>
 
 #include "core/loop.hpp"
+#include "core/robustness.hpp"
 #include "drivers/sim/sim_motor.hpp"
 #include "server/experiment.hpp"
 #include "server/runner.hpp"
@@ -92,6 +93,21 @@ int main() {
              double acc = 0;
              for (const auto& m : models) {
                acc += design_pole_placement<3>({m[0], m[1], 1e-6}, {m[2], m[3], 5e-6}, d, 1e-9).controller.beta[0];
+             }
+             g_sink = acc;
+           }, kBatch));
+  }
+  {  // One evaluation of a design's robustness to the estimate's uncertainty (67 frequencies).
+    const auto d = desired_polynomial(0.9, 4.0, 0.05);
+    const RobustnessGrid grid(0.9, 4.0, 0.05);
+    Eigen::Vector4d theta(-1.8056, 0.8056, 0.04475, 0.04304);
+    const Eigen::Matrix4d covariance = 1e-8 * (Eigen::Matrix4d::Identity() + Eigen::Matrix4d::Constant(0.5));
+    const auto c2 = design_pole_placement<2>({theta(0), theta(1)}, {theta(2), theta(3)}, d, 1e-9).controller;
+    report("robustness_order2", measure([&] {
+             double acc = 0;
+             for (int n = 0; n < kBatch; ++n) {
+               theta(3) = 0.04304 + 1e-9 * n;  // not hoisted out of the loop
+               acc += robustness_ratio<2>(c2, theta, covariance, 3.0, grid);
              }
              g_sink = acc;
            }, kBatch));

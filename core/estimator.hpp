@@ -27,6 +27,7 @@ class Estimator {
  public:
   static constexpr int kParams = 2 * N;
   using Vector = Eigen::Matrix<double, kParams, 1>;
+  using Matrix = Eigen::Matrix<double, kParams, kParams>;
 
   /// The IV takes over after 5 N updates (10 at order 2): before, its instrument's model would be
   /// an ERLS estimate from fewer samples than a few times its 2N parameters.
@@ -170,6 +171,16 @@ class Estimator {
   [[nodiscard]] Vector theta_std() const {
     if (friction_on_) return offset_on_ ? coulomb_offset_.linear_std() : coulomb_.linear_std();
     return iv_reporting() ? iv_spread_.deviation(iv_.covariance()) : erls_spread_.deviation(erls_.covariance());
+  }
+  /// Updates the reported estimate's covariance is computed from, since the estimator's reset.
+  [[nodiscard]] int spread_updates() const {
+    if (friction_on_) return offset_on_ ? coulomb_offset_.spread_updates() : coulomb_.spread_updates();
+    return iv_reporting() ? iv_spread_.updates() : erls_spread_.updates();
+  }
+  /// The covariance of the reported estimate (section 3.2); NaN before any update.
+  [[nodiscard]] Matrix theta_covariance() const {
+    if (friction_on_) return offset_on_ ? coulomb_offset_.linear_covariance() : coulomb_.linear_covariance();
+    return iv_reporting() ? iv_spread_.covariance(iv_.covariance()) : erls_spread_.covariance(erls_.covariance());
   }
   /// The friction model's Coulomb friction f and offset u0 as volts of input (section 9); both 0
   /// without the model, u0 0 without the offset term.

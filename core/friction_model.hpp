@@ -51,7 +51,12 @@ class FrictionArx {
 
   [[nodiscard]] Linear linear() const { return erls_.theta().template head<kLinear>(); }
   [[nodiscard]] Linear linear_std() const { return spread_.deviation(erls_.covariance()).template head<kLinear>(); }
+  /// The covariance of the linear part (the friction terms' own rows and columns left out).
+  [[nodiscard]] Eigen::Matrix<double, kLinear, kLinear> linear_covariance() const {
+    return spread_.covariance(erls_.covariance()).template topLeftCorner<kLinear, kLinear>();
+  }
   [[nodiscard]] double covariance_trace() const { return erls_.covariance_trace(); }
+  [[nodiscard]] int spread_updates() const { return spread_.updates(); }
   [[nodiscard]] double prediction_error() const { return erls_.prediction_error(); }
 
   /// Coulomb friction f and offset u0 as volts of input, from c sign(v) + d = B(1) (u0 - f sign(v)):

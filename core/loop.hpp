@@ -17,6 +17,7 @@
 #include "core/pole_placement.hpp"
 #include "core/prbs.hpp"
 #include "core/response_monitor.hpp"
+#include "core/robustness.hpp"
 #include "core/sample.hpp"
 #include "core/settings.hpp"
 #include "core/supervisor.hpp"
@@ -43,6 +44,10 @@ class SelfTuningLoop {
   static constexpr int kOrder = N;
   static constexpr int kParams = 2 * N;
   using Vector = Eigen::Matrix<double, kParams, 1>;
+  /// Updates before the estimate's uncertainty judges a design (design_robustness).
+  static constexpr int kSpreadUpdates = 5 * kParams;
+  /// Updates between evaluations of a design's robustness (design_robustness).
+  static constexpr int kRobustnessEvery = 8;
 
   /// `settings` must have passed validate() and have estimator.order == N.
   explicit SelfTuningLoop(const LoopSettings& settings) : settings_(settings), monitor_(settings.sample_time) {
@@ -50,6 +55,7 @@ class SelfTuningLoop {
     erls_.configure(settings, theta0());
     prbs_.configure(settings.prbs.config);
     pd_.set_config(settings.pd);
+    robustness_grid_ = RobustnessGrid(settings.pole_placement.zeta, settings.pole_placement.wn, settings.sample_time);
     if (settings.prbs.auto_amplitude) {
       auto_amplitude_ = std::min({settings.prbs.config.amplitude, settings.prbs.max_amplitude, settings.voltage_limit});
       prbs_.set_amplitude(auto_amplitude_);
@@ -88,6 +94,10 @@ class SelfTuningLoop {
 
     erls_.retune(next, theta0());
     pd_.set_config(next.pd);
+    robustness_known_ = false;  // the design or the estimator's settings may have changed
+    if (next.pole_placement.zeta != previous.pole_placement.zeta || next.pole_placement.wn != previous.pole_placement.wn) {
+      robustness_grid_ = RobustnessGrid(next.pole_placement.zeta, next.pole_placement.wn, next.sample_time);
+    }
     if (next.identification && !previous.identification) {
       low_excitation_count_ = 0;
       supervisor_.restart_identification();
@@ -127,7 +137,8 @@ class SelfTuningLoop {
                                       settings_.sample_time);
     const DesignResult<N> design =
         design_pole_placement<N>(a, b, d, settings_.pole_placement.min_rcond, settings_.pole_placement.observer_pole);
-    s.design = supervisor_.observe_design(design, erls_.theta(), settings_.supervisor, identify);
+    s.robustness = design_robustness(design);
+    s.design = supervisor_.observe_design(design, erls_.theta(), settings_.supervisor, identify, s.robustness);
     s.estimate_valid = s.design == DesignVerdict::ok;
     s.plant_sign_contradicted = supervisor_.plant_sign_contradicted();
     s.suggested_order = supervisor_.suggested_order();
@@ -181,6 +192,7 @@ class SelfTuningLoop {
     supervisor_.model_mismatch(found, settings_.mode, settings_.supervisor);
     s.fallback = supervisor_.fallback();
     s.reidentifying = supervisor_.reidentifying();
+    s.fallback_final = supervisor_.fallback_final();
     prbs_past_ = prbs;
 
     shift(y_past_, y_ok ? y : y_past_[0]);
@@ -220,6 +232,7 @@ class SelfTuningLoop {
 
   /// Back to theta0 and P(0); identification has to converge again.
   void reset_estimator() {
+    robustness_known_ = false;
     erls_.reset();
     supervisor_.reset(erls_.theta());
   }
@@ -379,6 +392,26 @@ class SelfTuningLoop {
     double least = floor_block_means_[0];
     for (std::int64_t k = 1; k < blocks; ++k) least = std::min(least, floor_block_means_[static_cast<std::size_t>(k)]);
     return least;
+  }
+
+  /// robustness_ratio of a well-conditioned design for one deviation of the estimate, NaN before
+  /// kSpreadUpdates updates: a residual variance from a handful of residuals is no measure (the
+  /// first update's, divided by its huge phi' P phi, rates any estimate precise). Evaluated
+  /// again after kRobustnessEvery updates or a change of settings, else the last value stands:
+  /// the estimate and its covariance move little in a few updates, and each evaluation costs
+  /// about a microsecond (a sample without it, a tenth of that).
+  double design_robustness(const DesignResult<N>& design) {
+    const int updates = erls_.spread_updates();
+    if (!design.ok || updates < kSpreadUpdates) {
+      robustness_known_ = false;
+      return std::nan("");
+    }
+    if (!robustness_known_ || updates < robustness_updates_ || updates - robustness_updates_ >= kRobustnessEvery) {
+      robustness_ = robustness_ratio<N>(design.controller, erls_.theta(), erls_.theta_covariance(), 1.0, robustness_grid_);
+      robustness_updates_ = updates;
+      robustness_known_ = true;
+    }
+    return robustness_;
   }
 
   void copy_theta_std(Sample& s) const {
@@ -595,6 +628,10 @@ class SelfTuningLoop {
   Prbs prbs_;
   DigitalPd pd_;
   Supervisor<N> supervisor_;  ///< validity, last good controller, convergence, mode switch
+  RobustnessGrid robustness_grid_;  ///< the frequencies robustness_ratio() checks, for this zeta, wn
+  double robustness_ = std::nan("");  ///< the last evaluation (design_robustness)
+  int robustness_updates_ = 0;        ///< spread_updates() at it
+  bool robustness_known_ = false;
 
   std::int64_t n_ = 0;
   std::array<double, N> y_past_{};    ///< y(n-1) ..

@@ -2,6 +2,7 @@
 // What one sample of the loop produces: the record the stream, the log and the state show.
 
 #include <array>
+#include <cmath>
 #include <cstdint>
 
 #include "core/settings.hpp"
@@ -28,6 +29,7 @@ enum class DesignVerdict : std::uint8_t {
   ill_conditioned,      ///< rcond below pole_placement.min_rcond: a pole-zero cancellation
   wrong_gain_sign,      ///< the estimate's B(1) has the sign opposite to supervisor.gain_sign
   unstable_controller,  ///< a root of F outside kMaxControllerPole: the controller itself diverges
+  not_robust,  ///< some plant within supervisor.robust_sigmas deviations of the estimate is not stabilized
 };
 
 const char* to_string(DesignVerdict verdict);
@@ -72,6 +74,11 @@ struct Sample {
   bool plant_sign_contradicted = false;
   /// The model order identification suggests instead of this one (Supervisor::suggested_order), 0 none.
   int suggested_order = 0;
+  /// This sample's design against the estimate's uncertainty: robustness_ratio for one standard
+  /// deviation, so below 1 / supervisor.robust_sigmas every plant within that many deviations
+  /// is stabilized. NaN when not evaluated (an ill-conditioned design, or fewer than
+  /// Estimator::kSpreadUpdates updates since the estimator's reset).
+  double robustness = std::nan("");
   /// What the actuator applied for u, as the driver reports it (Driver::applied_voltage), else
   /// what was written: the regressor's input. Set by the server after the write; u until then.
   double u_applied = 0.0;
@@ -85,6 +92,8 @@ struct Sample {
   /// (ok: it has not); `reidentifying` while auto identifies again on its own because of it.
   MonitorVerdict fallback = MonitorVerdict::ok;
   bool reidentifying = false;
+  /// The fall-back is final (Supervisor::fallback_final): the PD stays until a mode is chosen.
+  bool fallback_final = false;
   double excitation_floor = 0.0;  ///< its noise floor with the PRBS off (estimator.excitation_over_noise), V
   /// How consecutive increments of the output agree, averaged (EstimatorSettings): about +1
   /// while the output moves, -0.27 when it carries white sensor noise only, -1 when it does not

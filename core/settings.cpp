@@ -54,6 +54,7 @@ const char* to_string(DesignVerdict verdict) {
     case DesignVerdict::ill_conditioned: return "ill_conditioned";
     case DesignVerdict::wrong_gain_sign: return "wrong_gain_sign";
     case DesignVerdict::unstable_controller: return "unstable_controller";
+    case DesignVerdict::not_robust: return "not_robust";
   }
   return "?";
 }
@@ -173,6 +174,7 @@ std::optional<ValidationError> LoopSettings::validate() const {
     return e;
   }
   if (auto e = check_range("supervisor.converge_max_std", supervisor.converge_max_std, 0.0, 1e3, true, true)) return e;
+  if (auto e = check_range("supervisor.robust_sigmas", supervisor.robust_sigmas, 0.0, 10.0, true, true)) return e;
   if (auto e = check_range("safety.position_min", safety.position_min, -1e4, 1e4, true, true)) return e;
   if (auto e = check_range("safety.position_max", safety.position_max, -1e4, 1e4, true, true)) return e;
   if (!(safety.position_min < safety.position_max)) {

@@ -138,6 +138,10 @@ struct SupervisorConfig {
   /// Converged also requires every estimate's standard deviation (docs/algorithms.md section 3.2)
   /// below this fraction of the largest magnitude of its part (a or b). 0: not required.
   double converge_max_std = 0.0;
+  /// A design is adopted only if it stabilizes every plant within this many standard
+  /// deviations of the estimate (robustness_ratio below 1, docs/algorithms.md section 8.1), and
+  /// a window counts towards convergence only then. 0: not checked.
+  double robust_sigmas = 3.0;
   /// The performance monitor (docs/algorithms.md section 8): errors within this band, rad (at
   /// least 4 times the reading's noise), are neither overshoot nor oscillation. 0 turns the
   /// monitor off. A step that overshoots by more than the designed overshoot plus a quarter of

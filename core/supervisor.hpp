@@ -7,6 +7,7 @@
 #include <Eigen/Core>
 
 #include <concepts>
+#include <limits>
 
 #include "core/pd.hpp"
 #include "core/pole_placement.hpp"
@@ -35,24 +36,39 @@ class Supervisor {
   /// suggested_order(): the share of refused designs, and the windows it is averaged over.
   static constexpr double kMisfitShare = 0.75;
   static constexpr double kMisfitWindows = 4.0;
+  static constexpr double kMisfitCleared = 0.25;
+  /// The fall-back that ends auto's hand-backs: after the second (since the mode was chosen)
+  /// the PD stays.
+  static constexpr int kMaxFallbacks = 2;
+  /// Convergence by uncertainty: a window counts as steady, however much the estimate moved,
+  /// when the design is robust to twice supervisor.robust_sigmas deviations of it.
+  static constexpr double kRobustSteady = 0.5;
 
   /// Judges this sample's design from the estimate theta = [a1 .. aN, b1 .. bN] in the order of
   /// DesignVerdict: ok when theta and the design are finite, rcond >= min_rcond, the DC gain B(1)
-  /// has the sign config.gain_sign and every root of F lies within kMaxControllerPole. An ok
-  /// design becomes the controller, the "last good" one, unless `learning` (identification on
-  /// and not converged: an estimate still on its way, which an order-2 fit of a motor it cannot
-  /// describe may never leave); any other keeps the last good controller (kept across reset())
-  /// and clears convergence. Returns the verdict, which choose() also uses.
+  /// has the sign config.gain_sign, every root of F lies within kMaxControllerPole and the design
+  /// is robust: `robustness` (robustness_ratio for one deviation; NaN when the uncertainty is not
+  /// known, which is not judged) times config.robust_sigmas below 1. An ok design becomes the
+  /// controller, the "last good" one, unless `learning` (identification on and not converged:
+  /// an estimate still on its way, which an order-2 fit of a motor it cannot describe may never
+  /// leave). Any other keeps the last good controller (kept across reset()); a design refused
+  /// as not_robust leaves convergence alone (the estimate is no worse than it was, only not
+  /// precise enough for this design), every other refusal clears it. Returns the verdict, which
+  /// choose() also uses.
   DesignVerdict observe_design(const DesignResult<N>& design, const Vector& theta, const SupervisorConfig& config,
-                               bool learning = false) {
-    verdict_ = judge(design, theta, config);
+                               bool learning = false, double robustness = std::numeric_limits<double>::quiet_NaN()) {
+    robustness_ = robustness;
+    verdict_ = judge(design, theta, config, robustness);
     valid_ = verdict_ == DesignVerdict::ok;
+    window_designs_ok_ = window_designs_ok_ && valid_;
     sign_contradicted_ =
         sign_samples_ > 0 && sign_samples_ >= sign_samples_needed_ && sign_gain_ * config.gain_sign < 0.0;
-    if (valid_ && !(learning && !converged_)) {
+    // While the order is found wrong (suggested_order) no design of it is adopted: a fit that
+    // cannot describe the motor is biased, however small its variance says the error is.
+    if (valid_ && !misfit_found_ && !(learning && !converged_)) {
       controller_ = design.controller;
       have_controller_ = true;
-    } else {
+    } else if (verdict_ != DesignVerdict::not_robust) {
       converged_ = false;
     }
     return verdict_;
@@ -79,22 +95,28 @@ class Supervisor {
     sign_samples_ = contradicts ? sign_samples_ + 1 : 0;
     sign_gain_ = gain;
     sign_samples_needed_ = 2 * (config.converge_window > 0 ? config.converge_window : default_window);
-    // The design of the sample before this update: accepted, or refused for an unstable
-    // controller? Other refusals (ill-conditioned, gain sign) say nothing about the order.
-    if (verdict_ == DesignVerdict::ok || verdict_ == DesignVerdict::unstable_controller) {
+    // The design of the sample before this update: a stable controller (accepted, or refused
+    // only for the uncertainty) or an unstable one? Other refusals (ill-conditioned, gain sign)
+    // say nothing about the order.
+    if (verdict_ == DesignVerdict::ok || verdict_ == DesignVerdict::not_robust ||
+        verdict_ == DesignVerdict::unstable_controller) {
       const double unstable = verdict_ == DesignVerdict::unstable_controller ? 1.0 : 0.0;
       misfit_share_ += (unstable - misfit_share_) / (kMisfitWindows * 0.5 * sign_samples_needed_);
-      misfit_found_ = misfit_found_ || misfit_share_ >= kMisfitShare;
+      // Hysteresis: found at kMisfitShare, over only once the share has fallen to kMisfitCleared
+      // (an identification's first transient can refuse a run of designs that a fit of the
+      // right order no longer does once it has settled).
+      misfit_found_ = misfit_found_ ? misfit_share_ > kMisfitCleared : misfit_share_ >= kMisfitShare;
     }
   }
 
   /// The order to identify instead, or 0: at order 2, when the designs of the updates were
-  /// refused as unstable_controller on kMisfitShare of those accepted or refused so (an average
-  /// over about the last kMisfitWindows convergence windows of them). An order-2 fit of a motor with a visible
-  /// electrical pole (La at fast sampling) puts the controller's own root outside the unit
+  /// refused as unstable_controller on kMisfitShare of those with a controller judged (ok,
+  /// not_robust or unstable_controller; an average over about the last kMisfitWindows
+  /// convergence windows of them). An order-2 fit of a motor with a visible electrical pole (La at fast sampling) puts the controller's own root outside the unit
   /// circle on nearly every update; order 3 describes it and designs a stable controller. Holds
-  /// until the estimator is reset or identification is switched on again (restart_identification):
-  /// a few later updates that happen to find a stable controller do not make the fit right.
+  /// until the share falls to kMisfitCleared, the estimator is reset or identification is
+  /// switched on again (restart_identification): a few later updates that happen to find a
+  /// stable controller do not make the fit right.
   [[nodiscard]] int suggested_order() const { return N == 2 && misfit_found_ ? 3 : 0; }
 
   /// Identification was switched on: the order suggestion is for this run's evidence.
@@ -103,10 +125,17 @@ class Supervisor {
     misfit_found_ = false;
   }
 
-  /// After each estimator update. Converged when two consecutive windows each moved the a- and
-  /// the b-part of the estimate by less than the tolerance, relative to the part's largest
-  /// magnitude, and, with converge_max_std, each estimate's deviation is below that fraction of
-  /// the same magnitude. The window is config.converge_window, or `default_window` (one PRBS
+  /// After each estimator update. Converged after two consecutive steady windows. A window is
+  /// steady when the last design (observe_design's) is not refused as not_robust and either
+  /// the window moved the a- and the b-part of the estimate by less than the tolerance,
+  /// relative to the part's largest magnitude, or every design of the window was accepted and
+  /// the last is robust to twice config.robust_sigmas deviations (robustness below
+  /// kRobustSteady / robust_sigmas):
+  /// convergence by uncertainty, for an estimate that noise keeps moving but that is precise
+  /// enough; a smooth estimate too uncertain for its design does not converge. After a
+  /// fall-back only the second counts: a model handed back must be precise, not merely still. With
+  /// converge_max_std, each estimate's deviation must also be below that fraction of the same
+  /// magnitude. The window is config.converge_window, or `default_window` (one PRBS
   /// period) when that is 0. `theta_std` is called, only at the end of a window and only with
   /// converge_max_std > 0, for the estimates' standard deviations (a Vector).
   template <class ThetaStd>
@@ -122,7 +151,15 @@ class Supervisor {
     const double a_change = change.template head<N>().cwiseAbs().maxCoeff();
     const double b_change = change.template tail<N>().cwiseAbs().maxCoeff();
     const double tol = config.converge_tolerance;
-    bool steady = a_change < tol * a_scale && b_change < tol * b_scale;
+    const double sigmas = config.robust_sigmas;
+    // Every design of the window accepted, the last one robust with room to spare: false while
+    // the uncertainty is unknown (NaN).
+    const bool precise = sigmas > 0.0 && window_designs_ok_ && robustness_ * sigmas < kRobustSteady;
+    window_designs_ok_ = true;
+    const bool too_uncertain = sigmas > 0.0 && robustness_ * sigmas >= 1.0;
+    // After a fall-back the model has failed once: it is handed back only when precise.
+    const bool still = fallback_ == MonitorVerdict::ok && a_change < tol * a_scale && b_change < tol * b_scale;
+    bool steady = !too_uncertain && (still || precise);
     if (const double max_std = config.converge_max_std; max_std > 0.0) {
       const Vector deviation = theta_std();
       // Written so that a NaN deviation (no residuals yet) does not count as small.
@@ -131,8 +168,10 @@ class Supervisor {
     converge_good_windows_ = steady ? converge_good_windows_ + 1 : 0;
     if (converge_good_windows_ >= 2) {
       converged_ = true;
-      fallback_ = MonitorVerdict::ok;  // a model of the plant as it is now: hand back
-      reidentifying_ = false;
+      if (!fallback_final_) {
+        fallback_ = MonitorVerdict::ok;  // a model of the plant as it is now: hand back
+        reidentifying_ = false;
+      }
     }
     snapshot_ = theta;
   }
@@ -156,10 +195,14 @@ class Supervisor {
         active = have_controller_ && fallback_ == MonitorVerdict::ok ? ActiveController::adaptive
                                                                      : ActiveController::pd;
         break;
-      case Mode::automatic:
-        active = (converged_ && valid_ && fallback_ == MonitorVerdict::ok) ? ActiveController::adaptive
-                                                                           : ActiveController::pd;
+      case Mode::automatic: {
+        // A design refused as not_robust keeps a running adaptive loop on its last good controller
+        // (as in adaptive), which was robust when adopted; the hand-over needs an ok design.
+        const bool keep = active_ == ActiveController::adaptive && verdict_ == DesignVerdict::not_robust;
+        const bool ready = converged_ && (valid_ || keep) && !misfit_found_ && fallback_ == MonitorVerdict::ok;
+        active = ready ? ActiveController::adaptive : ActiveController::pd;
         break;
+      }
     }
     if (active == ActiveController::pd && active_ == ActiveController::adaptive) {
       pd.track(u_c_previous, err_previous);  // bumpless back to PD
@@ -172,12 +215,16 @@ class Supervisor {
 
   /// The performance monitor found the running adaptive loop unlike its design (`why`): the
   /// model is wrong. Falls back to the PD until identification converges again; in auto with
-  /// config.reidentify, the loop identifies again on its own meanwhile (reidentifying()).
-  /// The convergence so far is history. Nothing when already fallen back.
+  /// config.reidentify, the loop identifies again on its own meanwhile (reidentifying()). The
+  /// convergence so far is history. Nothing when already fallen back. The kMaxFallbacks-th
+  /// fall-back since the mode was chosen is final (fallback_final()): the PD stays until a mode
+  /// is chosen, since the hand-backs bring back designs that fail again (a plant the model
+  /// cannot describe, backlash that the design's fast poles excite).
   void model_mismatch(MonitorVerdict why, Mode mode, const SupervisorConfig& config) {
     if (why == MonitorVerdict::ok || fallback_ != MonitorVerdict::ok) return;
     fallback_ = why;
-    reidentifying_ = mode == Mode::automatic && config.reidentify;
+    fallback_final_ = ++fallbacks_ >= kMaxFallbacks;
+    reidentifying_ = mode == Mode::automatic && config.reidentify && !fallback_final_;
     converged_ = false;
     converge_count_ = 0;
     converge_good_windows_ = 0;
@@ -191,6 +238,8 @@ class Supervisor {
   /// else would end it).
   void clear_fallback() {
     fallback_ = MonitorVerdict::ok;
+    fallback_final_ = false;
+    fallbacks_ = 0;
     reidentifying_ = false;
   }
 
@@ -211,18 +260,23 @@ class Supervisor {
   [[nodiscard]] bool has_controller() const { return have_controller_; }
   [[nodiscard]] bool converged() const { return converged_; }
   [[nodiscard]] bool estimate_valid() const { return valid_; }
+  /// The last observed design's robustness ratio for one deviation, NaN when unknown.
+  [[nodiscard]] double robustness() const { return robustness_; }
   /// Identification confirms the plant's gain sign is the opposite of the settings' (observe_update).
   [[nodiscard]] bool plant_sign_contradicted() const { return sign_contradicted_; }
   [[nodiscard]] ActiveController active() const { return active_; }
   /// Why the adaptive controller was left (model_mismatch), ok when it was not.
   [[nodiscard]] MonitorVerdict fallback() const { return fallback_; }
+  /// The last fall-back was the kMaxFallbacks-th since the mode was chosen: no hand-back.
+  [[nodiscard]] bool fallback_final() const { return fallback_final_; }
   /// Auto is identifying again, PRBS on, after a fall-back (model_mismatch).
   [[nodiscard]] bool reidentifying() const { return reidentifying_; }
   /// Consecutive steady windows so far.
   [[nodiscard]] int steady_windows() const { return converge_good_windows_; }
 
  private:
-  static DesignVerdict judge(const DesignResult<N>& design, const Vector& theta, const SupervisorConfig& config) {
+  static DesignVerdict judge(const DesignResult<N>& design, const Vector& theta, const SupervisorConfig& config,
+                             double robustness) {
     const ControllerCoefficients<N>& c = design.controller;
     bool finite = theta.allFinite() && std::isfinite(c.T);
     for (double v : c.beta) finite = finite && std::isfinite(v);
@@ -236,6 +290,7 @@ class Supervisor {
     f[0] = 1.0;
     for (int k = 1; k < N; ++k) f[k] = c.alpha[k - 1];
     if (!roots_inside(f, kMaxControllerPole)) return DesignVerdict::unstable_controller;
+    if (config.robust_sigmas > 0.0 && robustness * config.robust_sigmas >= 1.0) return DesignVerdict::not_robust;
     return DesignVerdict::ok;
   }
 
@@ -243,6 +298,8 @@ class Supervisor {
   bool have_controller_ = false;
   bool valid_ = false;
   DesignVerdict verdict_ = DesignVerdict::not_finite;
+  double robustness_ = std::numeric_limits<double>::quiet_NaN();  ///< of the last observed design
+  bool window_designs_ok_ = true;  ///< every design observed in this convergence window was ok
   ActiveController active_ = ActiveController::off;
 
   int sign_samples_ = 0;          ///< consecutive updates contradicting gain_sign
@@ -253,6 +310,8 @@ class Supervisor {
   bool misfit_found_ = false;  ///< misfit_share_ reached kMisfitShare in this identification run
 
   MonitorVerdict fallback_ = MonitorVerdict::ok;
+  int fallbacks_ = 0;            ///< since the mode was chosen
+  bool fallback_final_ = false;  ///< the kMaxFallbacks-th: the PD stays until a mode is chosen
   bool reidentifying_ = false;
 
   bool converged_ = false;

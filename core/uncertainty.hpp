@@ -27,6 +27,7 @@ class EstimateSpread {
     M_.setZero();
     weighted_squares_ = 0.0;
     weight_ = 0.0;
+    updates_ = 0;
   }
 
   /// A committed update with instrument zeta, a-priori error e and denominator
@@ -37,23 +38,28 @@ class EstimateSpread {
     weighted_squares_ = lambda * weighted_squares_ + e * e * scale;
     weight_ = lambda * weight_ + 1.0;
     M_ = (lambda * lambda) * M_ + zeta * zeta.transpose();
+    if (updates_ < std::numeric_limits<int>::max()) ++updates_;
   }
+
+  /// add()s since reset().
+  [[nodiscard]] int updates() const { return updates_; }
 
   /// sigma^2, NaN before any data.
   [[nodiscard]] double residual_variance() const {
     return weight_ > 0.0 ? weighted_squares_ / weight_ : std::numeric_limits<double>::quiet_NaN();
   }
 
-  /// sqrt(diag(sigma^2 P M P')) for the estimator's current P.
-  [[nodiscard]] Vector deviation(const Matrix& P) const {
-    const Matrix covariance = P * M_ * P.transpose();
-    return (residual_variance() * covariance.diagonal()).cwiseSqrt();
-  }
+  /// sigma^2 P M P' for the estimator's current P: symmetric, NaN before any data.
+  [[nodiscard]] Matrix covariance(const Matrix& P) const { return residual_variance() * (P * M_ * P.transpose()); }
+
+  /// sqrt(diag(covariance(P))).
+  [[nodiscard]] Vector deviation(const Matrix& P) const { return covariance(P).diagonal().cwiseSqrt(); }
 
  private:
   Matrix M_ = Matrix::Zero();
   double weighted_squares_ = 0.0;
   double weight_ = 0.0;
+  int updates_ = 0;
 };
 
 }  // namespace selftune

@@ -35,7 +35,8 @@ inline constexpr std::array kVocabulary{
     "adaptive", "auto", "exponential", "directional", "paper", "2dof", "friction", "coulomb", "static",
     "stribeck_speed", "dead_zone", "backlash", "sensor_bias", "sensor_dead_band", "substep", "preset", "lab-servo",
     "ideal", "freeze_on_no_response", "response_window", "max_amplitude", "method", "erls", "iv", "iv_prefilter",
-    "converge_max_std", "friction_model", "offset_model", "motion_speed", "friction_compensation", "hold_band"};
+    "converge_max_std", "friction_model", "offset_model", "motion_speed", "friction_compensation", "hold_band",
+    "robust_sigmas"};
 
 inline nlohmann::json edge_number(std::minstd_rand& rng) {
   using nlohmann::json;

@@ -31,7 +31,7 @@ std::vector<std::string> csv_columns(int order) {
   }
   // What the actuator applied (the regressor's input; u is what the loop wrote), the
   // supervisor's verdict on the design and why it fell back to the PD (docs/algorithms.md section 8).
-  for (const char* extra : {"u_applied", "design", "fallback"}) columns.emplace_back(extra);
+  for (const char* extra : {"u_applied", "design", "fallback", "robustness"}) columns.emplace_back(extra);
   return columns;
 }
 
@@ -97,6 +97,7 @@ std::size_t format_csv_row(const Sample& s, char* out, std::size_t capacity) {
   w.number(s.u_applied);
   w.text(to_string(s.design));
   w.text(to_string(s.fallback));
+  w.number(s.robustness);
   return static_cast<std::size_t>(w.p - out);
 }
 

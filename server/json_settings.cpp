@@ -268,6 +268,7 @@ void read_supervisor(const json& j, SupervisorConfig& s, const std::string& pref
                {"converge_window", int_into(s.converge_window)},
                {"converge_tolerance", number_into(s.converge_tolerance)},
                {"converge_max_std", number_into(s.converge_max_std)},
+               {"robust_sigmas", number_into(s.robust_sigmas)},
                {"oscillation_band", number_into(s.oscillation_band)},
                {"reidentify", bool_into(s.reidentify)},
                {"reidentify_timeout", number_into(s.reidentify_timeout)}});
@@ -659,6 +660,7 @@ json to_json(const LoopSettings& s) {
         {"converge_window", s.supervisor.converge_window},
         {"converge_tolerance", s.supervisor.converge_tolerance},
         {"converge_max_std", s.supervisor.converge_max_std},
+        {"robust_sigmas", s.supervisor.robust_sigmas},
         {"oscillation_band", s.supervisor.oscillation_band},
         {"reidentify", s.supervisor.reidentify},
         {"reidentify_timeout", s.supervisor.reidentify_timeout}}},

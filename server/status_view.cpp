@@ -209,6 +209,8 @@ json state_json(const StateInputs& in) {
                    {"design", to_string(s.design)},
                    {"fallback", to_string(s.fallback)},
                    {"reidentifying", s.reidentifying},
+                   {"fallback_final", s.fallback_final},
+                   {"robustness", json_number(s.robustness)},
                    {"suggested_order", s.suggested_order != 0 ? json(s.suggested_order) : json(nullptr)},
                    {"saturated", s.saturated},
                    {"prbs_withheld", s.prbs_withheld},

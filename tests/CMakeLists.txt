@@ -23,7 +23,7 @@ selftune_test(test_core
   core/test_motor.cpp core/test_prbs.cpp core/test_erls.cpp core/test_pd.cpp
   core/test_pole_placement.cpp core/test_loop.cpp core/test_sim.cpp core/test_sim_rig.cpp core/test_commissioning.cpp
   core/test_safety_monitor.cpp core/test_iv.cpp core/test_friction.cpp core/test_supervisor.cpp
-  core/test_response_monitor.cpp)
+  core/test_response_monitor.cpp core/test_robustness.cpp)
 target_link_libraries(test_core PRIVATE selftune_core selftune_sim)
 
 # Separate binary: EIGEN_RUNTIME_NO_MALLOC and a counting operator new apply to the whole program.

@@ -13,7 +13,7 @@ import { OUT_DIR, api, lastPlotted, launchBrowser, openDashboard, sleep, startSe
 // The paper's sample time: on a loaded 2-core machine without SCHED_FIFO a 10 ms loop can
 // stall for three periods and fault, which is not what these tests are about.
 const PERIOD = Number(process.env.SELFTUNE_BROWSER_PERIOD || 0.05);
-const CSV_COLUMNS = 't,r,y,u,prbs,e,a1,a2,b1,b2,beta0,beta1,beta2,alpha,mode,ident,p_trace,a1_std,a2_std,b1_std,b2_std,u_applied,design,fallback';
+const CSV_COLUMNS = 't,r,y,u,prbs,e,a1,a2,b1,b2,beta0,beta1,beta2,alpha,mode,ident,p_trace,a1_std,a2_std,b1_std,b2_std,u_applied,design,fallback,robustness';
 
 let server, browser, page, errors;
 const report = {};
@@ -281,14 +281,14 @@ describe('dashboard', { timeout: 120000 }, () => {
     assert.equal(rows.length, Math.round(1 / PERIOD));
     for (const r of rows) {
       assert.equal(r.length, cols.length);
-      // A deviation is nan until the estimator's first update.
       for (const [k, name] of cols.entries()) {
         if (['mode', 'design', 'fallback'].includes(name)) continue;  // the text columns
-        if (!(name.endsWith('_std') && r[k] === 'nan')) assert.ok(Number.isFinite(Number(r[k])), `${name} = ${r[k]}`);
+        // A deviation is nan until the estimator's first update, the robustness until evaluated.
+        if (!((name.endsWith('_std') || name === 'robustness') && r[k] === 'nan')) assert.ok(Number.isFinite(Number(r[k])), `${name} = ${r[k]}`);
       }
       assert.equal(Number(r[cols.indexOf('r')]), 0.5);
       assert.equal(r[cols.indexOf('fallback')], 'ok');
-      assert.ok(['ok', 'not_finite', 'ill_conditioned', 'wrong_gain_sign', 'unstable_controller'].includes(r[cols.indexOf('design')]));
+      assert.ok(['ok', 'not_finite', 'ill_conditioned', 'wrong_gain_sign', 'unstable_controller', 'not_robust'].includes(r[cols.indexOf('design')]));
     }
     assert.equal(download.suggestedFilename(), `run-${id}-step.csv`);
   });

@@ -457,3 +457,121 @@ TEST_CASE("supervisor: two windows of confident updates with the wrong gain sign
   sup.observe_design(design, reversed, config);
   CHECK_FALSE(sup.plant_sign_contradicted());
 }
+
+TEST_CASE("supervisor: a design not robust to robust_sigmas deviations is refused; the last good stays, convergence too") {
+  SupervisorConfig config = window_of(3);
+  Sup sup = converged_supervisor(config);
+  const DesignResult<2> good = design_for(kPlant);
+  REQUIRE(sup.observe_design(good, kPlant, config, false, 0.1) == DesignVerdict::ok);  // 0.3 at 3 deviations
+  const Vector other = theta_of(-1.7, 0.7, 0.05, 0.045);
+  const DesignResult<2> uncertain = design_for(other);
+  // 0.34 for one deviation: 1.02 at the default 3.
+  CHECK(sup.observe_design(uncertain, other, config, false, 0.34) == DesignVerdict::not_robust);
+  CHECK(same(sup.controller(), good.controller));
+  CHECK(sup.converged());  // the estimate is no worse; only this design is not vouched for
+  CHECK_FALSE(sup.estimate_valid());
+  // Just below the bound, and with the check off, it is adopted.
+  CHECK(sup.observe_design(uncertain, other, config, false, 0.33) == DesignVerdict::ok);
+  CHECK(same(sup.controller(), uncertain.controller));
+  config.robust_sigmas = 0.0;
+  CHECK(sup.observe_design(good, kPlant, config, false, 1e6) == DesignVerdict::ok);
+  // An unknown uncertainty (NaN: too few updates) is not judged.
+  config.robust_sigmas = 3.0;
+  CHECK(sup.observe_design(good, kPlant, config, false, std::nan("")) == DesignVerdict::ok);
+  CHECK(std::string(to_string(DesignVerdict::not_robust)) == "not_robust");
+}
+
+TEST_CASE("supervisor: auto hands over only on an ok design; a running adaptive loop keeps its controller through not_robust") {
+  SupervisorConfig config = window_of(3);
+  Sup sup = converged_supervisor(config);
+  DigitalPd pd;
+  const DesignResult<2> good = design_for(kPlant);
+  REQUIRE(sup.observe_design(good, kPlant, config, false, 2.0) == DesignVerdict::not_robust);
+  CHECK(sup.choose(Mode::automatic, false, pd, 0.0, 0.0) == ActiveController::pd);  // no hand-over
+  REQUIRE(sup.observe_design(good, kPlant, config, false, 0.1) == DesignVerdict::ok);
+  CHECK(sup.choose(Mode::automatic, false, pd, 0.0, 0.0) == ActiveController::adaptive);
+  REQUIRE(sup.observe_design(good, kPlant, config, false, 2.0) == DesignVerdict::not_robust);
+  CHECK(sup.choose(Mode::automatic, false, pd, 0.0, 0.0) == ActiveController::adaptive);  // kept
+  // Any other refusal still hands the loop to the PD.
+  REQUIRE(sup.observe_design(design_for(theta_of(-1.8, 0.8, -0.04, -0.04)), theta_of(-1.8, 0.8, -0.04, -0.04), config) ==
+          DesignVerdict::wrong_gain_sign);
+  CHECK(sup.choose(Mode::automatic, false, pd, 0.0, 0.0) == ActiveController::pd);
+}
+
+TEST_CASE("supervisor: convergence by uncertainty: a moving but precise estimate converges, a still but uncertain one does not") {
+  const SupervisorConfig config = window_of(3);
+  const DesignResult<2> design = design_for(kPlant);
+  // An estimate that moves by 10 % every window: never steady by movement.
+  auto moving = [](int i) { return theta_of(-1.8 * (1.0 + 0.1 * (i % 2)), 0.8, 0.045 * (1.0 + 0.1 * (i % 2)), 0.043); };
+  Sup sup;
+  for (int i = 0; i < 12; ++i) {
+    sup.observe_design(design, moving(i), config, true, 0.2 / 3.0);  // robust to 6 deviations: "precise"
+    sup.track_convergence(config, 1000, moving(i), Vector::Zero());
+  }
+  CHECK(sup.converged());
+  Sup imprecise;  // the same, robust to 3 deviations but not to 6
+  for (int i = 0; i < 12; ++i) {
+    imprecise.observe_design(design, moving(i), config, true, 0.8 / 3.0);
+    imprecise.track_convergence(config, 1000, moving(i), Vector::Zero());
+  }
+  CHECK_FALSE(imprecise.converged());
+  // A still estimate whose design is not robust: still, but not converged.
+  Sup uncertain;
+  for (int i = 0; i < 12; ++i) {
+    uncertain.observe_design(design, kPlant, config, true, 0.5);
+    uncertain.track_convergence(config, 1000, kPlant, Vector::Zero());
+  }
+  CHECK_FALSE(uncertain.converged());
+  // A window with a refused design in it is not precise, however robust the last one is.
+  Sup refused;
+  for (int i = 0; i < 12; ++i) {
+    const bool bad = i % 3 == 1;
+    const Vector theta = bad ? theta_of(-1.8, 0.8, -0.04, -0.04) : moving(i);
+    refused.observe_design(bad ? design_for(theta) : design, theta, config, true, 0.01);
+    refused.track_convergence(config, 1000, moving(i), Vector::Zero());
+  }
+  CHECK_FALSE(refused.converged());
+}
+
+TEST_CASE("supervisor: after a fall-back only a precise model is handed back, and the second fall-back is final") {
+  SupervisorConfig config = window_of(3);
+  Sup sup = converged_supervisor(config);
+  DigitalPd pd;
+  const DesignResult<2> design = design_for(kPlant);
+  REQUIRE(sup.observe_design(design, kPlant, config, false, 0.2) == DesignVerdict::ok);
+  REQUIRE(sup.choose(Mode::automatic, false, pd, 0.0, 0.0) == ActiveController::adaptive);
+  sup.model_mismatch(MonitorVerdict::oscillation, Mode::automatic, config);
+  CHECK(sup.reidentifying());
+  CHECK_FALSE(sup.fallback_final());
+  // Still, robust to 3 deviations but not precise (0.2 x 3 = 0.6 >= 0.5): no hand-back.
+  for (int i = 0; i < 9; ++i) {
+    sup.observe_design(design, kPlant, config, true, 0.2);
+    sup.track_convergence(config, 1000, kPlant, Vector::Zero());
+  }
+  CHECK(sup.fallback() == MonitorVerdict::oscillation);
+  CHECK(sup.choose(Mode::automatic, false, pd, 0.0, 0.0) == ActiveController::pd);
+  // Precise: handed back.
+  for (int i = 0; i < 9; ++i) {
+    sup.observe_design(design, kPlant, config, true, 0.1);
+    sup.track_convergence(config, 1000, kPlant, Vector::Zero());
+  }
+  CHECK(sup.fallback() == MonitorVerdict::ok);
+  sup.observe_design(design, kPlant, config, false, 0.1);
+  CHECK(sup.choose(Mode::automatic, false, pd, 0.0, 0.0) == ActiveController::adaptive);
+  // The second fall-back: no re-identification, and no hand-back however precise the model.
+  sup.model_mismatch(MonitorVerdict::overshoot, Mode::automatic, config);
+  CHECK(sup.fallback_final());
+  CHECK_FALSE(sup.reidentifying());
+  for (int i = 0; i < 9; ++i) {
+    sup.observe_design(design, kPlant, config, true, 0.01);
+    sup.track_convergence(config, 1000, kPlant, Vector::Zero());
+  }
+  CHECK(sup.fallback() == MonitorVerdict::overshoot);
+  CHECK(sup.choose(Mode::automatic, false, pd, 0.0, 0.0) == ActiveController::pd);
+  // Choosing a mode starts over.
+  sup.clear_fallback();
+  CHECK_FALSE(sup.fallback_final());
+  CHECK(sup.fallback() == MonitorVerdict::ok);
+  sup.observe_design(design, kPlant, config, false, 0.01);
+  CHECK(sup.choose(Mode::automatic, false, pd, 0.0, 0.0) == ActiveController::adaptive);
+}

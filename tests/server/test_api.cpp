@@ -311,10 +311,10 @@ TEST_CASE("a step run's log downloads as CSV and shows the position reaching the
   CHECK(res->get_header_value("Content-Type").find("text/csv") == 0);
   const Csv csv = parse_csv(res->body);
   CHECK(csv.comments.size() >= 4);
-  REQUIRE(csv.header.size() == 24);  // 17, the four deviations, u_applied, design, fallback
+  REQUIRE(csv.header.size() == 25);  // 17, the four deviations, u_applied, design, fallback, robustness
   CHECK(csv.header[0] == "t");
   CHECK(csv.rows.size() == 400);
-  for (const auto& row : csv.rows) REQUIRE(row.size() == 24);
+  for (const auto& row : csv.rows) REQUIRE(row.size() == 25);
   const double final_y = std::stod(csv.rows.back()[column(csv, "y")]);
   CHECK(std::abs(final_y - 1.0) < 0.02);
   // The run's summary is computed from exactly these samples.
@@ -628,10 +628,10 @@ TEST_CASE("SIGTERM: exit 0 within a second, the run's log is complete CSV") {
   std::stringstream text;
   text << log_in.rdbuf();
   const Csv csv = parse_csv(text.str());
-  REQUIRE(csv.header.size() == 24);  // 17, the four deviations, u_applied, design, fallback
+  REQUIRE(csv.header.size() == 25);  // 17, the four deviations, u_applied, design, fallback, robustness
   CHECK(csv.rows.size() >= 200);  // about 300 samples in 1.5 s at 200 Hz
   CHECK(static_cast<std::int64_t>(csv.rows.size()) == meta["samples"].get<std::int64_t>());
-  for (const auto& row : csv.rows) REQUIRE(row.size() == 24);
+  for (const auto& row : csv.rows) REQUIRE(row.size() == 25);
   CHECK(text.str().back() == '\n');
 
   // A new server starts cleanly on the same folder and lists the interrupted run.

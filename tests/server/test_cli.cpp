@@ -135,7 +135,7 @@ TEST_CASE("selftune run prints the summary and writes the CSV only when asked") 
     else ++rows;
   }
   CHECK(comments >= 3);
-  CHECK(header == "t,r,y,u,prbs,e,a1,a2,b1,b2,beta0,beta1,beta2,alpha,mode,ident,p_trace,a1_std,a2_std,b1_std,b2_std,u_applied,design,fallback");
+  CHECK(header == "t,r,y,u,prbs,e,a1,a2,b1,b2,beta0,beta1,beta2,alpha,mode,ident,p_trace,a1_std,a2_std,b1_std,b2_std,u_applied,design,fallback,robustness");
   CHECK(rows == 601);
   std::filesystem::remove(csv);
 }
@@ -346,9 +346,11 @@ TEST_CASE("selftune replay: an iv run's log replays exactly (its instrument from
       settings["estimator"].erase("method");
       settings["estimator"].erase("iv_prefilter");
       settings["supervisor"].erase("converge_max_std");
+      settings["supervisor"].erase("robust_sigmas");
       line = "# settings: " + settings.dump();
     } else if (line.rfind("#", 0) != 0) {
-      for (int k = 0; k < 7; ++k) line = line.substr(0, line.rfind(','));  // the four *_std, u_applied, design, fallback
+      // the four *_std, u_applied, design, fallback, robustness
+      for (int k = 0; k < 8; ++k) line = line.substr(0, line.rfind(','));
       if (header) CHECK(line == "t,r,y,u,prbs,e,a1,a2,b1,b2,beta0,beta1,beta2,alpha,mode,ident,p_trace");
       header = false;
     }
@@ -387,7 +389,7 @@ TEST_CASE("selftune replay refuses what is not a selftune log, naming the line, 
     std::string file, expected;
     std::function<void(std::vector<std::string>&)> change;
   } cases[] = {
-      {"selftune_replay_short.csv", "line 20: 23 fields, the header has 24",
+      {"selftune_replay_short.csv", "line 20: 24 fields, the header has 25",
        [](auto& l) { l[19] = l[19].substr(0, l[19].rfind(',')); }},
       {"selftune_replay_number.csv", "line 10 column y: \"x\" is not a number",
        [](auto& l) {

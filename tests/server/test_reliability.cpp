@@ -399,8 +399,8 @@ TEST_CASE("SIGKILL during a run: the log is valid CSV to the last flush, a new s
   text << in.rdbuf();
   std::vector<std::string> header;
   const auto rows = csv_rows(text.str(), &header);
-  REQUIRE(header.size() == 24);  // 17, the four deviations, u_applied, design, fallback
-  for (const auto& row : rows) REQUIRE(row.size() == 24);  // no torn rows
+  REQUIRE(header.size() == 25);  // 17, the four deviations, u_applied, design, fallback, robustness
+  for (const auto& row : rows) REQUIRE(row.size() == 25);  // no torn rows
   CHECK(text.str().back() == '\n');
   MESSAGE("SIGKILL: " << rows.size() << " rows on disk, " << samples_at_kill << " counted shortly before the kill");
   CHECK(static_cast<std::int64_t>(rows.size()) >= samples_at_kill - 1000);  // at most a second lost

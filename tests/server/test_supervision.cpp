@@ -176,14 +176,20 @@ TEST_CASE("at 1 kHz the controller's amplified sensor noise is not excitation: t
       CAPTURE(seed);
       CAPTURE(noise);
       const Run r = run(long_run_cut(seed, noise));
-      REQUIRE(r.summary.adaptive_at);
-      CHECK(*r.summary.adaptive_at < 30.0);
+      // At 50 urad the order-2 ERLS fit is biased (relative error 3.2 for seed 2) and its designs
+      // are refused (unstable_controller, not_robust): the PD may keep the loop. The issue's
+      // 10 urad hands over.
+      if (noise == 1e-5) {
+        REQUIRE(r.summary.adaptive_at);
+        CHECK(*r.summary.adaptive_at < 30.0);
+      }
       const double held = drift(r, 120.0);
       MESSAGE("seed " << seed << ", noise " << noise << ": estimates moved " << 100.0 * held << " % over 90 s");
       CHECK(held < 0.05);
       REQUIRE(r.summary.steps.size() == 2);
       CHECK(r.summary.steps[1].settling_time.value_or(INFINITY) < 2.0);  // the step at 120 s, as designed (1.1 s)
-      CHECK(r.summary.steps[1].overshoot_pct < 2.0);
+      // ... or the PD's 16 % where the designs are refused.
+      CHECK(r.summary.steps[1].overshoot_pct < (r.samples.back().active == ActiveController::adaptive ? 2.0 : 17.0));
       // The floor is what the input increments are with the PRBS off: their rms over 60-90 s.
       double sum = 0.0, floor_at_90 = 0.0;
       int count = 0;
@@ -417,16 +423,21 @@ TEST_CASE("a stale model that leaves the output chattering between its limits is
 TEST_CASE("the monitor leaves disturbances and interrupted steps alone (adversarial session)") {
   // A load while a step is still settling (0.5 s in, at rest by 1 s) and a setpoint changed
   // 0.3 s into a step: the motor's motion carries it past the new setpoint. Both fell back to
-  // the PD with an exact model, the load leaving 0.5 rad of steady error.
-  for (const std::string sample_time : {"0.01", "0.002", "0.001"}) {
+  // the PD with an exact model, the load leaving 0.5 rad of steady error. The model is identified
+  // before the noise comes on: through 1 mrad at 500 Hz and 1 kHz the order-2 ERLS fit is off
+  // by 3 to 38 times its size, and its designs are refused as not_robust. There the noise is
+  // 0.1 mrad and 10 urad: the exact model's design with the observer at the origin turns
+  // 1 mrad at 500 Hz, and 0.1 mrad at 1 kHz, into chatter, which the monitor rightly reports.
+  for (const auto& [sample_time, noise] : {std::pair{"0.01", "0.001"}, {"0.002", "0.0001"}, {"0.001", "0.00001"}}) {
     CAPTURE(sample_time);
     for (const std::string events : {R"({"t":35,"setpoint":2},{"t":36.5,"plant":{"load_torque":0.1}},{"t":38,"setpoint":1})",
                                R"({"t":35,"setpoint":2},{"t":35.3,"setpoint":1.5},{"t":36,"setpoint":1},{"t":36.2,"setpoint":3})"}) {
       CAPTURE(events);
       const Run r = run(std::string(R"({"duration":42,"sample_time":)") + sample_time +
-                        R"(,"mode":"pd","plant":{"noise_std":0.001},"pole_placement":{"zeta":0.9,"wn":4,"form":"2dof"},
+                        R"(,"mode":"pd","pole_placement":{"zeta":0.9,"wn":4,"form":"2dof"},
         "events":[{"t":0,"setpoint":1},{"t":5,"identification":true,"prbs":{"enabled":true}},
-        {"t":25,"identification":false,"prbs":{"enabled":false}},{"t":26,"mode":"adaptive"},)" + events + "]}");
+        {"t":25,"identification":false,"prbs":{"enabled":false},"plant":{"noise_std":)" +
+                        noise + R"(}},{"t":26,"mode":"adaptive"},)" + events + "]}");
       for (const Sample& s : r.samples) {
         CAPTURE(s.t);
         REQUIRE(s.fallback == MonitorVerdict::ok);
@@ -562,4 +573,76 @@ TEST_CASE("the PRBS switched on under a load held near the limit: withheld there
   CHECK_FALSE(r.summary.fault);
   CHECK(lowest > 0.5);
   CHECK(r.summary.prbs_withheld_samples > 0);
+}
+
+TEST_CASE("convergence by uncertainty: with lambda 0.9 and 2 mrad of noise auto hands over, and the steps are as designed") {
+  // The issue's item 5: the noisy estimate moves by more than 5 % a window, so the movement test
+  // never passed and auto stayed on the PD. Its designs are robust to 6 deviations: converged.
+  for (int seed = 1; seed <= 5; ++seed) {
+    CAPTURE(seed);
+    const std::string document = R"({"duration":55,"mode":"auto","estimator":{"lambda":0.9},"plant":{"noise_std":0.002,"seed":)" +
+                                 std::to_string(seed) + R"(},"pole_placement":{"zeta":0.9,"wn":4,"form":"2dof"},
+      "events":[{"t":0,"setpoint":1},{"t":5,"identification":true,"prbs":{"enabled":true}},
+      {"t":30,"identification":false,"prbs":{"enabled":false}},{"t":35,"setpoint":2},{"t":45,"setpoint":0.5}]})";
+    const Run r = run(document);
+    REQUIRE(r.summary.adaptive_at);
+    CHECK(*r.summary.adaptive_at < 15.0);
+    CHECK(r.summary.fallbacks.empty());
+    REQUIRE(r.summary.steps.size() == 3);
+    for (std::size_t i = 1; i < 3; ++i) {  // designed: 0.15 %, 1.18 s
+      CAPTURE(i);
+      CHECK(r.summary.steps[i].overshoot_pct < 2.0);
+      CHECK(r.summary.steps[i].settling_time.value_or(INFINITY) < 1.5);
+    }
+    MESSAGE("seed " << seed << ": adaptive at " << *r.summary.adaptive_at << " s, steps " << r.summary.steps[1].overshoot_pct
+                    << " % / " << *r.summary.steps[1].settling_time << " s");
+    // Movement alone (the check off) never converges.
+    nlohmann::json old = nlohmann::json::parse(document);
+    old["supervisor"] = {{"robust_sigmas", 0}};
+    CHECK_FALSE(run(old.dump()).summary.adaptive_at);
+  }
+}
+
+TEST_CASE("after a fall-back a model is handed back only when precise, and the second fall-back is final (adversarial session)") {
+  // F12: La to 0.2 H under an order-2 model. The re-identified model "converged" by the
+  // movement test and was handed back at 52.85 s: steps of 56 % and 81 %, then a second
+  // fall-back. Its designs are robust to 3 deviations but not to 6: the PD keeps the loop.
+  const Run bad = run(R"({"duration":60,"mode":"auto","pole_placement":{"zeta":0.9,"wn":4.0,"form":"2dof"},
+    "events":[{"t":0,"setpoint":1},{"t":5,"identification":true,"prbs":{"enabled":true}},
+    {"t":25,"prbs":{"enabled":false},"identification":false},{"t":28,"plant":{"La":0.2}},{"t":30,"setpoint":2},
+    {"t":36,"setpoint":0.5},{"t":42,"setpoint":1.5},{"t":48,"setpoint":0},{"t":54,"setpoint":1}]})");
+  REQUIRE(bad.summary.fallbacks.size() == 1);
+  const double fell = bad.summary.fallbacks[0].t;
+  CHECK(fell < 32.0);
+  for (const Sample& s : bad.samples) {
+    if (s.t > fell + 0.1) REQUIRE(s.active == ActiveController::pd);
+  }
+  CHECK_FALSE(bad.summary.fault);
+  // F11: lab-servo with observer poles at 0.3 and 0.5 fell back, was handed back to a design
+  // that oscillated again, and again: at most two fall-backs now, the second final.
+  int final_fallbacks = 0;
+  for (const std::string observer : {"0.3", "0.5"}) {
+    for (int seed = 1; seed <= 5; ++seed) {
+      CAPTURE(observer);
+      CAPTURE(seed);
+      const Run r = run(R"({"duration":160,"mode":"auto","plant":{"preset":"lab-servo","seed":)" + std::to_string(seed) +
+                        R"(},"estimator":{"lambda":0.99,"friction_model":true},"pole_placement":{"zeta":0.9,"wn":4.0,
+        "form":"2dof","hold_band":0.01,"friction_compensation":true,"observer_pole":)" + observer + R"(},
+        "events":[{"t":0,"setpoint":0.5,"identification":true,"prbs":{"enabled":true,"amplitude":"auto"}},
+        {"t":25,"prbs":{"enabled":false}},{"t":30,"setpoint":1.5},{"t":40,"setpoint":0.5}]})");
+      const auto& fallbacks = r.summary.fallbacks;
+      CHECK(fallbacks.size() <= 2);
+      if (fallbacks.size() == 2) {
+        ++final_fallbacks;
+        CHECK_FALSE(fallbacks[1].reidentified);
+        CHECK_FALSE(fallbacks[1].until);
+        CHECK(r.samples.back().fallback_final);
+        for (const Sample& s : r.samples) {
+          if (s.t > fallbacks[1].t + 0.1) REQUIRE(s.active == ActiveController::pd);
+        }
+      }
+      CHECK_FALSE(r.summary.fault);
+    }
+  }
+  MESSAGE("lab-servo, observer 0.3 and 0.5, seeds 1-5: " << final_fallbacks << " of 10 ended on a final fall-back");
 }

@@ -80,11 +80,14 @@ export class StatusPanel {
       ill_conditioned: 'ill-conditioned (a pole-zero cancellation)',
       wrong_gain_sign: 'the estimate has the wrong gain sign',
       unstable_controller: 'the controller would be unstable on its own',
+      not_robust: 'the estimate is too uncertain for this design',
     };
     const parts = [];
     let state = 'ok';
     if (st.fallback && st.fallback !== 'ok') {
-      parts.push(`fell back to the PD: ${fallbackWhy[st.fallback] || st.fallback}${st.reidentifying ? '; identifying again' : ''}`);
+      const next = st.fallback_final ? '; fell back twice: the PD stays until a mode is chosen'
+        : st.reidentifying ? '; identifying again' : '';
+      parts.push(`fell back to the PD: ${fallbackWhy[st.fallback] || st.fallback}${next}`);
       state = 'warn';
     }
     if (st.design !== 'ok') {
