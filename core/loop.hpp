@@ -46,8 +46,10 @@ class SelfTuningLoop {
   using Vector = Eigen::Matrix<double, kParams, 1>;
   /// Updates before the estimate's uncertainty judges a design (design_robustness).
   static constexpr int kSpreadUpdates = 5 * kParams;
-  /// Updates between evaluations of a design's robustness (design_robustness).
+  /// Updates between evaluations of a design's robustness, and the move of the estimate that
+  /// asks for one sooner (design_robustness).
   static constexpr int kRobustnessEvery = 8;
+  static constexpr double kRobustnessMove = 1e-3;
 
   /// `settings` must have passed validate() and have estimator.order == N.
   explicit SelfTuningLoop(const LoopSettings& settings) : settings_(settings), monitor_(settings.sample_time) {
@@ -146,7 +148,16 @@ class SelfTuningLoop {
     s.converged = supervisor_.converged();
 
     // Supervisor: the controller for this sample, bumpless hand-overs to the PD.
+    const ActiveController before = supervisor_.active();
     const ActiveController active = supervisor_.choose(settings_.mode, hold_off, pd_, u_c_past_[0], err_past_[0]);
+    // Auto leaving a running adaptive loop for an invalid design: the model is wrong, as when
+    // the monitor finds it so. Else, with the PRBS off, nothing would make it converge again
+    // (an adversarial session: a load kicked the estimate, one design was unstable, and the PD
+    // held the motor 2.7 rad off for good).
+    if (settings_.mode == Mode::automatic && !hold_off && before == ActiveController::adaptive &&
+        active == ActiveController::pd) {
+      supervisor_.model_mismatch(MonitorVerdict::invalid_model, settings_.mode, settings_.supervisor);
+    }
     s.active = active;
 
     // Control law on the error (eq 14 or eq 15) or in the two-degree-of-freedom form.
@@ -397,18 +408,28 @@ class SelfTuningLoop {
   /// robustness_ratio of a well-conditioned design for one deviation of the estimate, NaN before
   /// kSpreadUpdates updates: a residual variance from a handful of residuals is no measure (the
   /// first update's, divided by its huge phi' P phi, rates any estimate precise). Evaluated
-  /// again after kRobustnessEvery updates or a change of settings, else the last value stands:
-  /// the estimate and its covariance move little in a few updates, and each evaluation costs
-  /// about a microsecond (a sample without it, a tenth of that).
+  /// again after kRobustnessEvery updates, when an estimate has moved by more than
+  /// kRobustnessMove of its part's scale since, or after a change of settings; else the last
+  /// value stands. A converging estimate moves little in a few updates, and each evaluation
+  /// costs about a microsecond (a sample without it, a fifth of that); one that a plant change
+  /// sets moving is judged every update (an adversarial session: a load kicked the estimate and
+  /// the designs of the next 0.4 s, judged by the value from before, were adopted and chattered).
   double design_robustness(const DesignResult<N>& design) {
     const int updates = erls_.spread_updates();
     if (!design.ok || updates < kSpreadUpdates) {
       robustness_known_ = false;
       return std::nan("");
     }
-    if (!robustness_known_ || updates < robustness_updates_ || updates - robustness_updates_ >= kRobustnessEvery) {
-      robustness_ = robustness_ratio<N>(design.controller, erls_.theta(), erls_.theta_covariance(), 1.0, robustness_grid_);
+    const Vector& theta = erls_.theta();
+    const double a_scale = theta.template head<N>().cwiseAbs().maxCoeff();
+    const double b_scale = theta.template tail<N>().cwiseAbs().maxCoeff();
+    const Vector moved = (theta - robustness_theta_).cwiseAbs();
+    const bool moving = !(moved.template head<N>().maxCoeff() <= kRobustnessMove * a_scale &&
+                          moved.template tail<N>().maxCoeff() <= kRobustnessMove * b_scale);
+    if (!robustness_known_ || moving || updates < robustness_updates_ || updates - robustness_updates_ >= kRobustnessEvery) {
+      robustness_ = robustness_ratio<N>(design.controller, theta, erls_.theta_covariance(), 1.0, robustness_grid_);
       robustness_updates_ = updates;
+      robustness_theta_ = theta;
       robustness_known_ = true;
     }
     return robustness_;
@@ -631,6 +652,7 @@ class SelfTuningLoop {
   RobustnessGrid robustness_grid_;  ///< the frequencies robustness_ratio() checks, for this zeta, wn
   double robustness_ = std::nan("");  ///< the last evaluation (design_robustness)
   int robustness_updates_ = 0;        ///< spread_updates() at it
+  Vector robustness_theta_ = Vector::Zero();  ///< the estimate at it
   bool robustness_known_ = false;
 
   std::int64_t n_ = 0;

@@ -37,8 +37,8 @@ class Supervisor {
   static constexpr double kMisfitShare = 0.75;
   static constexpr double kMisfitWindows = 4.0;
   static constexpr double kMisfitCleared = 0.25;
-  /// The fall-back that ends auto's hand-backs: after the second (since the mode was chosen)
-  /// the PD stays.
+  /// The performance monitor's fall-back that ends auto's hand-backs: after the second since the
+  /// mode was chosen the PD stays.
   static constexpr int kMaxFallbacks = 2;
   /// Convergence by uncertainty: a window counts as steady, however much the estimate moved,
   /// when the design is robust to twice supervisor.robust_sigmas deviations of it.
@@ -112,11 +112,12 @@ class Supervisor {
   /// The order to identify instead, or 0: at order 2, when the designs of the updates were
   /// refused as unstable_controller on kMisfitShare of those with a controller judged (ok,
   /// not_robust or unstable_controller; an average over about the last kMisfitWindows
-  /// convergence windows of them). An order-2 fit of a motor with a visible electrical pole (La at fast sampling) puts the controller's own root outside the unit
-  /// circle on nearly every update; order 3 describes it and designs a stable controller. Holds
-  /// until the share falls to kMisfitCleared, the estimator is reset or identification is
-  /// switched on again (restart_identification): a few later updates that happen to find a
-  /// stable controller do not make the fit right.
+  /// convergence windows of them). An order-2 fit of a motor with a visible electrical pole (La
+  /// at fast sampling) puts the controller's own root outside the unit circle on nearly every
+  /// update; order 3 describes it and designs a stable controller. Holds until the share falls
+  /// to kMisfitCleared, the estimator is reset or identification is switched on again
+  /// (restart_identification): a few later updates that happen to find a stable controller do
+  /// not make the fit right.
   [[nodiscard]] int suggested_order() const { return N == 2 && misfit_found_ ? 3 : 0; }
 
   /// Identification was switched on: the order suggestion is for this run's evidence.
@@ -130,14 +131,14 @@ class Supervisor {
   /// the window moved the a- and the b-part of the estimate by less than the tolerance,
   /// relative to the part's largest magnitude, or every design of the window was accepted and
   /// the last is robust to twice config.robust_sigmas deviations (robustness below
-  /// kRobustSteady / robust_sigmas):
-  /// convergence by uncertainty, for an estimate that noise keeps moving but that is precise
-  /// enough; a smooth estimate too uncertain for its design does not converge. After a
-  /// fall-back only the second counts: a model handed back must be precise, not merely still. With
-  /// converge_max_std, each estimate's deviation must also be below that fraction of the same
-  /// magnitude. The window is config.converge_window, or `default_window` (one PRBS
-  /// period) when that is 0. `theta_std` is called, only at the end of a window and only with
-  /// converge_max_std > 0, for the estimates' standard deviations (a Vector).
+  /// kRobustSteady / robust_sigmas): convergence by uncertainty, for an estimate that noise
+  /// keeps moving but that is precise enough; a smooth estimate too uncertain for its design
+  /// does not converge. After a fall-back only the second counts (with robust_sigmas 0, only
+  /// the first): a model handed back must be precise, not merely still. With converge_max_std,
+  /// each estimate's deviation must also be below that fraction of the same magnitude. The
+  /// window is config.converge_window, or `default_window` (one PRBS period) when that is 0.
+  /// `theta_std` is called, only at the end of a window and only with converge_max_std > 0,
+  /// for the estimates' standard deviations (a Vector).
   template <class ThetaStd>
     requires std::invocable<const ThetaStd&>
   void track_convergence(const SupervisorConfig& config, int default_window, const Vector& theta,
@@ -157,8 +158,10 @@ class Supervisor {
     const bool precise = sigmas > 0.0 && window_designs_ok_ && robustness_ * sigmas < kRobustSteady;
     window_designs_ok_ = true;
     const bool too_uncertain = sigmas > 0.0 && robustness_ * sigmas >= 1.0;
-    // After a fall-back the model has failed once: it is handed back only when precise.
-    const bool still = fallback_ == MonitorVerdict::ok && a_change < tol * a_scale && b_change < tol * b_scale;
+    // After a fall-back the model has failed once: it is handed back only when precise (with
+    // the robustness check off, as before it, when still).
+    const bool still = (fallback_ == MonitorVerdict::ok || !(sigmas > 0.0)) && a_change < tol * a_scale &&
+                       b_change < tol * b_scale;
     bool steady = !too_uncertain && (still || precise);
     if (const double max_std = config.converge_max_std; max_std > 0.0) {
       const Vector deviation = theta_std();
@@ -217,13 +220,17 @@ class Supervisor {
   /// model is wrong. Falls back to the PD until identification converges again; in auto with
   /// config.reidentify, the loop identifies again on its own meanwhile (reidentifying()). The
   /// convergence so far is history. Nothing when already fallen back. The kMaxFallbacks-th
-  /// fall-back since the mode was chosen is final (fallback_final()): the PD stays until a mode
-  /// is chosen, since the hand-backs bring back designs that fail again (a plant the model
-  /// cannot describe, backlash that the design's fast poles excite).
+  /// of the performance monitor's fall-backs (invalid_model does not count) since the mode was
+  /// chosen is final (fallback_final()): the PD stays until a mode is chosen, since the
+  /// hand-backs bring back designs that fail again (a plant the model cannot describe,
+  /// backlash that the design's fast poles excite).
   void model_mismatch(MonitorVerdict why, Mode mode, const SupervisorConfig& config) {
     if (why == MonitorVerdict::ok || fallback_ != MonitorVerdict::ok) return;
     fallback_ = why;
-    fallback_final_ = ++fallbacks_ >= kMaxFallbacks;
+    // Only the monitor's findings count: a design that passed every check and still failed on
+    // the plant. An invalid model is what identifying again is for.
+    if (why != MonitorVerdict::invalid_model) ++fallbacks_;
+    fallback_final_ = fallbacks_ >= kMaxFallbacks;
     reidentifying_ = mode == Mode::automatic && config.reidentify && !fallback_final_;
     converged_ = false;
     converge_count_ = 0;

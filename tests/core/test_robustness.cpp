@@ -155,7 +155,7 @@ TEST_CASE("robustness grid: the log grid finds the dense sweep's worst frequency
     CAPTURE(k.Ts);
     MESSAGE("zeta " << k.zeta << " wn " << k.wn << " Ts " << k.Ts << ": grid " << on_grid << ", dense " << dense);
     CHECK(on_grid <= dense * (1.0 + 1e-12));
-    CHECK(on_grid >= 0.97 * dense);
+    CHECK(on_grid >= 0.99 * dense);
   }
 }
 
