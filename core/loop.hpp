@@ -196,10 +196,12 @@ class SelfTuningLoop {
     s.u_friction = u_friction;
     s.holding = holding_;
     // Does the adaptive loop still behave like its design? If not, the PD from the next sample.
-    // Not judged while the PRBS moves the motor: that is no step response.
-    const MonitorVerdict found = monitor_.check(s.r, y, u, s.saturated, active == ActiveController::adaptive, prbs_enabled(),
-                                                settings_.pole_placement.zeta, settings_.pole_placement.wn,
-                                                settings_.supervisor.oscillation_band);
+    // While the PRBS moves the motor there is no step response to judge, only the control's chatter.
+    const double control_applied = std::isfinite(control) ? std::clamp(control, -limit, limit) : 0.0;
+    const MonitorVerdict found =
+        monitor_.check(s.r, y, u, s.saturated, active == ActiveController::adaptive, prbs_enabled(),
+                       settings_.pole_placement.zeta, settings_.pole_placement.wn, settings_.supervisor.oscillation_band,
+                       control_applied, std::abs(control) >= limit);
     supervisor_.model_mismatch(found, settings_.mode, settings_.supervisor);
     s.fallback = supervisor_.fallback();
     s.reidentifying = supervisor_.reidentifying();

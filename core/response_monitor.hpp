@@ -59,6 +59,15 @@ class ResponseMonitor {
   /// Forget the step and the half-cycles: the adaptive controller is not running, or has just
   /// started. The noise estimate stays.
   void reset() {
+    forget_response();
+    block_samples_ = 0;
+    rail_switches_ = 0;
+    swings_ = 0;
+    last_rail_ = 0;
+  }
+
+  /// Forget the step and the half-cycles, not the chatter check's block.
+  void forget_response() {
     have_setpoint_ = false;
     step_size_ = 0.0;
     side_ = 0;
@@ -66,20 +75,18 @@ class ResponseMonitor {
     peak_ = 0.0;
     overshoot_samples_ = 0;
     rest_samples_ = 0;
-    block_samples_ = 0;
-    rail_switches_ = 0;
-    swings_ = 0;
-    last_rail_ = 0;
   }
 
   /// Every sample: setpoint r, reading y (rad), the output u (V) and whether it `saturated`;
   /// `adaptive`: the adaptive controller runs this sample; `excited`: the PRBS is on (no step
-  /// response to judge). The design's damping
+  /// response to judge, but the controller's own output, `control` (u without the PRBS, within
+  /// the limit; `control_saturated` when it reached it), is still checked for chatter: a
+  /// design that chatters rail to rail under the PRBS went unnoticed until the PRBS stopped). The design's damping
   /// `zeta`, natural frequency `wn` (rad/s) and `band` (supervisor.oscillation_band, rad; 0
   /// turns the monitor off). Only an adaptive sample without the PRBS is judged; returns what it
   /// found at this sample, the caller acts on it.
   MonitorVerdict check(double r, double y, double u, bool saturated, bool adaptive, bool excited, double zeta,
-                       double wn, double band) {
+                       double wn, double band, double control = 0.0, bool control_saturated = false) {
     // The noise is learnt from errors within the band, under any controller: a sensor's noise
     // can rise while the adaptive loop runs, and a fixed estimate then takes it for ringing. A
     // stale model's ringing at the Nyquist rate, which grows from below the band, is learnt
@@ -87,8 +94,13 @@ class ResponseMonitor {
     const double effective_band = std::max(band, kNoiseBands * noise_std());
     const bool quiet = std::isfinite(r) && std::abs(r - y) <= effective_band;
     noise_.push(y, quiet, std::max(20.0, 2.0 / period_s_), std::max(5.0, 0.2 / period_s_));
-    if (!adaptive || excited) {
+    if (!adaptive) {
       reset();
+      return MonitorVerdict::ok;
+    }
+    if (excited) {
+      forget_response();
+      if (band > 0.0 && check_chatter(control, control_saturated)) return MonitorVerdict::chatter;
       return MonitorVerdict::ok;
     }
     if (!(band > 0.0) || !std::isfinite(y) || !std::isfinite(r)) return MonitorVerdict::ok;

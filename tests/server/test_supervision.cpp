@@ -699,3 +699,30 @@ TEST_CASE("robust_sigmas 0 is the movement test alone, hand-backs included (adve
   CHECK(r.summary.steps[3].overshoot_pct < 1.0);
   for (const Sample& s : r.samples) REQUIRE(s.design != DesignVerdict::not_robust);
 }
+
+TEST_CASE("a design that chatters under the PRBS is noticed while the PRBS runs (adversarial session)") {
+  // Mode adaptive, order 2, La = 50 mH at 10 ms: a design adopted at 6.26 s chattered rail to
+  // rail on 289 of the next 599 samples, unjudged until the PRBS stopped at 12 s. The control
+  // part of the output (without the PRBS) is checked for chatter meanwhile.
+  const Run r = run(R"({"sample_time":0.01,"duration":30,"mode":"adaptive","estimator":{"order":2,"lambda":0.98},
+    "prbs":{"amplitude":0.5},"pole_placement":{"zeta":0.9,"wn":4,"form":"2dof"},
+    "plant":{"motor":{"La":0.05},"noise_std":0.0001,"seed":1},"events":[{"t":0,"setpoint":1},
+    {"t":1,"identification":true,"prbs":{"enabled":true}},{"t":12,"prbs":{"enabled":false}},{"t":15,"setpoint":2},
+    {"t":22,"setpoint":0.5}]})");
+  REQUIRE_FALSE(r.summary.fallbacks.empty());
+  CHECK(r.summary.fallbacks[0].reason == "chatter");
+  CHECK(r.summary.fallbacks[0].t < 8.0);
+  int at_rail = 0;
+  for (const Sample& s : r.samples) at_rail += std::abs(s.u) >= 10.0;
+  MESSAGE("fell back at " << r.summary.fallbacks[0].t << " s; " << at_rail << " samples at the rail");
+  CHECK(at_rail < 60);
+  CHECK_FALSE(r.summary.fault);
+  REQUIRE(r.summary.steps.size() == 3);
+  CHECK(std::abs(r.samples.back().y - 0.5) < 0.01);
+  // A PRBS as large as half the limit under a good design is no chatter.
+  const Run good = run(R"({"duration":40,"mode":"auto","voltage_limit":2,"pole_placement":{"zeta":0.9,"wn":4,"form":"2dof"},
+    "events":[{"t":0,"setpoint":1},{"t":2,"identification":true,"prbs":{"enabled":true,"amplitude":1}},
+    {"t":35,"prbs":{"enabled":false}}]})");
+  REQUIRE(good.summary.adaptive_at);
+  CHECK(good.summary.fallbacks.empty());
+}
