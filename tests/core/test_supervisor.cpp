@@ -53,6 +53,23 @@ void feed(Sup& sup, const SupervisorConfig& config, const Vector& theta, int upd
   for (int i = 0; i < updates; ++i) sup.track_convergence(config, 1000, theta, std);
 }
 
+/// `updates` samples of identification: each judges `design` from the estimate `theta_at(i)`
+/// with the robustness `robustness`, then feeds that estimate to the convergence test.
+template <typename ThetaAt>
+void identify(Sup& sup, const SupervisorConfig& config, const DesignResult<2>& design, ThetaAt theta_at,
+              double robustness, int updates) {
+  for (int i = 0; i < updates; ++i) {
+    const Vector theta = theta_at(i);
+    sup.observe_design(design, theta, config, true, robustness);
+    sup.track_convergence(config, 1000, theta, Vector::Zero());
+  }
+}
+
+/// The same for the constant estimate kPlant.
+void identify(Sup& sup, const SupervisorConfig& config, const DesignResult<2>& design, double robustness, int updates) {
+  identify(sup, config, design, [](int) { return kPlant; }, robustness, updates);
+}
+
 /// A supervisor that has converged on kPlant (three windows of 3) and judged its design valid.
 Sup converged_supervisor(const SupervisorConfig& config) {
   Sup sup;
@@ -504,23 +521,14 @@ TEST_CASE("supervisor: convergence by uncertainty: a moving but precise estimate
   // An estimate that moves by 10 % every window: never steady by movement.
   auto moving = [](int i) { return theta_of(-1.8 * (1.0 + 0.1 * (i % 2)), 0.8, 0.045 * (1.0 + 0.1 * (i % 2)), 0.043); };
   Sup sup;
-  for (int i = 0; i < 12; ++i) {
-    sup.observe_design(design, moving(i), config, true, 0.2 / 3.0);  // robust to 6 deviations: "precise"
-    sup.track_convergence(config, 1000, moving(i), Vector::Zero());
-  }
+  identify(sup, config, design, moving, 0.2 / 3.0, 12);  // robust to 6 deviations: "precise"
   CHECK(sup.converged());
   Sup imprecise;  // the same, robust to 3 deviations but not to 6
-  for (int i = 0; i < 12; ++i) {
-    imprecise.observe_design(design, moving(i), config, true, 0.8 / 3.0);
-    imprecise.track_convergence(config, 1000, moving(i), Vector::Zero());
-  }
+  identify(imprecise, config, design, moving, 0.8 / 3.0, 12);
   CHECK_FALSE(imprecise.converged());
   // A still estimate whose design is not robust: still, but not converged.
   Sup uncertain;
-  for (int i = 0; i < 12; ++i) {
-    uncertain.observe_design(design, kPlant, config, true, 0.5);
-    uncertain.track_convergence(config, 1000, kPlant, Vector::Zero());
-  }
+  identify(uncertain, config, design, 0.5, 12);
   CHECK_FALSE(uncertain.converged());
   // A window with a refused design in it is not precise, however robust the last one is.
   Sup refused;
@@ -544,17 +552,11 @@ TEST_CASE("supervisor: after a fall-back only a precise model is handed back, an
   CHECK(sup.reidentifying());
   CHECK_FALSE(sup.fallback_final());
   // Still, robust to 3 deviations but not precise (0.2 x 3 = 0.6 >= 0.5): no hand-back.
-  for (int i = 0; i < 9; ++i) {
-    sup.observe_design(design, kPlant, config, true, 0.2);
-    sup.track_convergence(config, 1000, kPlant, Vector::Zero());
-  }
+  identify(sup, config, design, 0.2, 9);
   CHECK(sup.fallback() == MonitorVerdict::oscillation);
   CHECK(sup.choose(Mode::automatic, false, pd, 0.0, 0.0) == ActiveController::pd);
   // Precise: handed back.
-  for (int i = 0; i < 9; ++i) {
-    sup.observe_design(design, kPlant, config, true, 0.1);
-    sup.track_convergence(config, 1000, kPlant, Vector::Zero());
-  }
+  identify(sup, config, design, 0.1, 9);
   CHECK(sup.fallback() == MonitorVerdict::ok);
   sup.observe_design(design, kPlant, config, false, 0.1);
   CHECK(sup.choose(Mode::automatic, false, pd, 0.0, 0.0) == ActiveController::adaptive);
@@ -562,10 +564,7 @@ TEST_CASE("supervisor: after a fall-back only a precise model is handed back, an
   sup.model_mismatch(MonitorVerdict::overshoot, Mode::automatic, config);
   CHECK(sup.fallback_final());
   CHECK_FALSE(sup.reidentifying());
-  for (int i = 0; i < 9; ++i) {
-    sup.observe_design(design, kPlant, config, true, 0.01);
-    sup.track_convergence(config, 1000, kPlant, Vector::Zero());
-  }
+  identify(sup, config, design, 0.01, 9);
   CHECK(sup.fallback() == MonitorVerdict::overshoot);
   CHECK(sup.choose(Mode::automatic, false, pd, 0.0, 0.0) == ActiveController::pd);
   // Choosing a mode starts over.
