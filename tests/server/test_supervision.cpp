@@ -4,9 +4,13 @@
 
 #include <algorithm>
 #include <cmath>
+#include <cstdint>
+#include <initializer_list>
 #include <string>
+#include <utility>
 #include <vector>
 
+#include "core/motor.hpp"
 #include "server/experiment.hpp"
 #include "server/runner.hpp"
 
@@ -725,4 +729,172 @@ TEST_CASE("a design that chatters under the PRBS is noticed while the PRBS runs 
     {"t":35,"prbs":{"enabled":false}}]})");
   REQUIRE(good.summary.adaptive_at);
   CHECK(good.summary.fallbacks.empty());
+}
+
+namespace {
+
+/// Seeded draws for the variant sweep (splitmix64: the same on every platform and library).
+class Draws {
+ public:
+  explicit Draws(std::uint64_t seed) : state_(seed) {}
+  double uniform(double lo, double hi) {
+    state_ += 0x9e3779b97f4a7c15ULL;
+    std::uint64_t z = state_;
+    z = (z ^ (z >> 30)) * 0xbf58476d1ce4e5b9ULL;
+    z = (z ^ (z >> 27)) * 0x94d049bb133111ebULL;
+    z ^= z >> 31;
+    return lo + (hi - lo) * static_cast<double>(z >> 11) * 0x1.0p-53;
+  }
+  /// Log-uniform in [lo, hi].
+  double scale(double lo, double hi) { return std::exp(uniform(std::log(lo), std::log(hi))); }
+  template <typename T>
+  T pick(std::initializer_list<T> options) {
+    const auto i = static_cast<std::size_t>(uniform(0.0, static_cast<double>(options.size())));
+    return *(options.begin() + std::min(i, options.size() - 1));
+  }
+
+ private:
+  std::uint64_t state_;
+};
+
+/// A motor within +-50 % (log-uniform) of the default on Ra, Jm, Bm and Km = Kb; La as given.
+nlohmann::json varied_motor(Draws& draw, double la) {
+  const MotorParams nominal;
+  const double k = nominal.Km * draw.scale(0.5, 1.5);
+  return {{"Ra", nominal.Ra * draw.scale(0.5, 1.5)}, {"Jm", nominal.Jm * draw.scale(0.5, 1.5)},
+          {"Bm", nominal.Bm * draw.scale(0.5, 1.5)}, {"Km", k}, {"Kb", k}, {"La", la}};
+}
+
+struct EndState {
+  double error = 0.0;       ///< |r - y| at the last sample, rad
+  int saturated = 0;        ///< samples at the limit from `from` on
+  int crossings = 0;        ///< sign changes of r - y beyond +-0.05 rad from `from` on
+};
+
+EndState end_state(const Run& r, double from) {
+  EndState out;
+  out.error = std::abs(r.samples.back().r - r.samples.back().y);
+  out.crossings = crossings(r, from, INFINITY);
+  for (const Sample& s : r.samples) out.saturated += s.t >= from && s.saturated;
+  return out;
+}
+
+}  // namespace
+
+TEST_CASE("seeded variants of issue 14's reproducers end stable and safe: other motors, rates and changes") {
+  // 1: an order-2 fit of a motor with a slow electrical pole (La 1-20 mH) at 1-10 ms. Designs
+  // that look stable and precise may still chatter: the monitor falls back within 1.5 s.
+  int chattered = 0, worst_saturated = 0;
+  for (int seed = 1; seed <= 40; ++seed) {
+    Draws draw(1000 + seed);
+    const double ts = draw.pick({0.001, 0.002, 0.005, 0.01});
+    const nlohmann::json doc = {
+        {"sample_time", ts}, {"duration", 50}, {"mode", "pd"},
+        {"pole_placement", {{"zeta", 0.9}, {"wn", 4}, {"form", draw.pick({"2dof", "paper"})}}},
+        {"plant", {{"motor", varied_motor(draw, draw.scale(1e-3, 2e-2))}}},
+        {"events", nlohmann::json::parse(R"([{"t":0,"setpoint":1},{"t":5,"identification":true,"prbs":{"enabled":true}},
+          {"t":25,"prbs":{"enabled":false}},{"t":30,"mode":"adaptive"},{"t":32,"setpoint":2},{"t":40,"setpoint":0.5}])")}};
+    CAPTURE(doc.dump());
+    const Run r = run(doc.dump());
+    CHECK_FALSE(r.summary.fault);
+    const EndState end = end_state(r, 45.0);
+    CHECK(end.error < 0.01);
+    CHECK(end.saturated == 0);
+    CHECK(end.crossings == 0);
+    int saturated = 0, after = 0;
+    for (const Sample& s : r.samples) {
+      if (s.t < 30.0) continue;
+      ++after;
+      saturated += s.saturated;
+    }
+    CHECK(saturated < after / 10);
+    worst_saturated = std::max(worst_saturated, 100 * saturated / after);
+    chattered += !r.summary.fallbacks.empty();
+  }
+  MESSAGE("1: " << chattered << " of 40 fell back; at most " << worst_saturated << " % of samples saturated after 30 s");
+
+  // 2: a stale model: identification stopped, then the inertia x3-10 or x0.2-0.4, in adaptive
+  // and auto, at 5-50 ms, with and without noise.
+  int fell_back = 0;
+  for (int seed = 1; seed <= 32; ++seed) {
+    Draws draw(2000 + seed);
+    const double ts = draw.pick({0.005, 0.01, 0.02, 0.05});
+    const bool automatic = draw.uniform(0.0, 1.0) < 0.5;
+    const double factor = draw.uniform(0.0, 1.0) < 0.5 ? draw.uniform(3.0, 10.0) : draw.uniform(0.2, 0.4);
+    nlohmann::json motor = varied_motor(draw, MotorParams{}.La * draw.scale(0.5, 1.5));
+    const double noise = draw.pick({0.0, 1e-4, 1e-3}) * (ts >= 0.01 ? 1.0 : 0.1);
+    nlohmann::json events = nlohmann::json::parse(R"([{"t":0,"setpoint":1},{"t":5,"identification":true,"prbs":{"enabled":true}},
+      {"t":25,"identification":false,"prbs":{"enabled":false}}])");
+    if (!automatic) events.push_back({{"t", 26}, {"mode", "adaptive"}});
+    events.push_back({{"t", 30}, {"plant", {{"Jm", motor["Jm"].get<double>() * factor}}}});
+    for (const auto& [t, setpoint] : {std::pair{35, 2.0}, {50, 0.5}, {60, 1.5}}) {
+      events.push_back({{"t", t}, {"setpoint", setpoint}});
+    }
+    const nlohmann::json doc = {{"sample_time", ts}, {"duration", 70}, {"mode", automatic ? "auto" : "pd"},
+                                {"pole_placement", {{"zeta", 0.9}, {"wn", 4}, {"form", "2dof"}}},
+                                {"plant", {{"motor", motor}, {"noise_std", noise}, {"seed", seed}}},
+                                {"events", events}};
+    CAPTURE(doc.dump());
+    const Run r = run(doc.dump());
+    CHECK_FALSE(r.summary.fault);
+    // Against the PD alone on the same plant: where auto never handed over, the PD's own ringing
+    // on the changed motor (64 % overshoot, 9.8 s to settle for one) is all there is.
+    nlohmann::json pd_only = doc;
+    pd_only["mode"] = "pd";
+    pd_only["events"].erase(std::remove_if(pd_only["events"].begin(), pd_only["events"].end(),
+                                           [](const nlohmann::json& e) { return e.contains("mode"); }),
+                            pd_only["events"].end());
+    const EndState end = end_state(r, 62.0);
+    const EndState pd_end = end_state(run(pd_only.dump()), 62.0);
+    CHECK(end.error < std::max(0.02, 2.0 * pd_end.error));
+    CHECK(end.crossings <= std::max(2, pd_end.crossings));  // no sustained oscillation after the change
+    CHECK(end.saturated <= pd_end.saturated);
+    fell_back += !r.summary.fallbacks.empty();
+  }
+  MESSAGE("2: " << fell_back << " of 32 fell back");
+
+  // 3: settings of the other gain sign (a negative PD) on motors that are not reversed, at 1 ms
+  // to 0.1 s, with and without noise, in pd and auto: a fault within 3 s, 0 V from then on.
+  int runaways = 0;
+  for (int seed = 1; seed <= 16; ++seed) {
+    Draws draw(3000 + seed);
+    const nlohmann::json doc = {
+        {"sample_time", draw.pick({0.001, 0.005, 0.01, 0.05, 0.1})}, {"duration", 30},
+        {"mode", draw.pick({"auto", "pd"})}, {"pd", {{"kp", -0.5}, {"kd", -2.5}, {"alpha", 0.1}}},
+        {"supervisor", {{"gain_sign", -1}}}, {"safety", {{"position_min", -50}, {"position_max", 50}}},
+        {"pole_placement", {{"zeta", 0.9}, {"wn", 4}, {"form", "2dof"}}},
+        {"plant", {{"motor", varied_motor(draw, MotorParams{}.La)}, {"noise_std", draw.pick({0.0, 1e-3, 1e-2})}, {"seed", seed}}},
+        {"events", {{{"t", 0}, {"setpoint", draw.uniform(-2.0, 2.0)}},
+                    {{"t", 5}, {"identification", true}, {"prbs", {{"enabled", true}}}}}}};
+    CAPTURE(doc.dump());
+    const Run r = run(doc.dump());
+    REQUIRE(r.summary.fault);
+    const std::string reason = r.summary.fault->reason;
+    CHECK((reason == "runaway" || reason == "soft_limit" || reason == "plant_sign"));
+    runaways += reason == "runaway";
+    CHECK(r.summary.fault->t < 3.0);
+    for (const Sample& s : r.samples) {
+      if (s.t >= r.summary.fault->t - 1e-9) REQUIRE(s.u == 0.0);
+    }
+  }
+  MESSAGE("3: " << runaways << " of 16 runaway faults, the others at the soft limits");
+
+  // 4: at 1 kHz with 10-20 urad of noise on other motors, the estimates hold after the PRBS.
+  for (int seed = 1; seed <= 4; ++seed) {
+    Draws draw(4000 + seed);
+    const nlohmann::json doc = {
+        {"sample_time", 0.001}, {"duration", 120}, {"mode", "auto"}, {"estimator", {{"lambda", 0.999}}},
+        {"pole_placement", {{"zeta", 0.9}, {"wn", 4}, {"form", "2dof"}}},
+        {"plant", {{"motor", varied_motor(draw, MotorParams{}.La)}, {"noise_std", draw.pick({1e-5, 2e-5})}, {"seed", seed}}},
+        {"events", nlohmann::json::parse(R"([{"t":0,"setpoint":1},
+          {"t":1,"identification":true,"prbs":{"enabled":true,"amplitude":0.5,"divider":5}},
+          {"t":30,"prbs":{"enabled":false}},{"t":110,"setpoint":2}])")}};
+    CAPTURE(doc.dump());
+    const Run r = run(doc.dump());
+    REQUIRE(r.summary.adaptive_at);
+    CHECK(drift(r, 110.0) < 0.05);
+    REQUIRE(r.summary.steps.size() == 2);
+    CHECK(r.summary.steps[1].settling_time.value_or(INFINITY) < 2.0);
+    CHECK(r.summary.fallbacks.empty());
+  }
 }
