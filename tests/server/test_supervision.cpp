@@ -785,6 +785,7 @@ TEST_CASE("seeded variants of issue 14's reproducers end stable and safe: other 
   // 1: an order-2 fit of a motor with a slow electrical pole (La 1-20 mH) at 1-10 ms. Designs
   // that look stable and precise may still chatter: the monitor falls back within 1.5 s.
   int chattered = 0, worst_saturated = 0;
+  double latest = 0.0;
   for (int seed = 1; seed <= 40; ++seed) {
     Draws draw(1000 + seed);
     const double ts = draw.pick({0.001, 0.002, 0.005, 0.01});
@@ -809,9 +810,14 @@ TEST_CASE("seeded variants of issue 14's reproducers end stable and safe: other 
     }
     CHECK(saturated < after / 10);
     worst_saturated = std::max(worst_saturated, 100 * saturated / after);
-    chattered += !r.summary.fallbacks.empty();
+    if (!r.summary.fallbacks.empty()) {
+      ++chattered;
+      latest = std::max(latest, r.summary.fallbacks[0].t - 30.0);
+      CHECK(r.summary.fallbacks[0].reason == "chatter");
+    }
   }
-  MESSAGE("1: " << chattered << " of 40 fell back; at most " << worst_saturated << " % of samples saturated after 30 s");
+  MESSAGE("1: " << chattered << " of 40 fell back, at most " << latest << " s after adaptive started; at most "
+                << worst_saturated << " % of samples saturated after 30 s");
 
   // 2: a stale model: identification stopped, then the inertia x3-10 or x0.2-0.4, in adaptive
   // and auto, at 5-50 ms, with and without noise.
