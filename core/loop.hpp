@@ -148,16 +148,7 @@ class SelfTuningLoop {
     s.converged = supervisor_.converged();
 
     // Supervisor: the controller for this sample, bumpless hand-overs to the PD.
-    const ActiveController before = supervisor_.active();
     const ActiveController active = supervisor_.choose(settings_.mode, hold_off, pd_, u_c_past_[0], err_past_[0]);
-    // Auto leaving a running adaptive loop for an invalid design: the model is wrong, as when
-    // the monitor finds it so. Else, with the PRBS off, nothing would make it converge again
-    // (an adversarial session: a load kicked the estimate, one design was unstable, and the PD
-    // held the motor 2.7 rad off for good).
-    if (settings_.mode == Mode::automatic && !hold_off && before == ActiveController::adaptive &&
-        active == ActiveController::pd) {
-      supervisor_.model_mismatch(MonitorVerdict::invalid_model, settings_.mode, settings_.supervisor);
-    }
     s.active = active;
 
     // Control law on the error (eq 14 or eq 15) or in the two-degree-of-freedom form.
@@ -203,6 +194,7 @@ class SelfTuningLoop {
                        settings_.pole_placement.zeta, settings_.pole_placement.wn, settings_.supervisor.oscillation_band,
                        control_applied, std::abs(control) >= limit);
     supervisor_.model_mismatch(found, settings_.mode, settings_.supervisor);
+    if (monitor_.answered_step()) supervisor_.model_proven();
     s.fallback = supervisor_.fallback();
     s.reidentifying = supervisor_.reidentifying();
     s.fallback_final = supervisor_.fallback_final();

@@ -91,6 +91,7 @@ class ResponseMonitor {
     // can rise while the adaptive loop runs, and a fixed estimate then takes it for ringing. A
     // stale model's ringing at the Nyquist rate, which grows from below the band, is learnt
     // with it until the output saturates, and then is chatter.
+    answered_step_ = false;
     const double effective_band = std::max(band, kNoiseBands * noise_std());
     const bool quiet = std::isfinite(r) && std::abs(r - y) <= effective_band;
     noise_.push(y, quiet, std::max(20.0, 2.0 / period_s_), std::max(5.0, 0.2 / period_s_));
@@ -130,6 +131,7 @@ class ResponseMonitor {
     // The overshoot: the error past the setpoint, against the step, until the response comes
     // to rest, within kOvershootSettlings designed settling times.
     const bool response_over = static_cast<double>(step_samples_++) * period_s_ > kOvershootSettlings * settling_time;
+    answered_step_ = rest_samples_ >= rest_needed && step_size_ > 2.0 * effective_band;
     if (rest_samples_ >= rest_needed || response_over) step_size_ = 0.0;
     if (step_size_ > 2.0 * effective_band) {
       const double overshoot = -e * step_sign_;
@@ -168,6 +170,10 @@ class ResponseMonitor {
   static double designed_overshoot(double zeta) {
     return zeta < 1.0 ? std::exp(-M_PI * zeta / std::sqrt(1.0 - zeta * zeta)) : 0.0;
   }
+
+  /// The last check() saw a judged step (from rest, larger than twice the band) come to rest
+  /// within the band with no verdict on the way: the loop answered it as designed.
+  [[nodiscard]] bool answered_step() const { return answered_step_; }
 
   /// The reading's noise, rad: from third differences (core/noise_estimate.hpp) over about
   /// 2 s of quiet samples, rising over 0.2 s.
@@ -213,6 +219,7 @@ class ResponseMonitor {
   std::int64_t swings_ = 0;         ///< steps of u larger than limit_, this block
   double last_u_ = 0.0;
   double limit_ = 0.0;              ///< |u| where it last saturated: the voltage limit, 0 before
+  bool answered_step_ = false;
   NoiseEstimate noise_;
 };
 

@@ -41,9 +41,6 @@ enum class MonitorVerdict : std::uint8_t {
   overshoot,    ///< a step overshot far beyond the designed overshoot
   oscillation,  ///< the error oscillates without dying out
   chatter,      ///< the output switches between its limits every few samples
-  /// In auto, the running adaptive loop's model became invalid (a design refused for anything
-  /// but its robustness): the PD took over, and auto identifies again as after the others.
-  invalid_model,
 };
 
 const char* to_string(MonitorVerdict verdict);

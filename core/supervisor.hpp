@@ -199,10 +199,17 @@ class Supervisor {
                                                                      : ActiveController::pd;
         break;
       case Mode::automatic: {
-        // A design refused as not_robust keeps a running adaptive loop on its last good controller
-        // (as in adaptive), which was robust when adopted; the hand-over needs an ok design.
-        const bool keep = active_ == ActiveController::adaptive && verdict_ == DesignVerdict::not_robust;
-        const bool ready = converged_ && (valid_ || keep) && !misfit_found_ && fallback_ == MonitorVerdict::ok;
+        // The hand-over needs a converged estimate and an ok design. Once running, the adaptive
+        // law stays on its last good controller through refused designs, as in adaptive: a
+        // refusal says the new estimate is bad, not the running loop, which the performance
+        // monitor judges. A load kicks an estimate without an offset term; auto used to leave
+        // for the PD, which without integral action held the motor 2.7 rad off (an adversarial
+        // session). An order found wrong (misfit) blocks the hand-over, not a running loop: an
+        // identification's transient at 0.5 ms found it and cleared it five times in 12 s, and
+        // auto left a loop that ran as designed each time.
+        const bool running = active_ == ActiveController::adaptive && have_controller_ && !estimator_reset_;
+        const bool ready = (running || (converged_ && valid_ && !misfit_found_)) && fallback_ == MonitorVerdict::ok;
+        if (ready) estimator_reset_ = false;
         active = ready ? ActiveController::adaptive : ActiveController::pd;
         break;
       }
@@ -220,21 +227,25 @@ class Supervisor {
   /// model is wrong. Falls back to the PD until identification converges again; in auto with
   /// config.reidentify, the loop identifies again on its own meanwhile (reidentifying()). The
   /// convergence so far is history. Nothing when already fallen back. The kMaxFallbacks-th
-  /// of the performance monitor's fall-backs (invalid_model does not count) since the mode was
-  /// chosen is final (fallback_final()): the PD stays until a mode is chosen, since the
-  /// hand-backs bring back designs that fail again (a plant the model cannot describe,
+  /// fall-back since the mode was chosen, with no step answered as designed between them
+  /// (model_proven()), is final (fallback_final()): the PD stays until a mode is chosen, since
+  /// the hand-backs bring back designs that fail again (a plant the model cannot describe,
   /// backlash that the design's fast poles excite).
   void model_mismatch(MonitorVerdict why, Mode mode, const SupervisorConfig& config) {
     if (why == MonitorVerdict::ok || fallback_ != MonitorVerdict::ok) return;
     fallback_ = why;
-    // Only the monitor's findings count: a design that passed every check and still failed on
-    // the plant. An invalid model is what identifying again is for.
-    if (why != MonitorVerdict::invalid_model) ++fallbacks_;
+    ++fallbacks_;
     fallback_final_ = fallbacks_ >= kMaxFallbacks;
     reidentifying_ = mode == Mode::automatic && config.reidentify && !fallback_final_;
     converged_ = false;
     converge_count_ = 0;
     converge_good_windows_ = 0;
+  }
+
+  /// The running adaptive loop answered a step as designed (ResponseMonitor::answered_step()):
+  /// a later fall-back is a new fault, not the same model failing again, and counts from one.
+  void model_proven() {
+    if (fallback_ == MonitorVerdict::ok && active_ == ActiveController::adaptive) fallbacks_ = 0;
   }
 
   /// Auto has identified again for config.reidentify_timeout without converging: the PRBS
@@ -254,6 +265,7 @@ class Supervisor {
   /// last good controller stays.
   void reset(const Vector& theta) {
     converged_ = false;
+    estimator_reset_ = true;  // auto's running adaptive loop goes back to the PD
     sign_samples_ = 0;
     sign_contradicted_ = false;
     misfit_share_ = 0.0;
@@ -322,6 +334,7 @@ class Supervisor {
   bool reidentifying_ = false;
 
   bool converged_ = false;
+  bool estimator_reset_ = false;  ///< reset() since auto last chose adaptive: no model to keep running
   int converge_count_ = 0;
   int converge_good_windows_ = 0;
   Vector snapshot_ = Vector::Zero();

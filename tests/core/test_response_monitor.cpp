@@ -43,10 +43,13 @@ class Bench {
       const MonitorVerdict v = monitor_.check(r(t_), reading, std::clamp(output, -kLimit, kLimit),
                                               std::abs(output) > kLimit, adaptive, excited, kZeta, kWn, kBand);
       if (v != MonitorVerdict::ok && found.verdict == MonitorVerdict::ok) found = {v, t_};
+      answered_ += monitor_.answered_step();
     }
     return found;
   }
   [[nodiscard]] double t() const { return t_; }
+  /// Samples at which the monitor saw a judged step answered as designed, so far.
+  [[nodiscard]] int answered() const { return answered_; }
   [[nodiscard]] const ResponseMonitor& monitor() const { return monitor_; }
 
  private:
@@ -56,6 +59,7 @@ class Bench {
   std::mt19937 random_;
   std::normal_distribution<double> gauss_{0.0, 1.0};
   double t_ = 0.0;
+  int answered_ = 0;
 };
 
 const auto kQuiet = [](double) { return 0.0; };
@@ -208,5 +212,28 @@ TEST_CASE("the monitor judges nothing while the PRBS runs, under the PD, or with
   for (int k = 0; k < 1000; ++k) {
     REQUIRE(off.check(0.0, ringing(k * 0.01), chatter(k * 0.01), true, true, false, kZeta, kWn, 0.0) ==
             MonitorVerdict::ok);
+  }
+}
+
+TEST_CASE("a step from rest answered as designed is reported once, when it comes to rest; an overshoot never") {
+  for (double period : {0.001, 0.01, 0.1}) {
+    CAPTURE(period);
+    Bench bench(period);
+    const auto at = [](double value) { return [value](double) { return value; }; };
+    bench.run(2.0, true, at(1.0), at(1.0), kQuiet);
+    REQUIRE(bench.answered() == 0);
+    // The designed response of 1 rad: at rest within the band after about its settling time.
+    double t0 = bench.t();
+    CHECK(bench.run(6.0, true, at(2.0), [t0](double t) { return 1.0 + second_order_step(t - t0, kZeta, kWn); }, kQuiet)
+              .verdict == MonitorVerdict::ok);
+    CHECK(bench.answered() == 1);
+    // A step of twice the band is too small to be judged, and so to prove anything.
+    CHECK(bench.run(3.0, true, at(2.03), at(2.03), kQuiet).verdict == MonitorVerdict::ok);
+    CHECK(bench.answered() == 1);
+    // A step overshooting 60 % (zeta 0.16): the overshoot, and no answer however it settles.
+    t0 = bench.t();
+    CHECK(bench.run(30.0, true, at(3.03), [t0](double t) { return 2.03 + second_order_step(t - t0, 0.16, kWn); }, kQuiet)
+              .verdict == MonitorVerdict::overshoot);
+    CHECK(bench.answered() == 1);
   }
 }

@@ -270,9 +270,18 @@ TEST_CASE("supervisor: mode auto picks adaptive only when converged and valid, e
     CHECK(sup.choose(Mode::automatic, false, pd, 0.0, 0.0) == ActiveController::adaptive);
     CHECK(sup.active() == ActiveController::adaptive);
   }
-  SUBCASE("converged, then an invalid design: back to the PD, and it stays there until converged again") {
+  SUBCASE("converged, then an invalid design: a running adaptive loop keeps its last good controller") {
     Sup sup = converged_supervisor(config);
     REQUIRE(sup.choose(Mode::automatic, false, pd, 0.0, 0.0) == ActiveController::adaptive);
+    const ControllerCoefficients<2> good = sup.controller();
+    const Vector flipped = theta_of(kPlant(0), kPlant(1), -kPlant(2), -kPlant(3));
+    REQUIRE_FALSE(observe(sup, design_for(flipped), flipped, config));
+    CHECK_FALSE(sup.converged());
+    CHECK(sup.choose(Mode::automatic, false, pd, 0.0, 0.0) == ActiveController::adaptive);
+    CHECK(same(sup.controller(), good));
+  }
+  SUBCASE("an invalid design while on the PD: the hand-over waits until converged again") {
+    Sup sup = converged_supervisor(config);
     const Vector flipped = theta_of(kPlant(0), kPlant(1), -kPlant(2), -kPlant(3));
     REQUIRE_FALSE(observe(sup, design_for(flipped), flipped, config));
     CHECK(sup.choose(Mode::automatic, false, pd, 0.0, 0.0) == ActiveController::pd);
@@ -281,6 +290,12 @@ TEST_CASE("supervisor: mode auto picks adaptive only when converged and valid, e
     CHECK(sup.choose(Mode::automatic, false, pd, 0.0, 0.0) == ActiveController::pd);
     feed(sup, config, kPlant, 6);  // snapshot already kPlant: two steady windows
     CHECK(sup.choose(Mode::automatic, false, pd, 0.0, 0.0) == ActiveController::adaptive);
+  }
+  SUBCASE("a reset estimator takes a running adaptive loop back to the PD") {
+    Sup sup = converged_supervisor(config);
+    REQUIRE(sup.choose(Mode::automatic, false, pd, 0.0, 0.0) == ActiveController::adaptive);
+    sup.reset(kPlant);
+    CHECK(sup.choose(Mode::automatic, false, pd, 0.0, 0.0) == ActiveController::pd);
   }
   SUBCASE("never a design: the PD") {
     Sup sup;
@@ -498,7 +513,7 @@ TEST_CASE("supervisor: a design not robust to robust_sigmas deviations is refuse
   CHECK(std::string(to_string(DesignVerdict::not_robust)) == "not_robust");
 }
 
-TEST_CASE("supervisor: auto hands over only on an ok design; a running adaptive loop keeps its controller through not_robust") {
+TEST_CASE("supervisor: auto hands over only on an ok design; a running adaptive loop keeps its controller through refusals") {
   SupervisorConfig config = window_of(3);
   Sup sup = converged_supervisor(config);
   DigitalPd pd;
@@ -509,9 +524,12 @@ TEST_CASE("supervisor: auto hands over only on an ok design; a running adaptive 
   CHECK(sup.choose(Mode::automatic, false, pd, 0.0, 0.0) == ActiveController::adaptive);
   REQUIRE(sup.observe_design(good, kPlant, config, false, 2.0) == DesignVerdict::not_robust);
   CHECK(sup.choose(Mode::automatic, false, pd, 0.0, 0.0) == ActiveController::adaptive);  // kept
-  // Any other refusal still hands the loop to the PD.
+  // ... and through any other refusal (a confirmed wrong sign is the safety path's fault).
   REQUIRE(sup.observe_design(design_for(theta_of(-1.8, 0.8, -0.04, -0.04)), theta_of(-1.8, 0.8, -0.04, -0.04), config) ==
           DesignVerdict::wrong_gain_sign);
+  CHECK(sup.choose(Mode::automatic, false, pd, 0.0, 0.0) == ActiveController::adaptive);
+  // Once on the PD, the hand-over needs an ok design again.
+  sup.choose(Mode::pd, false, pd, 0.0, 0.0);
   CHECK(sup.choose(Mode::automatic, false, pd, 0.0, 0.0) == ActiveController::pd);
 }
 
@@ -568,6 +586,26 @@ TEST_CASE("supervisor: after a fall-back only a precise model is handed back, an
   CHECK(sup.fallback() == MonitorVerdict::overshoot);
   CHECK(sup.choose(Mode::automatic, false, pd, 0.0, 0.0) == ActiveController::pd);
   // Choosing a mode starts over.
+  sup.clear_fallback();
+  CHECK_FALSE(sup.fallback_final());
+  CHECK(sup.fallback() == MonitorVerdict::ok);
+  sup.observe_design(design, kPlant, config, false, 0.01);
+  CHECK(sup.choose(Mode::automatic, false, pd, 0.0, 0.0) == ActiveController::adaptive);
+  // A step answered as designed between two fall-backs: the second is a new fault, not final.
+  sup.model_mismatch(MonitorVerdict::overshoot, Mode::automatic, config);
+  identify(sup, config, design, 0.01, 9);
+  sup.observe_design(design, kPlant, config, false, 0.01);
+  REQUIRE(sup.choose(Mode::automatic, false, pd, 0.0, 0.0) == ActiveController::adaptive);
+  sup.model_proven();
+  sup.model_mismatch(MonitorVerdict::oscillation, Mode::automatic, config);
+  CHECK_FALSE(sup.fallback_final());
+  CHECK(sup.reidentifying());
+  // Without it, the next is final.
+  identify(sup, config, design, 0.01, 9);
+  sup.observe_design(design, kPlant, config, false, 0.01);
+  REQUIRE(sup.choose(Mode::automatic, false, pd, 0.0, 0.0) == ActiveController::adaptive);
+  sup.model_mismatch(MonitorVerdict::chatter, Mode::automatic, config);
+  CHECK(sup.fallback_final());
   sup.clear_fallback();
   CHECK_FALSE(sup.fallback_final());
   CHECK(sup.fallback() == MonitorVerdict::ok);

@@ -635,10 +635,18 @@ TEST_CASE("iv without external excitation: its freeze measures the instrument's 
     Experiment ex = shipped(name);
     ex.settings.estimator.method = EstimatorMethod::iv;
     for (auto& event : ex.events) event.command.loop.settings.estimator.method = EstimatorMethod::iv;
-    const RunSummary s = run_experiment(ex);
+    double p_after_excitation = 0.0;  // the largest P trace once the PRBS is off (t >= 30 s)
+    const RunSummary s = run_experiment(ex, [&](const Sample& sample) {
+      if (sample.t >= 30.0) p_after_excitation = std::max(p_after_excitation, sample.p_trace);
+    });
     MESSAGE(name << " with iv: final relative error " << relative_parameter_error(s.final_estimates, s.true_parameters, 2)
-                 << ", max P trace " << s.max_p_trace << ", final mode " << s.final_mode);
-    CHECK(s.max_p_trace <= 4000.0 * (1 + 1e-12));  // never above P(0)
+                 << ", max P trace " << s.max_p_trace << " (after the PRBS " << p_after_excitation << "), final mode "
+                 << s.final_mode);
+    // Never above P(0) once only noise is left. Under long-run's PRBS at 1 kHz the iv estimate
+    // goes bad, the running adaptive law keeps its last good controller, and iv's P (not bound
+    // to decrease, its instrument being the loop's own) reaches 4.4 P(0) before 30 s.
+    CHECK(p_after_excitation <= 4000.0 * (1 + 1e-12));
+    CHECK(s.max_p_trace <= 5.0 * 4000.0);
     // long-run's iv estimate is 64 % off at the end of the PRBS (its instrument's model is poor
     // at 1 kHz): most of its designs are refused (not_robust, unstable_controller) and the PD,
     // with its 16 % overshoot, may keep the loop at a step. windup-guard's is good and runs.

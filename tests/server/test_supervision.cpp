@@ -651,35 +651,56 @@ TEST_CASE("after a fall-back a model is handed back only when precise, and the s
   MESSAGE("lab-servo, observer 0.3 and 0.5, seeds 1-5: " << final_fallbacks << " of 10 ended on a final fall-back");
 }
 
-TEST_CASE("auto leaving a running adaptive loop for an invalid model identifies again (adversarial session)") {
-  // A 0.1 N m load while adaptive with identification on kicked the estimate (a1 -2.12), one
-  // design was unstable and auto went to the PD: nothing re-identified, and the PD held the
-  // motor 2.7 rad off for the rest of the run.
-  const std::string load = R"({"duration":75,"mode":"auto","pole_placement":{"zeta":0.9,"wn":4,"form":"2dof"},
-    "events":[{"t":0,"setpoint":1},{"t":2,"identification":true,"prbs":{"enabled":true}},{"t":20,"prbs":{"enabled":false}},
-    {"t":30,"plant":{"load_torque":0.1}},{"t":45,"setpoint":2},{"t":60,"setpoint":1}]})";
-  const Run r = run(load);
-  REQUIRE_FALSE(r.summary.fallbacks.empty());
-  CHECK(r.summary.fallbacks[0].reason == "invalid_model");
-  CHECK(r.summary.fallbacks[0].reidentified);
-  REQUIRE(r.summary.fallbacks[0].until);
-  CHECK(*r.summary.fallbacks[0].until < 45.0);
-  CHECK(r.samples.back().active == ActiveController::adaptive);
-  REQUIRE(r.summary.steps.size() == 3);
-  for (std::size_t i = 1; i < 3; ++i) {
-    CAPTURE(i);
-    CHECK(std::abs(r.summary.steps[i].steady_state_error) < 0.01);
-    CHECK(r.summary.steps[i].settling_time.value_or(INFINITY) < 3.0);
+TEST_CASE("a running adaptive loop in auto keeps its last good controller through refused designs (adversarial sessions)") {
+  // A 0.1 N m load while adaptive with identification on kicks the estimate (it has no offset
+  // term): its designs are refused for a while. Auto used to leave for the PD, which without
+  // integral action held the motor 2.7 rad off: for good at first, then (identifying again)
+  // until re-identification converged, or for the remaining 124 s where it never did.
+  for (const char* load :
+       {R"({"duration":75,"mode":"auto","pole_placement":{"zeta":0.9,"wn":4,"form":"2dof"},
+          "events":[{"t":0,"setpoint":1},{"t":2,"identification":true,"prbs":{"enabled":true}},{"t":20,"prbs":{"enabled":false}},
+          {"t":30,"plant":{"load_torque":0.1}},{"t":45,"setpoint":2},{"t":60,"setpoint":1}]})",
+        R"({"duration":75,"mode":"auto","pole_placement":{"zeta":0.9,"wn":4,"form":"2dof"},
+          "events":[{"t":0,"setpoint":1},{"t":1,"identification":true,"prbs":{"enabled":true}},{"t":20,"prbs":{"enabled":false}},
+          {"t":24,"plant":{"load_torque":0.1}},{"t":25,"setpoint":2},{"t":45,"setpoint":1}]})"}) {
+    CAPTURE(load);
+    const Run r = run(load);
+    int refused = 0;
+    for (const Sample& s : r.samples) refused += s.t > 24.0 && s.design != DesignVerdict::ok;
+    MESSAGE(refused << " refused designs after the load");
+    CHECK(refused > 0);
+    CHECK(r.summary.fallbacks.empty());
+    for (const Sample& s : r.samples) {
+      if (s.t > 10.0) REQUIRE(s.active == ActiveController::adaptive);
+    }
+    REQUIRE(r.summary.steps.size() == 3);
+    for (std::size_t i = 1; i < 3; ++i) {
+      CAPTURE(i);
+      CHECK(std::abs(r.summary.steps[i].steady_state_error) < 0.01);
+      CHECK(r.summary.steps[i].settling_time.value_or(INFINITY) < 3.0);
+    }
   }
-  // Two plant changes (Jm x10, then x100): an overshoot fall-back, then an invalid model. Only
-  // the monitor's fall-backs count towards the final one, so the second is identified again too.
+  // At 0.5 ms the order-2 fit's identification transient found the order wrong and cleared it
+  // again five times in 12 s; auto left the loop, which ran as designed, for the PD each time.
+  const Run fast = run(R"({"sample_time":0.0005,"duration":50,"mode":"auto","pole_placement":{"zeta":0.9,"wn":4,"form":"2dof"},
+    "events":[{"t":0,"setpoint":1},{"t":1,"identification":true,"prbs":{"enabled":true}},{"t":20,"prbs":{"enabled":false}},
+    {"t":25,"setpoint":2},{"t":35,"setpoint":0.5},{"t":45,"setpoint":1.5}]})");
+  CHECK(fast.summary.fallbacks.empty());
+  REQUIRE(fast.summary.steps.size() == 4);
+  for (std::size_t i = 1; i < 4; ++i) CHECK(fast.summary.steps[i].settling_time.value_or(INFINITY) < 1.5);
+  // Two plant changes (Jm x10, then x100) with a step answered as designed between them: two
+  // overshoot fall-backs, neither final (the second is a new fault, not the handed-back model
+  // failing again), each identified again and handed back.
   const Run twice = run(R"({"duration":110,"mode":"auto","pole_placement":{"zeta":0.9,"wn":4,"form":"2dof"},
     "events":[{"t":0,"setpoint":1},{"t":2,"identification":true,"prbs":{"enabled":true}},{"t":20,"prbs":{"enabled":false}},
     {"t":28,"plant":{"Jm":0.019}},{"t":30,"setpoint":2},{"t":45,"setpoint":1},{"t":50,"plant":{"Jm":0.19}},{"t":52,"setpoint":2},
     {"t":80,"setpoint":1},{"t":95,"setpoint":2}]})");
   REQUIRE(twice.summary.fallbacks.size() == 2);
-  CHECK(twice.summary.fallbacks[1].reason == "invalid_model");
-  CHECK(twice.summary.fallbacks[1].until);
+  for (const FallbackEpisode& episode : twice.summary.fallbacks) {
+    CHECK(episode.reason == "overshoot");
+    CHECK(episode.reidentified);
+    CHECK(episode.until);
+  }
   CHECK_FALSE(twice.samples.back().fallback_final);
   REQUIRE(twice.summary.steps.size() == 6);
   for (std::size_t i = 4; i < 6; ++i) {  // after the second hand-back, as designed: 0.1 %, 1.35 s

@@ -74,7 +74,6 @@ export class StatusPanel {
       overshoot: 'a step overshot far beyond the design',
       oscillation: 'an oscillation that does not die out',
       chatter: 'the output chattering between its limits',
-      invalid_model: 'the running model became invalid',
     };
     const designWhy = {
       not_finite: 'estimate not finite',
