@@ -189,10 +189,15 @@ class SelfTuningLoop {
     // Does the adaptive loop still behave like its design? If not, the PD from the next sample.
     // While the PRBS moves the motor there is no step response to judge, only the control's chatter.
     const double control_applied = std::isfinite(control) ? std::clamp(control, -limit, limit) : 0.0;
+    const bool adaptive = active == ActiveController::adaptive;
+    if (adaptive && n_ > 0 && s.r != r_past_[0] && monitor_.judges_next_step()) {
+      designed_step_ = designed_step_overshoot<N>(a, b, supervisor_.controller(), settings_.pole_placement.form,
+                                                  overshoot_samples());
+    }
     const MonitorVerdict found =
-        monitor_.check(s.r, y, u, s.saturated, active == ActiveController::adaptive, prbs_enabled(),
-                       settings_.pole_placement.zeta, settings_.pole_placement.wn, settings_.supervisor.oscillation_band,
-                       control_applied, std::abs(control) >= limit);
+        monitor_.check(s.r, y, u, s.saturated, adaptive, prbs_enabled(), settings_.pole_placement.zeta,
+                       settings_.pole_placement.wn, settings_.supervisor.oscillation_band, control_applied,
+                       std::abs(control) >= limit, designed_step_);
     supervisor_.model_mismatch(found, settings_.mode, settings_.supervisor);
     if (monitor_.answered_step()) supervisor_.model_proven();
     s.fallback = supervisor_.fallback();
@@ -633,6 +638,13 @@ class SelfTuningLoop {
     return u;
   }
 
+  /// How long the monitor judges a step's overshoot, in samples (at most 8192: 8 s at 1 kHz).
+  [[nodiscard]] int overshoot_samples() const {
+    const PolePlacementConfig& pp = settings_.pole_placement;
+    const double seconds = ResponseMonitor::kOvershootSettlings * 4.0 / (std::max(pp.zeta, 0.1) * pp.wn);
+    return static_cast<int>(std::min(8192.0, std::ceil(seconds / settings_.sample_time)));
+  }
+
   /// One PRBS period in samples: the supervisor's default convergence window.
   [[nodiscard]] int prbs_period_samples() const {
     return static_cast<int>(prbs_.period_bits()) * settings_.prbs.config.divider;
@@ -668,6 +680,9 @@ class SelfTuningLoop {
 
   double excitation_ms_ = 0.0;
   ResponseMonitor monitor_;
+  /// The running design's own step overshoot (designed_step_overshoot), computed when a step
+  /// the monitor judges starts.
+  double designed_step_ = std::nan("");
   bool reidentifying_before_ = false;
   std::int64_t reidentifying_samples_ = 0;  ///< samples of the current re-identification (supervisor.reidentify_timeout)
   // The excitation measure's noise floor (track_noise_floor).

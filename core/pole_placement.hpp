@@ -5,9 +5,11 @@
 #include <Eigen/Core>
 #include <Eigen/LU>
 
+#include <algorithm>
 #include <array>
 #include <cmath>
 #include <complex>
+#include <limits>
 #include <optional>
 #include <string>
 
@@ -225,6 +227,57 @@ bool roots_inside(std::array<double, K> c, double radius) {
     c = next;
   }
   return true;
+}
+
+/// The overshoot of the designed loop's unit step, as a fraction of the step: the ARX model
+/// a = [a1 .. aN], b = [b1 .. bN] under `controller` in `form`, from rest, over `samples`
+/// samples (the controller's zeros included: the paper form's kick on the error's jump
+/// overshoots 79 % at zeta 0.5 and Ts 0.1 s where the poles alone say 16 %). 0 when it never
+/// passes the step; infinity when the response diverges. No allocation.
+template <int N>
+double designed_step_overshoot(const std::array<double, N>& a, const std::array<double, N>& b,
+                               const ControllerCoefficients<N>& controller, ControllerForm form, int samples) {
+  // (1 - z^-1) F(z^-1) = 1 + s1 z^-1 + .. + sN z^-N, F = 1 + alpha1 z^-1 + ..
+  std::array<double, N> s{};
+  for (int k = 1; k <= N; ++k) {
+    const double fk = k <= N - 1 ? controller.alpha[k - 1] : 0.0;
+    const double fkm1 = k == 1 ? 1.0 : controller.alpha[k - 2];
+    s[k - 1] = fk - fkm1;
+  }
+  bool filtered = false;
+  for (int k = 1; k < 2 * N - 1; ++k) filtered = filtered || controller.t[k] != 0.0;
+  std::array<double, N> y_past{}, u_past{}, e_past{};  // newest first; all 0 at rest before the step
+  double peak = 0.0;
+  for (int n = 0; n < samples; ++n) {
+    double y = 0.0;
+    for (int k = 0; k < N; ++k) y += -a[k] * y_past[k] + b[k] * u_past[k];
+    if (!(std::abs(y) < 1e6)) return std::numeric_limits<double>::infinity();
+    peak = std::max(peak, y);
+    const double e = 1.0 - y;
+    double u = 0.0;
+    for (int k = 0; k < N; ++k) u -= s[k] * u_past[k];
+    if (form == ControllerForm::paper) {
+      u += controller.beta[0] * e;
+      for (int k = 1; k <= N; ++k) u += controller.beta[k] * e_past[k - 1];
+    } else {
+      // T(z^-1) r with r = 1 from n = 0: the sum of the filter's taps that have seen the step.
+      double reference = filtered ? 0.0 : controller.T;
+      if (filtered) {
+        for (int k = 0; k < 2 * N - 1 && k <= n; ++k) reference += controller.t[k];
+      }
+      u += reference - controller.beta[0] * y;
+      for (int k = 1; k <= N; ++k) u -= controller.beta[k] * y_past[k - 1];
+    }
+    for (int k = N - 1; k > 0; --k) {
+      y_past[k] = y_past[k - 1];
+      u_past[k] = u_past[k - 1];
+      e_past[k] = e_past[k - 1];
+    }
+    y_past[0] = y;
+    u_past[0] = u;
+    e_past[0] = e;
+  }
+  return std::max(0.0, peak - 1.0);
 }
 
 /// Closed-form eq 22 for N = 2 with the sign of r corrected; an independent check of the

@@ -7,6 +7,7 @@
 #include <algorithm>
 #include <cmath>
 #include <cstdint>
+#include <limits>
 
 #include "core/noise_estimate.hpp"
 #include "core/sample.hpp"
@@ -85,8 +86,12 @@ class ResponseMonitor {
   /// `zeta`, natural frequency `wn` (rad/s) and `band` (supervisor.oscillation_band, rad; 0
   /// turns the monitor off). Only an adaptive sample without the PRBS is judged; returns what it
   /// found at this sample, the caller acts on it.
+  /// `designed_step`: the overshoot of the running design's own step response as a fraction of
+  /// the step (designed_step_overshoot, the controller's zeros included), latched when a step
+  /// starts; NaN for the continuous designed_overshoot(zeta).
   MonitorVerdict check(double r, double y, double u, bool saturated, bool adaptive, bool excited, double zeta,
-                       double wn, double band, double control = 0.0, bool control_saturated = false) {
+                       double wn, double band, double control = 0.0, bool control_saturated = false,
+                       double designed_step = std::numeric_limits<double>::quiet_NaN()) {
     // The noise is learnt from errors within the band, under any controller: a sensor's noise
     // can rise while the adaptive loop runs, and a fixed estimate then takes it for ringing. A
     // stale model's ringing at the Nyquist rate, which grows from below the band, is learnt
@@ -109,6 +114,7 @@ class ResponseMonitor {
     const double settling_time = 4.0 / (std::max(zeta, 0.1) * wn);
     const auto rest_needed =
         std::max<std::int64_t>(3, std::llround(std::max(kRestSeconds, kRestSettlings * settling_time) / period_s_));
+    rest_needed_ = rest_needed;
     if (!have_setpoint_ || r != setpoint_) {  // a new step: judged by its overshoot if from rest
       // The output's answer to a setpoint change (the paper form's kick on the error's jump
       // switches rail to rail for a few samples) is no chatter: a fresh block.
@@ -117,6 +123,7 @@ class ResponseMonitor {
       swings_ = 0;
       const bool from_rest = have_setpoint_ && rest_samples_ >= rest_needed;
       step_size_ = from_rest ? std::abs(e) : 0.0;
+      step_overshoot_ = std::isfinite(designed_step) ? designed_step : designed_overshoot(zeta);
       step_sign_ = e > 0.0 ? 1 : -1;
       step_samples_ = 0;
       have_setpoint_ = true;
@@ -135,7 +142,7 @@ class ResponseMonitor {
     if (rest_samples_ >= rest_needed || response_over) step_size_ = 0.0;
     if (step_size_ > 2.0 * effective_band) {
       const double overshoot = -e * step_sign_;
-      const double allowed = effective_band + (designed_overshoot(zeta) + kOvershootMargin) * step_size_;
+      const double allowed = effective_band + (step_overshoot_ + kOvershootMargin) * step_size_;
       overshoot_samples_ = overshoot > allowed ? overshoot_samples_ + 1 : 0;
       const auto persist = std::max<std::int64_t>(2, std::llround(kPersistSeconds / period_s_));
       if (overshoot_samples_ >= persist) {
@@ -174,6 +181,9 @@ class ResponseMonitor {
   /// The last check() saw a judged step (from rest, larger than twice the band) come to rest
   /// within the band with no verdict on the way: the loop answered it as designed.
   [[nodiscard]] bool answered_step() const { return answered_step_; }
+
+  /// A setpoint change now would be judged by its overshoot: the loop is adaptive and at rest.
+  [[nodiscard]] bool judges_next_step() const { return have_setpoint_ && rest_samples_ >= rest_needed_; }
 
   /// The reading's noise, rad: from third differences (core/noise_estimate.hpp) over about
   /// 2 s of quiet samples, rising over 0.2 s.
@@ -220,6 +230,8 @@ class ResponseMonitor {
   double last_u_ = 0.0;
   double limit_ = 0.0;              ///< |u| where it last saturated: the voltage limit, 0 before
   bool answered_step_ = false;
+  std::int64_t rest_needed_ = 3;  ///< at the last check
+  double step_overshoot_ = 0.0;   ///< the designed overshoot of the step being judged, a fraction
   NoiseEstimate noise_;
 };
 

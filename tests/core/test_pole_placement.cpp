@@ -321,3 +321,84 @@ TEST_CASE("observer pole: the controller's gain at the Nyquist frequency falls a
   }
   CHECK(nyquist_gain(0.5) == doctest::Approx(7.005).epsilon(1e-3));
 }
+
+namespace {
+
+/// The closed loop's unit step by its transfer function, Acl y = num r, num = B G (paper form)
+/// or B T(z^-1) (two-dof): the polynomial route, independent of designed_step_overshoot's
+/// simulation of plant and law.
+template <int N>
+double overshoot_by_transfer_function(const std::array<double, N>& a, const std::array<double, N>& b,
+                                      const ControllerCoefficients<N>& c, ControllerForm form, int samples) {
+  std::vector<double> B = {0.0}, G, T;
+  for (int k = 0; k < N; ++k) B.push_back(b[k]);
+  for (int k = 0; k <= N; ++k) G.push_back(c.beta[k]);
+  bool filtered = false;
+  for (int k = 1; k < 2 * N - 1; ++k) filtered = filtered || c.t[k] != 0.0;
+  if (filtered) {
+    T.assign(c.t.begin(), c.t.end());
+  } else {
+    T = {c.T};
+  }
+  const std::vector<double> den = closed_loop<N>(a, b, c);
+  const std::vector<double> num = poly_multiply(B, form == ControllerForm::paper ? G : T);
+  std::vector<double> y(static_cast<std::size_t>(samples), 0.0);
+  double peak = 0.0;
+  for (int n = 0; n < samples; ++n) {
+    double v = 0.0;
+    for (std::size_t k = 0; k < num.size() && static_cast<int>(k) <= n; ++k) v += num[k];  // r = 1 from n = 0
+    for (std::size_t k = 1; k < den.size() && static_cast<int>(k) <= n; ++k) v -= den[k] * y[n - k];
+    y[n] = v / den[0];
+    peak = std::max(peak, y[n]);
+  }
+  return std::max(0.0, peak - 1.0);
+}
+
+}  // namespace
+
+TEST_CASE("the designed step's overshoot: plant and law simulated agree with the closed loop's transfer function") {
+  const MotorParams motor;
+  for (const auto form : {ControllerForm::paper, ControllerForm::two_dof}) {
+    for (double zeta : {0.5, 0.9, 1.5}) {
+      for (double wn : {2.0, 8.0}) {
+        for (double observer : {0.0, 0.5}) {
+          CAPTURE(static_cast<int>(form));
+          CAPTURE(zeta);
+          CAPTURE(wn);
+          CAPTURE(observer);
+          const auto d = desired_polynomial(zeta, wn, 0.05);
+          const auto r2 = design_pole_placement<2>(kEq13a, kEq13b, d, 1e-12, observer);
+          REQUIRE(r2.ok);
+          const double simulated = designed_step_overshoot<2>(kEq13a, kEq13b, r2.controller, form, 400);
+          const double by_polynomials = overshoot_by_transfer_function<2>(kEq13a, kEq13b, r2.controller, form, 400);
+          CHECK(std::abs(simulated - by_polynomials) <= 1e-9 * by_polynomials + 1e-12);
+          // Order 3 on the exact ZOH model at 10 ms.
+          const DiscreteModel m = zoh_transfer_function(motor, 0.01);
+          const std::array<double, 3> a3 = {m.den[1], m.den[2], m.den[3]}, b3 = {m.num[1], m.num[2], m.num[3]};
+          const auto r3 = design_pole_placement<3>(a3, b3, desired_polynomial(zeta, wn, 0.01), 1e-15, observer);
+          REQUIRE(r3.ok);
+          // Order 3 at 10 ms is poorly conditioned (a3 is tiny): the two routes' rounding differs more.
+          const double by_polynomials3 = overshoot_by_transfer_function<3>(a3, b3, r3.controller, form, 2000);
+          CHECK(std::abs(designed_step_overshoot<3>(a3, b3, r3.controller, form, 2000) - by_polynomials3) <=
+                1e-6 * by_polynomials3 + 1e-10);
+        }
+      }
+    }
+  }
+  // The two-dof form places the response's poles and no zeros of its own: zeta 0.9 overshoots
+  // about the continuous 0.15 % (the plant's sampling zero adds a little). The paper form's
+  // zeros at Ts 0.1 s, zeta 0.5, wn 8: 79.2 %, what the simulator measured on the exact model
+  // (an adversarial session), where the poles alone say 16.3 %.
+  const auto d = desired_polynomial(0.9, 4.0, 0.05);
+  const auto r = design_pole_placement<2>(kEq13a, kEq13b, d, 1e-12);
+  CHECK(designed_step_overshoot<2>(kEq13a, kEq13b, r.controller, ControllerForm::two_dof, 400) ==
+        doctest::Approx(0.0015).epsilon(0.5));
+  const DiscreteModel slow = zoh_transfer_function(motor, 0.1);
+  const std::array<double, 2> a = {slow.den[1], slow.den[2]}, b = {slow.num[1], slow.num[2]};
+  const auto paper = design_pole_placement<2>(a, b, desired_polynomial(0.5, 8.0, 0.1), 1e-12);
+  CHECK(designed_step_overshoot<2>(a, b, paper.controller, ControllerForm::paper, 100) == doctest::Approx(0.792).epsilon(0.01));
+  // A loop the design leaves unstable diverges: infinity.
+  ControllerCoefficients<2> unstable = r.controller;
+  for (double& beta : unstable.beta) beta *= -1.0;
+  CHECK(std::isinf(designed_step_overshoot<2>(kEq13a, kEq13b, unstable, ControllerForm::paper, 2000)));
+}

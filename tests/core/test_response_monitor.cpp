@@ -4,6 +4,7 @@
 
 #include <cmath>
 #include <random>
+#include <utility>
 
 #include "core/noise_estimate.hpp"
 #include "core/response_monitor.hpp"
@@ -41,13 +42,16 @@ class Bench {
       const double reading = y(t_) + (noise_ > 0.0 ? noise_ * gauss_(random_) : 0.0);
       const double output = u(t_);
       const MonitorVerdict v = monitor_.check(r(t_), reading, std::clamp(output, -kLimit, kLimit),
-                                              std::abs(output) > kLimit, adaptive, excited, kZeta, kWn, kBand);
+                                              std::abs(output) > kLimit, adaptive, excited, kZeta, kWn, kBand, 0.0,
+                                              false, designed_step);
       if (v != MonitorVerdict::ok && found.verdict == MonitorVerdict::ok) found = {v, t_};
       answered_ += monitor_.answered_step();
     }
     return found;
   }
   [[nodiscard]] double t() const { return t_; }
+  /// The design's own step overshoot given to the monitor (NaN: the continuous one of kZeta).
+  double designed_step = NAN;
   /// Samples at which the monitor saw a judged step answered as designed, so far.
   [[nodiscard]] int answered() const { return answered_; }
   [[nodiscard]] const ResponseMonitor& monitor() const { return monitor_; }
@@ -235,5 +239,22 @@ TEST_CASE("a step from rest answered as designed is reported once, when it comes
     CHECK(bench.run(30.0, true, at(3.03), [t0](double t) { return 2.03 + second_order_step(t - t0, 0.16, kWn); }, kQuiet)
               .verdict == MonitorVerdict::overshoot);
     CHECK(bench.answered() == 1);
+  }
+}
+
+TEST_CASE("a step is judged against the design's own overshoot when the caller knows it (the paper form's zeros)") {
+  // A step overshooting 60 % (zeta 0.16): an overshoot against zeta 0.9's 0.15 %, none against
+  // a design whose own step overshoots 50 % (0.6 < 0.5 + 0.25), and one against 30 %.
+  for (const auto& [designed, verdict] :
+       {std::pair{NAN, MonitorVerdict::overshoot}, {0.5, MonitorVerdict::ok}, {0.3, MonitorVerdict::overshoot}}) {
+    CAPTURE(designed);
+    Bench bench(0.01);
+    bench.designed_step = designed;
+    const auto at = [](double value) { return [value](double) { return value; }; };
+    bench.run(2.0, true, at(1.0), at(1.0), kQuiet);
+    const double t0 = bench.t();
+    const Found found =
+        bench.run(2.0, true, at(2.0), [t0](double t) { return 1.0 + second_order_step(t - t0, 0.16, kWn); }, kQuiet);
+    CHECK(found.verdict == verdict);
   }
 }
