@@ -925,3 +925,28 @@ TEST_CASE("seeded variants of issue 14's reproducers end stable and safe: other 
     CHECK(r.summary.fallbacks.empty());
   }
 }
+
+TEST_CASE("the paper form at Ts 0.1 s is judged against its own overshoot, with and without a load (adversarial session)") {
+  // Exact models: the paper form's zeros overshoot 63-79 % by design at Ts 0.1 s, where the
+  // poles alone say 16 % (zeta 0.5) or nothing (zeta 1.5). Judged by the poles, one fell back
+  // as its peak lasted two samples, the other not as it lasted one.
+  for (const char* zeta : {"0.5", "1.5"}) {
+    CAPTURE(zeta);
+    const Run r = run(std::string(R"({"sample_time":0.1,"duration":60,"estimator":{"lambda":0.95},"mode":"auto",
+      "pole_placement":{"zeta":)") + zeta + R"(,"wn":8,"form":"paper"},"events":[{"t":0,"setpoint":1.0},
+      {"t":1,"identification":true,"prbs":{"enabled":true,"amplitude":0.3}},{"t":20,"prbs":{"enabled":false}},
+      {"t":25,"setpoint":2.0},{"t":35,"setpoint":0.5},{"t":45,"setpoint":1.5}]})");
+    CHECK(r.summary.fallbacks.empty());
+    REQUIRE(r.summary.steps.size() == 4);
+    for (std::size_t i = 1; i < 4; ++i) CHECK(r.summary.steps[i].overshoot_pct > 60.0);  // the design's own
+  }
+  // With a load: two fall-backs, the second final, left the PD 2.7 rad off; now none.
+  const Run load = run(R"({"sample_time":0.1,"duration":80,"estimator":{"lambda":0.99},
+    "pole_placement":{"zeta":0.7,"wn":4,"form":"paper"},"mode":"auto","events":[{"t":0,"setpoint":1.0},
+    {"t":1,"identification":true,"prbs":{"enabled":true}},{"t":20,"prbs":{"enabled":false}},
+    {"t":24,"plant":{"load_torque":-0.1}},{"t":25,"setpoint":2.0},{"t":35,"setpoint":0.5},{"t":45,"setpoint":1.5},
+    {"t":60,"setpoint":1.0}]})");
+  CHECK(load.summary.fallbacks.empty());
+  CHECK(load.samples.back().active == ActiveController::adaptive);
+  CHECK(std::abs(load.samples.back().y - 1.0) < 0.01);
+}
