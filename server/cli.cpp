@@ -22,6 +22,7 @@
 #include "core/motor.hpp"
 #include "core/polynomial.hpp"
 #include "core/pole_placement.hpp"
+#include "core/supervisor.hpp"
 #include "server/csv_log.hpp"
 #include "server/external_plant_settings.hpp"
 #include "server/experiment.hpp"
@@ -107,7 +108,20 @@ json design_json(const std::vector<double>& model, const std::array<double, 2>& 
   out["ok"] = r.ok;
   out["closed_loop_poles"] = nullptr;
   out["nyquist_gain"] = nullptr;
+  out["controller_poles"] = nullptr;
+  out["controller_stable"] = nullptr;
   if (!r.ok) return out;  // no controller: nothing to put in a loop
+  // The controller's own poles other than its integrator, the roots of F: the supervisor
+  // refuses a design with one outside kMaxControllerPole (unstable_controller).
+  std::vector<double> f_poly = {1.0};
+  for (int k = 0; k < N - 1; ++k) f_poly.push_back(r.controller.alpha[k]);
+  out["controller_poles"] = json::array();
+  bool stable = true;
+  for (const auto& p : poly_roots_z(f_poly)) {
+    out["controller_poles"].push_back(complex_pair(p));
+    stable = stable && std::abs(p) < Supervisor<N>::kMaxControllerPole;
+  }
+  out["controller_stable"] = stable;
   // The closed loop actually obtained: roots of A (1 - z^-1) F + B G.
   std::vector<double> A = {1.0}, B = {0.0}, F = {1.0}, G;
   for (int k = 0; k < N; ++k) {
@@ -159,6 +173,13 @@ int run_design(const std::string& model_text, double zeta, double wn, double Ts,
     std::cout.flush();  // the design first, then why it is no good
     std::cerr << "selftune design: the model is ill-conditioned for pole placement (rcond "
               << out["rcond"].get<double>() << "): a pole-zero cancellation or b = 0\n";
+    return kExitBadInput;
+  }
+  if (!out["controller_stable"].get<bool>()) {
+    std::cout.flush();
+    std::cerr << "selftune design: the controller has a pole outside |z| = " << Supervisor<2>::kMaxControllerPole
+              << " (controller_poles): the supervisor refuses it as unstable_controller. A near pole-zero"
+                 " cancellation in the model (an order too high) gives one\n";
     return kExitBadInput;
   }
   return kExitOk;

@@ -181,6 +181,22 @@ TEST_CASE("bad arguments and experiments: a message naming the field, exit statu
     CHECK(design["closed_loop_poles"].is_null());
     CHECK(design["nyquist_gain"].is_null());
   }
+  // An order-3 fit of the order-2 paper motor: the true model times a near-common pole-zero
+  // pair at -0.654 (an adversarial session). The solve is fine; the controller has a pole at
+  // 918, which the supervisor refuses, and design says so instead of ok.
+  const Result cancelled =
+      selftune("design --json --model -1.151713,-0.375129,0.526842,0.0447535,0.0723016,0.0281475 --zeta 0.9 --wn 4");
+  CHECK(cancelled.status == 2);
+  CHECK(cancelled.out.find("unstable_controller") != std::string::npos);
+  {
+    const auto open = cancelled.out.find('{');
+    const json design = json::parse(cancelled.out.substr(open, cancelled.out.rfind('}') + 1 - open));
+    CHECK(design["ok"] == true);
+    CHECK(design["controller_stable"] == false);
+    double largest = 0.0;
+    for (const auto& p : design["controller_poles"]) largest = std::max(largest, std::hypot(p[0].get<double>(), p[1].get<double>()));
+    CHECK(largest > 100.0);
+  }
   expect_2(selftune("design --model -1.8,0.8,0.04,0.04 --zeta -1"), "zeta");
   expect_2(selftune("design --model -1.8,0.8,0.04,0.04 --wn 1000"), "wn");
   expect_2(selftune("design --model -1.8,0.8,0.04,0.04 --Ts nan"), "Ts");
