@@ -49,7 +49,7 @@ class SelfTuningLoop {
   /// Updates between evaluations of a design's robustness, and the move of the estimate that
   /// asks for one sooner (design_robustness).
   static constexpr int kRobustnessEvery = 8;
-  static constexpr double kRobustnessMove = 1e-3;
+  static constexpr double kRobustnessMove = 1e-2;
 
   /// `settings` must have passed validate() and have estimator.order == N.
   explicit SelfTuningLoop(const LoopSettings& settings) : settings_(settings), monitor_(settings.sample_time) {
@@ -139,7 +139,7 @@ class SelfTuningLoop {
                                       settings_.sample_time);
     const DesignResult<N> design =
         design_pole_placement<N>(a, b, d, settings_.pole_placement.min_rcond, settings_.pole_placement.observer_pole);
-    s.robustness = design_robustness(design);
+    s.robustness = design_robustness(design, !identify || supervisor_.converged());
     s.design = supervisor_.observe_design(design, erls_.theta(), settings_.supervisor, identify, s.robustness);
     s.estimate_valid = s.design == DesignVerdict::ok;
     s.plant_sign_contradicted = supervisor_.plant_sign_contradicted();
@@ -148,7 +148,14 @@ class SelfTuningLoop {
     s.converged = supervisor_.converged();
 
     // Supervisor: the controller for this sample, bumpless hand-overs to the PD.
+    const ActiveController before = supervisor_.active();
     const ActiveController active = supervisor_.choose(settings_.mode, hold_off, pd_, u_c_past_[0], err_past_[0]);
+    // Auto left a running adaptive loop because the estimate refused every design for a
+    // window: the model is wrong, as when the monitor finds it so; auto identifies again.
+    if (settings_.mode == Mode::automatic && !hold_off && before == ActiveController::adaptive &&
+        active == ActiveController::pd && supervisor_.model_invalid()) {
+      supervisor_.model_mismatch(MonitorVerdict::invalid_model, settings_.mode, settings_.supervisor);
+    }
     s.active = active;
 
     // Control law on the error (eq 14 or eq 15) or in the two-degree-of-freedom form.
@@ -177,6 +184,7 @@ class SelfTuningLoop {
     double u = control + prbs;
     if (!std::isfinite(u)) u = 0.0;  // never let a NaN reach the motor
     s.saturated = std::abs(u) > limit;
+    supervisor_.observe_output(s.saturated);
     u = std::clamp(u, -limit, limit);
     // Anti-windup: the controller's recursion continues from what it could actually apply.
     const double u_c_held = std::isfinite(u_c) ? std::clamp(u_c, -limit, limit) : 0.0;
@@ -413,7 +421,10 @@ class SelfTuningLoop {
   /// costs about a microsecond (a sample without it, a fifth of that); one that a plant change
   /// sets moving is judged every update (an adversarial session: a load kicked the estimate and
   /// the designs of the next 0.4 s, judged by the value from before, were adopted and chattered).
-  double design_robustness(const DesignResult<N>& design) {
+  /// Only where a design can be adopted (`adoptable`: identification off, or converged): an
+  /// estimate on its way is adopted by nothing, and judging it every update made the step of a
+  /// loop that identifies all the time five times dearer (bench full_step_order2).
+  double design_robustness(const DesignResult<N>& design, bool adoptable) {
     const int updates = erls_.spread_updates();
     if (!design.ok || updates < kSpreadUpdates) {
       robustness_known_ = false;
@@ -423,8 +434,8 @@ class SelfTuningLoop {
     const double a_scale = theta.template head<N>().cwiseAbs().maxCoeff();
     const double b_scale = theta.template tail<N>().cwiseAbs().maxCoeff();
     const Vector moved = (theta - robustness_theta_).cwiseAbs();
-    const bool moving = !(moved.template head<N>().maxCoeff() <= kRobustnessMove * a_scale &&
-                          moved.template tail<N>().maxCoeff() <= kRobustnessMove * b_scale);
+    const bool moving = adoptable && !(moved.template head<N>().maxCoeff() <= kRobustnessMove * a_scale &&
+                                       moved.template tail<N>().maxCoeff() <= kRobustnessMove * b_scale);
     if (!robustness_known_ || moving || updates < robustness_updates_ || updates - robustness_updates_ >= kRobustnessEvery) {
       robustness_ = robustness_ratio<N>(design.controller, theta, erls_.theta_covariance(), 1.0, robustness_grid_);
       robustness_updates_ = updates;

@@ -41,6 +41,10 @@ enum class MonitorVerdict : std::uint8_t {
   overshoot,    ///< a step overshot far beyond the designed overshoot
   oscillation,  ///< the error oscillates without dying out
   chatter,      ///< the output switches between its limits every few samples
+  /// In auto, every design for a convergence window was refused for anything but its
+  /// robustness while the adaptive law ran: the estimate says the plant changed. The PD took
+  /// over, and auto identifies again as after the others.
+  invalid_model,
 };
 
 const char* to_string(MonitorVerdict verdict);

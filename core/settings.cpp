@@ -65,6 +65,7 @@ const char* to_string(MonitorVerdict verdict) {
     case MonitorVerdict::overshoot: return "overshoot";
     case MonitorVerdict::oscillation: return "oscillation";
     case MonitorVerdict::chatter: return "chatter";
+    case MonitorVerdict::invalid_model: return "invalid_model";
   }
   return "?";
 }

@@ -43,6 +43,8 @@ class Supervisor {
   /// Convergence by uncertainty: a window counts as steady, however much the estimate moved,
   /// when the design is robust to twice supervisor.robust_sigmas deviations of it.
   static constexpr double kRobustSteady = 0.5;
+  /// The share of a run of refused designs at the voltage limit that makes it model_invalid().
+  static constexpr double kInvalidSaturatedShare = 0.1;
 
   /// Judges this sample's design from the estimate theta = [a1 .. aN, b1 .. bN] in the order of
   /// DesignVerdict: ok when theta and the design are finite, rcond >= min_rcond, the DC gain B(1)
@@ -61,6 +63,8 @@ class Supervisor {
     verdict_ = judge(design, theta, config, robustness);
     valid_ = verdict_ == DesignVerdict::ok;
     window_designs_ok_ = window_designs_ok_ && valid_;
+    invalid_run_ = valid_ || verdict_ == DesignVerdict::not_robust ? 0 : invalid_run_ + 1;
+    if (invalid_run_ == 0) invalid_saturated_ = 0;
     sign_contradicted_ =
         sign_samples_ > 0 && sign_samples_ >= sign_samples_needed_ && sign_gain_ * config.gain_sign < 0.0;
     // While the order is found wrong (suggested_order) no design of it is adopted: a fit that
@@ -95,6 +99,7 @@ class Supervisor {
     sign_samples_ = contradicts ? sign_samples_ + 1 : 0;
     sign_gain_ = gain;
     sign_samples_needed_ = 2 * (config.converge_window > 0 ? config.converge_window : default_window);
+    invalid_window_ = sign_samples_needed_ / 2;
     // The design of the sample before this update: a stable controller (accepted, or refused
     // only for the uncertainty) or an unstable one? Other refusals (ill-conditioned, gain sign)
     // say nothing about the order.
@@ -118,6 +123,21 @@ class Supervisor {
   /// to kMisfitCleared, the estimator is reset or identification is switched on again
   /// (restart_identification): a few later updates that happen to find a stable controller do
   /// not make the fit right.
+  /// Each sample's output after choose(): whether it reached the voltage limit.
+  void observe_output(bool saturated) { invalid_saturated_ += invalid_run_ > 0 && saturated; }
+
+  /// Every design for a convergence window (of samples) was refused for anything but its
+  /// robustness, and the output reached its limit on kInvalidSaturatedShare of those samples:
+  /// the estimate says the plant changed and the running loop struggles with it (an
+  /// adversarial session: La 0.56 mH -> 0.2 H under the PRBS refused 588 of the next 601
+  /// designs, and the old controller, kept, cycled rail to rail +-1.5 rad, at the limit on 269
+  /// samples). A load's kick refuses designs for a while too (a 0.1 N m load for 10 s), but the
+  /// loop holds it without saturating, as at 0.5 ms an identification's transient.
+  [[nodiscard]] bool model_invalid() const {
+    return invalid_window_ > 0 && invalid_run_ >= invalid_window_ &&
+           static_cast<double>(invalid_saturated_) >= kInvalidSaturatedShare * static_cast<double>(invalid_run_);
+  }
+
   [[nodiscard]] int suggested_order() const { return N == 2 && misfit_found_ ? 3 : 0; }
 
   /// Identification was switched on: the order suggestion is for this run's evidence.
@@ -207,7 +227,8 @@ class Supervisor {
         // session). An order found wrong (misfit) blocks the hand-over, not a running loop: an
         // identification's transient at 0.5 ms found it and cleared it five times in 12 s, and
         // auto left a loop that ran as designed each time.
-        const bool running = active_ == ActiveController::adaptive && have_controller_ && !estimator_reset_;
+        const bool running =
+            active_ == ActiveController::adaptive && have_controller_ && !estimator_reset_ && !model_invalid();
         const bool ready = (running || (converged_ && valid_ && !misfit_found_)) && fallback_ == MonitorVerdict::ok;
         if (ready) estimator_reset_ = false;
         active = ready ? ActiveController::adaptive : ActiveController::pd;
@@ -227,14 +248,16 @@ class Supervisor {
   /// model is wrong. Falls back to the PD until identification converges again; in auto with
   /// config.reidentify, the loop identifies again on its own meanwhile (reidentifying()). The
   /// convergence so far is history. Nothing when already fallen back. The kMaxFallbacks-th
-  /// fall-back since the mode was chosen, with no step answered as designed between them
+  /// fall-back of the monitor (invalid_model does not count) since the mode was chosen, with
+  /// no step answered as designed between them
   /// (model_proven()), is final (fallback_final()): the PD stays until a mode is chosen, since
   /// the hand-backs bring back designs that fail again (a plant the model cannot describe,
   /// backlash that the design's fast poles excite).
   void model_mismatch(MonitorVerdict why, Mode mode, const SupervisorConfig& config) {
     if (why == MonitorVerdict::ok || fallback_ != MonitorVerdict::ok) return;
     fallback_ = why;
-    ++fallbacks_;
+    // An invalid model is what identifying again is for, not a design that failed on the plant.
+    if (why != MonitorVerdict::invalid_model) ++fallbacks_;
     fallback_final_ = fallbacks_ >= kMaxFallbacks;
     reidentifying_ = mode == Mode::automatic && config.reidentify && !fallback_final_;
     converged_ = false;
@@ -335,6 +358,9 @@ class Supervisor {
 
   bool converged_ = false;
   bool estimator_reset_ = false;  ///< reset() since auto last chose adaptive: no model to keep running
+  int invalid_run_ = 0;     ///< consecutive designs refused for anything but not_robust
+  int invalid_window_ = 0;  ///< the convergence window, samples, as of the last update
+  int invalid_saturated_ = 0;  ///< samples of the current invalid run whose output saturated
   int converge_count_ = 0;
   int converge_good_windows_ = 0;
   Vector snapshot_ = Vector::Zero();

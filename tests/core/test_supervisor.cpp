@@ -280,6 +280,26 @@ TEST_CASE("supervisor: mode auto picks adaptive only when converged and valid, e
     CHECK(sup.choose(Mode::automatic, false, pd, 0.0, 0.0) == ActiveController::adaptive);
     CHECK(same(sup.controller(), good));
   }
+  SUBCASE("refused for a whole window while the output saturates: the PD (model_invalid)") {
+    for (const bool saturating : {false, true}) {
+      CAPTURE(saturating);
+      Sup sup = converged_supervisor(config);
+      // One update sets the window: 3 samples here.
+      sup.observe_update(kPlant, Vector::Zero(), config, 1000, 0.0);
+      REQUIRE(sup.choose(Mode::automatic, false, pd, 0.0, 0.0) == ActiveController::adaptive);
+      const Vector flipped = theta_of(kPlant(0), kPlant(1), -kPlant(2), -kPlant(3));
+      for (int i = 0; i < 5; ++i) {
+        observe(sup, design_for(flipped), flipped, config);
+        sup.choose(Mode::automatic, false, pd, 0.0, 0.0);
+        sup.observe_output(saturating);
+      }
+      CHECK(sup.model_invalid() == saturating);
+      CHECK(sup.active() == (saturating ? ActiveController::pd : ActiveController::adaptive));
+      // A design that is not refused (or only as not_robust) ends the run.
+      observe(sup, design_for(kPlant), kPlant, config);
+      CHECK_FALSE(sup.model_invalid());
+    }
+  }
   SUBCASE("an invalid design while on the PD: the hand-over waits until converged again") {
     Sup sup = converged_supervisor(config);
     const Vector flipped = theta_of(kPlant(0), kPlant(1), -kPlant(2), -kPlant(3));

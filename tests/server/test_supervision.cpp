@@ -651,7 +651,7 @@ TEST_CASE("after a fall-back a model is handed back only when precise, and the s
   MESSAGE("lab-servo, observer 0.3 and 0.5, seeds 1-5: " << final_fallbacks << " of 10 ended on a final fall-back");
 }
 
-TEST_CASE("a running adaptive loop in auto keeps its last good controller through refused designs (adversarial sessions)") {
+TEST_CASE("a running adaptive loop in auto keeps its last good controller through refused designs, unless they persist as it struggles (adversarial sessions)") {
   // A 0.1 N m load while adaptive with identification on kicks the estimate (it has no offset
   // term): its designs are refused for a while. Auto used to leave for the PD, which without
   // integral action held the motor 2.7 rad off: for good at first, then (identifying again)
@@ -680,6 +680,22 @@ TEST_CASE("a running adaptive loop in auto keeps its last good controller throug
       CHECK(r.summary.steps[i].settling_time.value_or(INFINITY) < 3.0);
     }
   }
+  // ... but not through a plant that changed: La 0.56 mH -> 0.2 H under the PRBS refused 588 of
+  // the next 601 designs, and the old controller, kept, cycled rail to rail +-1.5 rad for 30 s
+  // (an adversarial session). Refused for a window while the output saturates: invalid_model,
+  // the PD, identifying on.
+  const Run changed = run(R"({"duration":60,"pole_placement":{"zeta":0.9,"wn":4.0,"form":"2dof"},"mode":"auto",
+    "events":[{"t":0,"setpoint":1.0},{"t":5,"identification":true,"prbs":{"enabled":true}},{"t":30,"plant":{"La":0.2}}]})");
+  REQUIRE_FALSE(changed.summary.fallbacks.empty());
+  CHECK(changed.summary.fallbacks[0].reason == "invalid_model");
+  CHECK(changed.summary.fallbacks[0].t < 34.0);
+  int at_limit = 0;
+  for (const Sample& s : changed.samples) at_limit += s.t > 30.0 && s.saturated;
+  MESSAGE("La -> 0.2 H: invalid_model at " << changed.summary.fallbacks[0].t << " s, " << at_limit << " samples at the limit");
+  CHECK(at_limit < 20);
+  double worst = 0.0;  // the PD under the PRBS, which identification keeps on: 0.26 rad at most
+  for (const Sample& s : changed.samples) worst = std::max(worst, s.t > 35.0 ? std::abs(s.r - s.y) : 0.0);
+  CHECK(worst < 0.4);
   // At 0.5 ms the order-2 fit's identification transient found the order wrong and cleared it
   // again five times in 12 s; auto left the loop, which ran as designed, for the PD each time.
   const Run fast = run(R"({"sample_time":0.0005,"duration":50,"mode":"auto","pole_placement":{"zeta":0.9,"wn":4,"form":"2dof"},

@@ -74,6 +74,7 @@ export class StatusPanel {
       overshoot: 'a step overshot far beyond the design',
       oscillation: 'an oscillation that does not die out',
       chatter: 'the output chattering between its limits',
+      invalid_model: 'every design refused for a convergence window',
     };
     const designWhy = {
       not_finite: 'estimate not finite',
