@@ -116,6 +116,11 @@ describe('dashboard', { timeout: 120000 }, () => {
         .every((u) => Math.abs(u.scales.x.min - x[0]) < 1e-9 && Math.abs(u.scales.x.max - x[1]) < 1e-9), zoomed.x));
       // The legend shows the values under the cursor.
       await page.mouse.move(box.x + box.width * 0.5, y);
+      // uPlot moves its cursor on the next animation frame: later on a loaded machine.
+      await waitFor('a cursor index', () => page.evaluate(() => {
+        const i = window.selftune.plots.position.cursor.idx;
+        return i !== null && i !== undefined && i >= 0;
+      }));
       const legend = await page.evaluate(() => {
         const u = window.selftune.plots.position;
         const i = u.cursor.idx;
