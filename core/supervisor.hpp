@@ -114,15 +114,6 @@ class Supervisor {
     }
   }
 
-  /// The order to identify instead, or 0: at order 2, when the designs of the updates were
-  /// refused as unstable_controller on kMisfitShare of those with a controller judged (ok,
-  /// not_robust or unstable_controller; an average over about the last kMisfitWindows
-  /// convergence windows of them). An order-2 fit of a motor with a visible electrical pole (La
-  /// at fast sampling) puts the controller's own root outside the unit circle on nearly every
-  /// update; order 3 describes it and designs a stable controller. Holds until the share falls
-  /// to kMisfitCleared, the estimator is reset or identification is switched on again
-  /// (restart_identification): a few later updates that happen to find a stable controller do
-  /// not make the fit right.
   /// Each sample's output after choose(): whether it reached the voltage limit.
   void observe_output(bool saturated) { invalid_saturated_ += invalid_run_ > 0 && saturated; }
 
@@ -138,6 +129,15 @@ class Supervisor {
            static_cast<double>(invalid_saturated_) >= kInvalidSaturatedShare * static_cast<double>(invalid_run_);
   }
 
+  /// The order to identify instead, or 0: at order 2, when the designs of the updates were
+  /// refused as unstable_controller on kMisfitShare of those with a controller judged (ok,
+  /// not_robust or unstable_controller; an average over about the last kMisfitWindows
+  /// convergence windows of them). An order-2 fit of a motor with a visible electrical pole (La
+  /// at fast sampling) puts the controller's own root outside the unit circle on nearly every
+  /// update; order 3 describes it and designs a stable controller. Holds until the share falls
+  /// to kMisfitCleared, the estimator is reset or identification is switched on again
+  /// (restart_identification): a few later updates that happen to find a stable controller do
+  /// not make the fit right.
   [[nodiscard]] int suggested_order() const { return N == 2 && misfit_found_ ? 3 : 0; }
 
   /// Identification was switched on: the order suggestion is for this run's evidence.
@@ -248,11 +248,10 @@ class Supervisor {
   /// model is wrong. Falls back to the PD until identification converges again; in auto with
   /// config.reidentify, the loop identifies again on its own meanwhile (reidentifying()). The
   /// convergence so far is history. Nothing when already fallen back. The kMaxFallbacks-th
-  /// fall-back of the monitor (invalid_model does not count) since the mode was chosen, with
-  /// no step answered as designed between them
-  /// (model_proven()), is final (fallback_final()): the PD stays until a mode is chosen, since
-  /// the hand-backs bring back designs that fail again (a plant the model cannot describe,
-  /// backlash that the design's fast poles excite).
+  /// fall-back of the monitor (invalid_model does not count) since the mode was chosen, with no
+  /// step answered as designed between them (model_proven()), is final (fallback_final()): the
+  /// PD stays until a mode is chosen, since the hand-backs bring back designs that fail again
+  /// (a plant the model cannot describe, backlash that the design's fast poles excite).
   void model_mismatch(MonitorVerdict why, Mode mode, const SupervisorConfig& config) {
     if (why == MonitorVerdict::ok || fallback_ != MonitorVerdict::ok) return;
     fallback_ = why;
