@@ -115,8 +115,15 @@ describe('dashboard', { timeout: 120000 }, () => {
       await waitFor('all plots zoomed', () => page.evaluate((x) => Object.values(window.selftune.plots)
         .every((u) => Math.abs(u.scales.x.min - x[0]) < 1e-9 && Math.abs(u.scales.x.max - x[1]) < 1e-9), zoomed.x));
       // The legend shows the values under the cursor.
-      await page.mouse.move(box.x + box.width * 0.5, y);
-      // uPlot moves its cursor on the next animation frame: later on a loaded machine.
+      // Over a sample inside the zoomed window (on a loaded machine the middle of the window can
+      // fall where no sample was drawn, and the cursor then has no index); uPlot moves its
+      // cursor on the next animation frame.
+      const left = await page.evaluate(() => {
+        const u = window.selftune.plots.position;
+        const inside = u.data[0].filter((t) => t >= u.scales.x.min && t <= u.scales.x.max);
+        return u.valToPos(inside[Math.floor(inside.length / 2)], 'x');
+      });
+      await page.mouse.move(box.x + left, y);
       await waitFor('a cursor index', () => page.evaluate(() => {
         const i = window.selftune.plots.position.cursor.idx;
         return i !== null && i !== undefined && i >= 0;
