@@ -48,7 +48,7 @@ target_link_libraries(selftune_external PUBLIC selftune_sim PRIVATE selftune_war
 add_library(selftune_app STATIC server/json_settings.cpp server/experiment.cpp server/runner.cpp server/batch_plant.cpp
                                 server/external_plant_settings.cpp
                                 server/csv_log.cpp server/cli.cpp server/rt_loop.cpp server/settings_store.cpp
-                                server/status_view.cpp server/stream_hub.cpp server/run_recorder.cpp
+                                server/status_view.cpp server/stream_hub.cpp server/sample_history.cpp server/run_recorder.cpp
                                 server/publisher.cpp server/commissioning_store.cpp server/control_server.cpp
                                 server/http_server.cpp
                                 server/http_api.cpp server/serve.cpp server/driver_factory.cpp server/replay.cpp)

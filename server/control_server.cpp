@@ -54,11 +54,12 @@ RealtimeStatus ControlServer::start() {
   driver_->configure();
   facts_.driver_description = driver_->description();  // configure() may have learnt the board
   facts_.monotonic_to_wall_ns = clock_ns(CLOCK_REALTIME) - clock_ns(CLOCK_MONOTONIC);
+  history_ = std::make_unique<SampleHistory>(SampleHistory::Limits{}, facts_.instance, facts_.monotonic_to_wall_ns);
   const RealtimeStatus status = rt_->start();
   facts_.sched_fifo = status.sched_fifo;
   facts_.memory_locked = status.memory_locked;
   facts_.rt_cpu = status.cpu;
-  publisher_ = std::make_unique<Publisher>(Publisher::Parts{*rt_, settings_, status_, *runs_, *commissioning_, hub_,
+  publisher_ = std::make_unique<Publisher>(Publisher::Parts{*rt_, settings_, status_, *runs_, *commissioning_, *history_, hub_,
                                                             [this] { return state().dump(); },
                                                             facts_.monotonic_to_wall_ns, facts_.instance,
                                                             options_.publish_hz,
@@ -104,11 +105,13 @@ json ControlServer::state() const {
   return state_json(in);
 }
 
-std::shared_ptr<EventSource> ControlServer::connect_stream() {
+std::shared_ptr<EventSource> ControlServer::connect_stream(bool with_history) {
   // The browser's EventSource retries after a second, not its default three. A state at most
   // one publish interval old: the stream's next events bring it up to date anyway.
-  return hub_.connect([this] { return StreamEvent::make("status", state().dump(), "retry: 1000\n"); },
-                      std::chrono::milliseconds(50));
+  auto hello = [this] { return StreamEvent::make("status", state().dump(), "retry: 1000\n"); };
+  const std::chrono::milliseconds max_age(50);
+  if (!with_history || !history_) return hub_.connect(hello, max_age);
+  return hub_.connect(hello, max_age, [this] { return history_->snapshot(); });
 }
 
 json ControlServer::config() const {

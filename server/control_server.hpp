@@ -17,6 +17,7 @@
 #include "server/publisher.hpp"
 #include "server/rt_loop.hpp"
 #include "server/run_recorder.hpp"
+#include "server/sample_history.hpp"
 #include "server/settings_store.hpp"
 #include "server/status_view.hpp"
 #include "server/stream_hub.hpp"
@@ -68,8 +69,9 @@ class ControlServer {
   [[nodiscard]] nlohmann::json health() const;
   [[nodiscard]] MetricsInputs metrics_inputs() const;
 
-  /// Null when the stream-client cap is reached; the first event is the current state.
-  std::shared_ptr<EventSource> connect_stream();
+  /// Null when the stream-client cap is reached; the first event is the current state, then,
+  /// with `with_history`, the sample history's events (ending with history_end).
+  std::shared_ptr<EventSource> connect_stream(bool with_history = false);
 
   SettingsStore& settings() { return settings_; }
   RunRecorder& runs() { return *runs_; }
@@ -84,6 +86,7 @@ class ControlServer {
   SettingsStore settings_;
   StatusView status_;
   StreamHub hub_;
+  std::unique_ptr<SampleHistory> history_;
   std::unique_ptr<RunRecorder> runs_;
   std::unique_ptr<CommissioningStore> commissioning_;
   std::unique_ptr<Publisher> publisher_;

@@ -88,9 +88,13 @@ void install_http_api(http::Server& http, ControlServer& server) {
       },
       true);
 
-  http.route("GET", "/api/stream", [&server](const Request&, Responder respond) {
+  http.route("GET", "/api/stream", [&server](const Request& req, Responder respond) {
     guarded(respond, [&] {
-      auto source = server.connect_stream();
+      const auto history = req.query_param("history");
+      if (history && *history != "0" && *history != "1") {
+        return respond.send(Response::error(400, "history must be 0 or 1, not \"" + *history + "\""));
+      }
+      auto source = server.connect_stream(history == "1");
       if (!source) {
         return respond.send(Response::error(
             503, "too many stream clients (" + std::to_string(server.options().max_stream_clients) + ")"));

@@ -67,13 +67,18 @@ void Publisher::round(std::vector<LoopRecord>& batch) {
   parts_.status.update(batch);
   parts_.runs.observe(batch, parts_.settings.snapshot());
   parts_.commissioning.observe(batch);
+  parts_.history.append(batch);
   parts_.hub.broadcast(StreamEvent::make("samples", samples_json(batch, parts_.monotonic_to_wall_ns, parts_.instance)));
   last_applied_ = std::max(batch.back().applied_seq, early);
   parts_.settings.applied(last_applied_);
-  // A status event whenever something a user watches changes state.
+  // A status event whenever something a user watches changes state, and at least once per
+  // status interval.
   std::string signature = status_signature(batch.back());
-  if (signature != last_status_) {
+  const auto now = std::chrono::steady_clock::now();
+  if (signature != last_status_ ||
+      now - last_status_sent_ >= std::chrono::duration<double>(parts_.status_interval_s)) {
     last_status_ = std::move(signature);
+    last_status_sent_ = now;
     parts_.hub.broadcast(StreamEvent::make("status", parts_.status_json()));
   }
 }

@@ -1,11 +1,13 @@
 #pragma once
 // The publisher thread: about 20 times a second it drains the real-time loop's record ring and
-// feeds, in this order, the status view, the run recorder, the stream hub, and the settings
+// feeds, in this order, the status view, the run recorder, the sample history, the stream hub
+// (after the history: a client's snapshot of it then joins the broadcasts), and the settings
 // store's "applied" acknowledgements (so a client told "applied" then reads a state that
 // shows it). It holds no lock of its own; every part it calls locks only itself. Nothing that
 // goes wrong in a part ends the thread: it is counted, reported once on stderr and skipped.
 
 #include <atomic>
+#include <chrono>
 #include <cstdint>
 #include <functional>
 #include <string>
@@ -14,6 +16,7 @@
 #include "server/rt_loop.hpp"
 #include "server/commissioning_store.hpp"
 #include "server/run_recorder.hpp"
+#include "server/sample_history.hpp"
 #include "server/settings_store.hpp"
 #include "server/status_view.hpp"
 #include "server/stream_hub.hpp"
@@ -28,6 +31,7 @@ class Publisher {
     StatusView& status;
     RunRecorder& runs;
     CommissioningStore& commissioning;
+    SampleHistory& history;
     StreamHub& hub;
     /// The stream's status event (the whole state, as JSON text), built when what a user
     /// watches changed.
@@ -38,6 +42,9 @@ class Publisher {
     /// Acknowledge a STOP the loop applied between samples without waiting for the next sample
     /// (and the state that shows it): worth it only where samples are far apart.
     bool early_acks = false;
+    /// A status event at least this often (loop timing, poles and run progress change
+    /// without a change of state), so that a dashboard needs no polling.
+    double status_interval_s = 1.0;
   };
 
   explicit Publisher(Parts parts) : parts_(std::move(parts)) {}
@@ -60,6 +67,7 @@ class Publisher {
   std::atomic<bool> running_{false};
   std::atomic<std::uint64_t> errors_{0};
   std::string last_status_;
+  std::chrono::steady_clock::time_point last_status_sent_{};
   std::uint64_t last_applied_ = 0;
   std::uint32_t last_faults_entered_ = 0;
 };

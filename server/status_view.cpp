@@ -223,48 +223,58 @@ json state_json(const StateInputs& in) {
   return out;
 }
 
+std::vector<std::string> stream_column_names(int order) {
+  std::vector<std::string> names = {"t", "r", "y", "u", "u_c", "prbs", "e", "p_trace", "excitation"};
+  for (int k = 0; k < order; ++k) names.push_back(param_name('a', k));
+  for (int k = 0; k < order; ++k) names.push_back(param_name('b', k));
+  for (int k = 0; k < order; ++k) names.push_back(param_name('a', k) + "_std");
+  for (int k = 0; k < order; ++k) names.push_back(param_name('b', k) + "_std");
+  for (int k = 0; k <= order; ++k) names.push_back("beta" + std::to_string(k));
+  names.emplace_back("alpha");
+  if (order == 3) names.emplace_back("alpha2");
+  names.emplace_back("wall_ms");
+  names.emplace_back("ident");
+  return names;
+}
+
+void stream_row(const LoopRecord& r, int order, std::int64_t monotonic_to_wall_ns, double* out) {
+  const Sample& s = r.sample;
+  const int N = order;
+  for (double v : {s.t, s.r, s.y, s.u, s.u_c, s.prbs, s.e, s.p_trace, s.excitation}) *out++ = v;
+  for (int k = 0; k < 2 * N; ++k) *out++ = s.theta[k];
+  for (int k = 0; k < 2 * N; ++k) *out++ = s.theta_std[k];
+  for (int k = 0; k <= N; ++k) *out++ = s.beta[k];
+  for (int k = 0; k < N - 1; ++k) *out++ = s.alpha[k];
+  *out++ = wall_ms(r, monotonic_to_wall_ns);
+  *out = static_cast<double>(static_cast<int>(s.ident));
+}
+
+json stream_value(const std::string& column, double v) {
+  if (column == "ident" && std::isfinite(v)) return static_cast<int>(v);
+  return json_number(v);
+}
+
 std::string samples_json(const std::vector<LoopRecord>& records, std::int64_t monotonic_to_wall_ns,
                          const std::string& server) {
   // Columns of numbers, so a browser appends them directly.
-  const int N = records.front().sample.order;
-  json columns;
-  const std::vector<std::string> names = {"t", "r", "y", "u", "u_c", "prbs", "e", "p_trace", "excitation"};
-  std::vector<json> values(names.size(), json::array());
-  std::vector<json> theta(2 * static_cast<std::size_t>(N), json::array()),
-      theta_std(2 * static_cast<std::size_t>(N), json::array()), beta(N + 1, json::array()),
-      alpha(N - 1, json::array());
-  json wall = json::array(), ident = json::array();
+  const int order = records.front().sample.order;
+  const std::vector<std::string> names = stream_column_names(order);
+  std::vector<json> columns(names.size(), json::array());
+  std::vector<double> row(names.size());
   for (const auto& r : records) {
-    const Sample& s = r.sample;
-    const double row[] = {s.t, s.r, s.y, s.u, s.u_c, s.prbs, s.e, s.p_trace, s.excitation};
-    for (std::size_t i = 0; i < names.size(); ++i) values[i].push_back(json_number(row[i]));
-    for (int k = 0; k < 2 * N; ++k) theta[k].push_back(json_number(s.theta[k]));
-    for (int k = 0; k < 2 * N; ++k) theta_std[k].push_back(json_number(s.theta_std[k]));
-    for (int k = 0; k <= N; ++k) beta[k].push_back(json_number(s.beta[k]));
-    for (int k = 0; k < N - 1; ++k) alpha[k].push_back(json_number(s.alpha[k]));
-    wall.push_back(wall_ms(r, monotonic_to_wall_ns));
-    ident.push_back(static_cast<int>(s.ident));
+    stream_row(r, order, monotonic_to_wall_ns, row.data());
+    for (std::size_t c = 0; c < names.size(); ++c) columns[c].push_back(stream_value(names[c], row[c]));
   }
-  for (std::size_t i = 0; i < names.size(); ++i) columns[names[i]] = std::move(values[i]);
-  for (int k = 0; k < N; ++k) {
-    columns[param_name('a', k)] = std::move(theta[k]);
-    columns[param_name('b', k)] = std::move(theta[N + k]);
-    columns[param_name('a', k) + "_std"] = std::move(theta_std[k]);
-    columns[param_name('b', k) + "_std"] = std::move(theta_std[N + k]);
-  }
-  for (int k = 0; k <= N; ++k) columns["beta" + std::to_string(k)] = std::move(beta[k]);
-  columns["alpha"] = std::move(alpha[0]);
-  if (N == 3) columns["alpha2"] = std::move(alpha[1]);
-  columns["wall_ms"] = std::move(wall);
-  columns["ident"] = std::move(ident);
+  json out;
+  for (std::size_t c = 0; c < names.size(); ++c) out[names[c]] = std::move(columns[c]);
   const LoopRecord& last = records.back();
-  columns["n0"] = records.front().sample.n;
-  columns["server"] = server;
-  columns["count"] = records.size();
-  columns["mode"] = to_string(last.sample.mode);
-  columns["active"] = to_string(last.sample.active);
-  columns["health"] = to_string(last.health);
-  return columns.dump();
+  out["n0"] = records.front().sample.n;
+  out["server"] = server;
+  out["count"] = records.size();
+  out["mode"] = to_string(last.sample.mode);
+  out["active"] = to_string(last.sample.active);
+  out["health"] = to_string(last.health);
+  return out.dump();
 }
 
 std::string status_signature(const LoopRecord& last) {

@@ -86,6 +86,15 @@ nlohmann::json state_json(const StateInputs& in);
 /// from the old one's even when their times overlap.
 std::string samples_json(const std::vector<LoopRecord>& records, std::int64_t monotonic_to_wall_ns,
                          const std::string& server);
+/// The stream's numeric columns for an estimator of this order (2 or 3), in a fixed order:
+/// t, r, y, u, u_c, prbs, e, p_trace, excitation, a1.., b1.., a1_std.., b1_std.., beta0..,
+/// alpha (alpha2), wall_ms, ident.
+std::vector<std::string> stream_column_names(int order);
+/// One record as the columns of that order (NaN where there is no number): `out` has room
+/// for them all.
+void stream_row(const LoopRecord& r, int order, std::int64_t monotonic_to_wall_ns, double* out);
+/// A column's value for JSON: ident as an integer, the rest as json_number.
+nlohmann::json stream_value(const std::string& column, double v);
 /// What decides whether a status event is due: changes of what a user watches.
 std::string status_signature(const LoopRecord& last);
 

@@ -6,13 +6,15 @@ namespace selftune {
 
 class StreamHub::Client final : public EventSource, public std::enable_shared_from_this<Client> {
  public:
-  Client(std::weak_ptr<List> list, std::size_t max_queued) : list_(std::move(list)), max_queued_(max_queued) {}
+  Client(std::weak_ptr<List> list, std::size_t max_queued)
+      : list_(std::move(list)), max_queued_(max_queued), bound_(max_queued) {}
 
   bool take(std::vector<Event>& out) override {
     std::lock_guard lock(mutex_);
     if (dropped_ || closed_) return false;
     out.insert(out.end(), queue_.begin(), queue_.end());
     queue_.clear();
+    bound_ = max_queued_;  // a backlog, once taken, no longer widens it
     return true;
   }
 
@@ -46,7 +48,7 @@ class StreamHub::Client final : public EventSource, public std::enable_shared_fr
     {
       std::lock_guard lock(mutex_);
       if (dropped_ || closed_) return false;
-      if (queue_.size() >= max_queued_) {
+      if (queue_.size() >= bound_) {
         dropped_ = dropped_now = true;
         queue_.clear();
       } else {
@@ -67,6 +69,18 @@ class StreamHub::Client final : public EventSource, public std::enable_shared_fr
 
   void prime(Event hello) { queue_.push_back(std::move(hello)); }  // before it is shared
 
+  /// After the first queued event (the hello); not counted against the queue's bound.
+  void insert_after_hello(std::vector<Event> events) {
+    {
+      std::lock_guard lock(mutex_);
+      if (dropped_ || closed_) return;
+      const auto at = queue_.empty() ? queue_.end() : queue_.begin() + 1;
+      queue_.insert(at, std::make_move_iterator(events.begin()), std::make_move_iterator(events.end()));
+      bound_ += events.size();
+    }
+    notify();
+  }
+
  private:
   void notify() {
     std::function<void()> wake;
@@ -78,8 +92,9 @@ class StreamHub::Client final : public EventSource, public std::enable_shared_fr
   }
 
   std::weak_ptr<List> list_;
-  std::size_t max_queued_;
+  const std::size_t max_queued_;
   std::mutex mutex_;
+  std::size_t bound_;  ///< max_queued_, plus the backlog while it is queued
   std::deque<Event> queue_;
   std::function<void()> wake_;
   bool dropped_ = false;
@@ -113,6 +128,14 @@ std::shared_ptr<EventSource> StreamHub::connect(const std::function<Event()>& ma
     list_->hello_built = now;
   }
   return connect(std::move(hello));
+}
+
+std::shared_ptr<EventSource> StreamHub::connect(const std::function<Event()>& make_hello,
+                                              std::chrono::milliseconds max_age,
+                                              const std::function<std::vector<Event>()>& backlog) {
+  auto source = connect(make_hello, max_age);
+  if (source) std::static_pointer_cast<Client>(source)->insert_after_hello(backlog());
+  return source;
 }
 
 void StreamHub::broadcast(const Event& event) {

@@ -29,6 +29,12 @@ class StreamHub {
   /// The same with a hello built by `make_hello`, reused for `max_age`: a client that connects
   /// and leaves in a loop costs one state build per interval, not one per connection.
   std::shared_ptr<EventSource> connect(const std::function<Event()>& make_hello, std::chrono::milliseconds max_age);
+  /// The same, and then `backlog()`'s events right after the hello, ahead of every broadcast.
+  /// backlog() runs once the client is registered, with no lock held: whatever is broadcast
+  /// from then on reaches the client too, so a backlog that is taken from a store fed before
+  /// each broadcast (the sample history) leaves no gap; it may overlap the first broadcasts.
+  std::shared_ptr<EventSource> connect(const std::function<Event()>& make_hello, std::chrono::milliseconds max_age,
+                                       const std::function<std::vector<Event>()>& backlog);
   /// Queues `event` for every client; drops the clients that cannot keep up.
   void broadcast(const Event& event);
   /// Ends every stream; later connects are refused.

@@ -32,7 +32,7 @@ target_link_libraries(test_no_malloc PRIVATE selftune_core selftune_sim)
 
 selftune_test(test_app
   server/test_json_settings.cpp server/test_experiment.cpp server/test_scenarios.cpp server/test_supervision.cpp
-  server/test_cli.cpp)
+  server/test_cli.cpp server/test_sample_history.cpp)
 target_link_libraries(test_app PRIVATE selftune_app)
 add_dependencies(test_app selftune)
 

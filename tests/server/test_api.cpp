@@ -5,6 +5,7 @@
 #include <sys/resource.h>
 
 #include <fstream>
+#include <map>
 #include <set>
 #include <sstream>
 
@@ -284,6 +285,90 @@ TEST_CASE("the stream delivers every sample in order, in batches at about 20 Hz"
   CHECK(batches <= 70);
   // Every sample of 200 Hz arrives: about 600 in 3 s, none missing (checked above).
   CHECK(samples >= 500);
+}
+
+namespace {
+
+/// The events of an SSE text: (type, data).
+std::vector<std::pair<std::string, json>> sse_events(const std::string& buffer) {
+  std::vector<std::pair<std::string, json>> out;
+  std::size_t pos = 0;
+  for (;;) {
+    const std::size_t end = buffer.find("\n\n", pos);
+    if (end == std::string::npos) break;
+    const std::string event = buffer.substr(pos, end - pos);
+    pos = end + 2;
+    const auto type_at = event.find("event: ");
+    const auto data_at = event.find("data: ");
+    if (type_at == std::string::npos || data_at == std::string::npos) continue;
+    const auto type_end = event.find('\n', type_at);
+    out.emplace_back(event.substr(type_at + 7, type_end - type_at - 7), json::parse(event.substr(data_at + 6)));
+  }
+  return out;
+}
+
+std::string read_stream(httplib::Client& c, const std::string& path, double seconds) {
+  std::string buffer;
+  const auto start = std::chrono::steady_clock::now();
+  c.Get(path, [&](const char* data, std::size_t length) {
+    buffer.append(data, length);
+    return std::chrono::steady_clock::now() - start < std::chrono::duration<double>(seconds);
+  });
+  return buffer;
+}
+
+}  // namespace
+
+TEST_CASE("a stream client that asks for the history gets every sample since the start, then the live ones, no gap") {
+  ServerProcess server({"--period", "0.002", "--no-realtime"});
+  auto c = server.client();
+  std::this_thread::sleep_for(std::chrono::milliseconds(2500));
+  std::map<std::int64_t, double> first_y;  // n -> y, from the first client
+  for (int client = 0; client < 2; ++client) {
+    const auto events = sse_events(read_stream(*c, "/api/stream?history=1", 1.5));
+    REQUIRE(events.size() > 3);
+    CHECK(events[0].first == "status");
+    std::size_t i = 1;
+    std::int64_t n = -1, history_rows = 0;
+    for (; i < events.size() && events[i].first == "history"; ++i) {
+      const json& block = events[i].second;
+      REQUIRE(block["level"] == "raw");  // 2.5 s at 500 Hz: the raw level reaches back to the start
+      const auto n0 = block["n0"].get<std::int64_t>();
+      if (n < 0) CHECK(n0 <= 1);
+      else REQUIRE_MESSAGE(n0 == n, "a gap inside the history");
+      const auto count = block["count"].get<std::int64_t>();
+      for (std::int64_t k = 0; k < count; ++k) {
+        const double y = block["y"][k].get<double>();
+        if (client == 0) first_y[n0 + k] = y;
+        else if (first_y.count(n0 + k)) CHECK(first_y[n0 + k] == y);  // both tabs draw the same
+      }
+      n = n0 + count;
+      history_rows += count;
+    }
+    REQUIRE(i < events.size());
+    REQUIRE(events[i].first == "history_end");
+    CHECK(events[i].second["next_n"] == n);
+    CHECK(history_rows > 1000);
+    std::int64_t live = 0;
+    for (++i; i < events.size(); ++i) {
+      if (events[i].first != "samples") continue;
+      const json& batch = events[i].second;
+      const auto n0 = batch["n0"].get<std::int64_t>();
+      const auto count = batch["count"].get<std::int64_t>();
+      if (n0 + count <= n) continue;  // already in the history: the seam may overlap ...
+      REQUIRE_MESSAGE(n0 <= n, "a gap at the seam");  // ... but never leave a gap
+      live += n0 + count - n;
+      n = n0 + count;
+    }
+    CHECK(live > 300);
+  }
+  // Without the parameter, no history; a bad value is refused.
+  const auto plain = sse_events(read_stream(*c, "/api/stream", 0.5));
+  for (const auto& [type, data] : plain) CHECK(type != "history");
+  auto res = c->Get("/api/stream?history=yes");
+  REQUIRE(res);
+  CHECK(res->status == 400);
+  CHECK(json::parse(res->body)["error"].get<std::string>().find("history") != std::string::npos);
 }
 
 TEST_CASE("a step run's log downloads as CSV and shows the position reaching the setpoint") {
