@@ -430,6 +430,9 @@ int cli_main(int argc, char** argv) {
                     "Overrunning samples in a row that put the loop in fault (default 3)")
       ->check(CLI::Range(1, 1000000));
 
+  serve->add_option("--fast-forward", serve_args.options.fast_forward_s,
+                    "Simulator only: run the first SECONDS of loop time as fast as the machine allows, then in "
+                    "real time (0 .. 3600; the dashboard shows them as history)");
   serve->add_option("--allowed-host", serve_args.options.allowed_hosts,
                     "Another Host name clients use (a reverse proxy: lab.example.org or name:port); repeatable");
 

@@ -24,6 +24,7 @@ RtOptions rt_options(const ServeOptions& options) {
   rt.try_realtime = options.try_realtime;
   rt.cpu = options.rt_cpu;
   rt.max_consecutive_overruns = options.max_overruns;
+  rt.fast_forward_samples = std::llround(options.fast_forward_s / options.period_s);
   return rt;
 }
 

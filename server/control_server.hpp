@@ -41,6 +41,9 @@ struct ServeOptions {
   /// Hardware: modes other than off wait for a passed commissioning check of this configuration.
   bool require_commissioning = false;
   std::string rig_fingerprint;  ///< identifies the configuration a commissioning result belongs to
+  /// Simulator only: the first this many seconds of loop time run as fast as the machine
+  /// allows (a demo starts identified; a test gets minutes of history in seconds).
+  double fast_forward_s = 0.0;
 };
 
 class ControlServer {

@@ -207,8 +207,20 @@ void RealtimeLoop::drain_commands() {
 void RealtimeLoop::run() {
   const auto period_ns = static_cast<std::int64_t>(std::llround(options_.period_s * 1e9));
   std::int64_t deadline = now_ns() + period_ns;
+  std::int64_t fast_left = sim_ != nullptr ? options_.fast_forward_samples : 0;
   while (running_.load(std::memory_order_relaxed)) {
-    sleep_until(deadline);
+    const bool fast = fast_left > 0;
+    if (fast) {
+      --fast_left;
+      // Not real time yet: wait for the publisher rather than drop records.
+      while (ring_.size() > ring_.capacity() / 2 && running_.load(std::memory_order_relaxed)) {
+        const timespec pause{0, 1'000'000};
+        nanosleep(&pause, nullptr);
+      }
+      deadline = now_ns();
+    } else {
+      sleep_until(deadline);
+    }
     const std::int64_t woke = now_ns();
 
     drain_commands();
@@ -258,7 +270,7 @@ void RealtimeLoop::run() {
     record.compute_ns = done - woke;
 
     // Deadlines that have already passed are counted as missed, never run late.
-    deadline += period_ns;
+    deadline = fast ? done + period_ns : deadline + period_ns;
     std::uint32_t missed = 0;
     while (deadline <= done) {
       deadline += period_ns;

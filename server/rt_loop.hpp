@@ -71,6 +71,9 @@ struct RtOptions {
   /// its other threads off that CPU, so HTTP and stream work cannot queue behind it.
   int cpu = -1;
   std::size_t ring_capacity = 1 << 13;
+  /// Simulator only: this many first samples run in virtual time, back to back (pausing only
+  /// while the publisher empties the ring), then the loop keeps the wall clock.
+  std::int64_t fast_forward_samples = 0;
 };
 
 /// What start() managed to get from the OS.

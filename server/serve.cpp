@@ -200,6 +200,13 @@ int serve_main(ServeArgs args) {
     if (options.driver != "sim" && options.driver != "comedi" && options.driver != "external") {
       throw InputError("--driver", "--driver \"" + options.driver + "\" must be sim, comedi or external");
     }
+    if (!(std::isfinite(options.fast_forward_s) && options.fast_forward_s >= 0.0 && options.fast_forward_s <= 3600.0)) {
+      throw InputError("--fast-forward", "--fast-forward " + detail::format_value(options.fast_forward_s) +
+                                             " must be in [0, 3600] s");
+    }
+    if (options.fast_forward_s > 0.0 && options.driver != "sim") {
+      throw InputError("--fast-forward", "--fast-forward needs the simulator: a real plant runs in real time");
+    }
     http::Limits limits;
     limits.max_connections = fit_descriptors(std::max<std::size_t>(256, options.max_stream_clients + 64));
     if (limits.max_connections < options.max_stream_clients + 8) {

@@ -41,6 +41,10 @@ class SpscRing {
   }
 
   [[nodiscard]] std::size_t capacity() const { return mask_ + 1; }
+  /// From either side: a moment's count, exact only when the other side is idle.
+  [[nodiscard]] std::size_t size() const {
+    return head_.load(std::memory_order_acquire) - tail_.load(std::memory_order_acquire);
+  }
 
  private:
   std::unique_ptr<T[]> slots_;

@@ -25,4 +25,5 @@ endfunction()
 
 selftune_browser_test(dashboard dashboard.test.mjs)
 selftune_browser_test("token and reconnect" resilience.test.mjs)
+selftune_browser_test("history and drawing at scale" history.test.mjs)
 selftune_browser_test("safety: hostile pages, STOP across tabs and under load" safety.test.mjs)

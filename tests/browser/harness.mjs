@@ -7,7 +7,7 @@
 
 import './node-check.cjs';  // first: one line, not a stack, when this Node.js is too old
 import { spawn } from 'node:child_process';
-import { existsSync } from 'node:fs';
+import { existsSync, readFileSync, readdirSync } from 'node:fs';
 import { mkdtemp, rm } from 'node:fs/promises';
 import { createRequire } from 'node:module';
 import os from 'node:os';
@@ -110,11 +110,47 @@ export async function launchBrowser({ viewport = { width: 1440, height: 1000 } }
   });
   return {
     context,
+    userDataDir,
+    /** CPU seconds used so far by this browser's renderer processes (the pages' own work). */
+    rendererCpuSeconds: () => rendererCpuSeconds(userDataDir),
     async close() {
       await context.close().catch(() => {});
       await rm(userDataDir, { recursive: true, force: true });
     },
   };
+}
+
+/** Processes as {pid, ppid, cpu (s), cmdline}, from /proc. */
+function processes() {
+  const out = [];
+  for (const name of readdirSync('/proc')) {
+    if (!/^\d+$/.test(name)) continue;
+    try {
+      const stat = readFileSync(`/proc/${name}/stat`, 'utf8');
+      const fields = stat.slice(stat.lastIndexOf(')') + 2).split(' ');  // after "pid (comm) "
+      const cmdline = readFileSync(`/proc/${name}/cmdline`, 'utf8').split('\0').join(' ');
+      // utime and stime are fields 14 and 15 of stat, in clock ticks (100 a second on Linux).
+      out.push({ pid: Number(name), ppid: Number(fields[1]), cpu: (Number(fields[11]) + Number(fields[12])) / 100, cmdline });
+    } catch { /* it ended meanwhile */ }
+  }
+  return out;
+}
+
+function rendererCpuSeconds(userDataDir) {
+  const all = processes();
+  const root = all.find((p) => p.cmdline.includes(`--user-data-dir=${userDataDir}`) && !p.cmdline.includes('--type='));
+  if (!root) throw new Error(`no Chromium process with --user-data-dir=${userDataDir}`);
+  const children = new Map();
+  for (const p of all) children.set(p.ppid, [...(children.get(p.ppid) || []), p]);
+  let cpu = 0;
+  const walk = (pid) => {
+    for (const c of children.get(pid) || []) {
+      if (c.cmdline.includes('--type=renderer')) cpu += c.cpu;
+      walk(c.pid);
+    }
+  };
+  walk(root.pid);
+  return cpu;
 }
 
 /** Collects console errors and uncaught exceptions of a page. */

@@ -371,6 +371,34 @@ TEST_CASE("a stream client that asks for the history gets every sample since the
   CHECK(json::parse(res->body)["error"].get<std::string>().find("history") != std::string::npos);
 }
 
+TEST_CASE("--fast-forward runs the first seconds in virtual time, then the loop keeps the wall clock") {
+  const auto started = std::chrono::steady_clock::now();
+  ServerProcess server({"--period", "0.01", "--no-realtime", "--fast-forward", "60"});
+  auto c = server.client();
+  const json at = wait_for_state(*c, [](const json& s) { return s["sample"].is_object() && s["sample"]["t"] >= 60.0; }, 20.0);
+  const double wall = std::chrono::duration<double>(std::chrono::steady_clock::now() - started).count();
+  CHECK(wall < 20.0);
+  CHECK(at["status"]["health"] == "running");  // no overrun counted while fast
+  CHECK(at["loop"]["overruns"] == 0);
+  CHECK(at["loop"]["dropped_records"] == 0);  // the loop waited for the publisher
+  // From now on, real time: 1 s of wall clock is about 1 s of loop time.
+  const double t0 = at["sample"]["t"].get<double>();
+  std::this_thread::sleep_for(std::chrono::seconds(1));
+  const double t1 = get_json(*c, "/api/state")["sample"]["t"].get<double>();
+  CHECK(t1 - t0 > 0.7);
+  CHECK(t1 - t0 < 1.5);
+  // The virtual minute is history: every sample of it, from the first.
+  const auto events = sse_events(read_stream(*c, "/api/stream?history=1", 0.3));
+  std::int64_t rows = 0, first = -1;
+  for (const auto& [type, data] : events) {
+    if (type != "history") continue;
+    if (first < 0) first = data["n0"].get<std::int64_t>();
+    rows += data["count"].get<std::int64_t>();
+  }
+  CHECK(first <= 1);
+  CHECK(rows >= 6000);
+}
+
 TEST_CASE("a step run's log downloads as CSV and shows the position reaching the setpoint") {
   ServerProcess server({"--period", "0.01", "--no-realtime"});
   auto c = server.client();
@@ -486,6 +514,13 @@ TEST_CASE("start-up refusals: beyond loopback without a token, bad options, exit
   CHECK(out.find("--period") != std::string::npos);
   std::tie(status, out) = run_selftune("serve --driver quantum --port 0");
   CHECK(status == 2);
+  // Virtual time is for the simulator only, and bounded.
+  std::tie(status, out) = run_selftune("serve --fast-forward 7200 --port 0 --no-realtime");
+  CHECK(status == 2);
+  CHECK(out.find("--fast-forward 7200 must be in [0, 3600] s") != std::string::npos);
+  std::tie(status, out) = run_selftune("serve --driver comedi --fast-forward 10 --port 0 --no-realtime");
+  CHECK(status == 2);
+  CHECK(out.find("--fast-forward needs the simulator") != std::string::npos);
   std::tie(status, out) = run_selftune("serve --config /nonexistent.json --port 0");
   CHECK(status == 2);
   CHECK(out.find("cannot open") != std::string::npos);

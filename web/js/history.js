@@ -1,9 +1,12 @@
 // Sample history: a bounded ring of the streamed columns, whatever the loop rate.
 //
 // Two levels of at most CAPACITY points per column: `raw` keeps the newest samples as they
-// came (10 minutes at 20 Hz, 12 s at 1 kHz) and `coarse` keeps min and max of every BUCKET_S
-// of loop time (10 minutes at any rate). view() joins them and thins the result to a bounded
-// number of points by min/max per time bucket, so a plot never draws more than it can show.
+// came (10 minutes at 20 Hz, 12 s at 1 kHz) and `coarse` keeps the first and last extreme of
+// every BUCKET_S of loop time (10 minutes at any rate), as the server's history does. On every
+// connection the server sends its history first (load()), so a reload or a second tab draws
+// what the first one draws; live batches then append, without the samples load() had.
+// view() joins the levels and thins the result to a bounded number of points by min/max per
+// time bucket, so a plot never draws more than it can show.
 
 export const CAPACITY = 12000;
 export const BUCKET_S = 0.1;
@@ -13,13 +16,16 @@ class Ring {
     this.names = names;
     this.capacity = capacity;
     this.cols = Object.fromEntries(names.map((n) => [n, new Float64Array(capacity)]));
+    this.list = names.map((n) => this.cols[n]);  // in the order of names
     this.head = 0;   // next write position
     this.size = 0;
   }
 
-  push(get) {
-    for (const n of this.names) this.cols[n][this.head] = get(n);
-    this.head = (this.head + 1) % this.capacity;
+  /** One point: its values in the order of names. */
+  push(row) {
+    const h = this.head;
+    for (let c = 0; c < row.length; c++) this.list[c][h] = row[c];
+    this.head = (h + 1) % this.capacity;
     if (this.size < this.capacity) this.size++;
   }
 
@@ -38,20 +44,11 @@ class Ring {
     }
     return lo;
   }
-
-  /** Points with lo <= t < hi into out (arrays by name). */
-  collect(names, t0, t1, out) {
-    const a = this.lowerBound(t0), b = this.lowerBound(t1);
-    for (let i = a; i < b; i++) {
-      const p = this.pos(i);
-      for (let k = 0; k < names.length; k++) out[k].push(this.cols[names[k]][p]);
-    }
-  }
 }
 
 /** The numeric columns of a batch, in a stable order ("t" first). */
 export function batchColumns(batch) {
-  const skip = new Set(['n0', 'count', 'mode', 'active', 'health']);
+  const skip = new Set(['n0', 'count', 'mode', 'active', 'health', 'level', 'server']);
   return Object.keys(batch).filter((k) => !skip.has(k) && Array.isArray(batch[k])).sort((a, b) =>
     (a === 't' ? -1 : b === 't' ? 1 : a < b ? -1 : a > b ? 1 : 0));
 }
@@ -63,66 +60,120 @@ export class History {
     this.names = names;
     this.raw = new Ring(names, CAPACITY);
     this.coarse = new Ring(names, CAPACITY + 400);
-    this.bucket = null;
+    const C = names.length;
+    this.row = new Float64Array(C);       // scratch: a point being added
+    this.flushRow = new Float64Array(C);  // scratch: a bucket's point
+    this.bucket = { index: 0, n: 0, first: new Float64Array(C), last: new Float64Array(C), min: new Float64Array(C),
+      max: new Float64Array(C), minAt: new Int32Array(C), maxAt: new Int32Array(C) };
     this.nextN = null;
     this.generation = (this.generation || 0) + 1;
     this.total = 0;
   }
 
   /**
-   * Appends one batch. Returns "reset" when the history had to start again (another loop:
-   * the server restarted, or the columns changed), otherwise "appended".
+   * Appends one live batch. Returns "reset" when the history had to start again (another
+   * loop: the server restarted, or the columns changed), "appended", or "known" when every
+   * sample of it was loaded already.
    */
   append(batch) {
     const names = batchColumns(batch);
+    const count = batch.t.length;
+    let first = 0;
+    const sameServer = batch.server === undefined || this.server === undefined || batch.server === this.server;
+    // The history's last samples may come again in the first live batches: skip them.
+    if (sameServer && this.nextN !== null && batch.n0 < this.nextN) {
+      first = Math.min(count, this.nextN - batch.n0);
+      if (first === count) return 'known';
+    }
     let result = 'appended';
     const sameColumns = names.length === this.names.length && names.every((n, i) => n === this.names[i]);
     const lastT = this.raw.size ? this.raw.at('t', this.raw.size - 1) : -Infinity;
     // Another server (a restart: its times may overlap the old one's), or time going back.
-    const otherServer = batch.server !== undefined && this.server !== undefined && batch.server !== this.server;
-    if (!sameColumns || otherServer || (this.nextN !== null && batch.n0 < this.nextN) || !(batch.t[0] > lastT)) {
+    if (!sameColumns || !sameServer || !(batch.t[first] > lastT)) {
       this.reset(names);
       result = 'reset';
+      first = 0;
     }
-    const count = batch.t.length;
-    for (let i = 0; i < count; i++) {
-      const get = (n) => { const v = batch[n][i]; return v === null || v === undefined ? NaN : v; };
-      this.raw.push(get);
-      this.addToBucket(get);
-    }
+    this.addRows(names.map((n) => batch[n]), first, count, false);
     this.nextN = batch.n0 + count;
     this.server = batch.server;
-    this.total += count;
+    this.total += count - first;
     return result;
   }
 
-  addToBucket(get) {
-    const t = get('t');
-    let b = this.bucket;
-    if (b && t >= b.start + BUCKET_S) { this.flushBucket(); b = null; }
-    if (!b) {
-      b = this.bucket = { start: Math.floor(t / BUCKET_S) * BUCKET_S, t0: t, t1: t, n: 0, first: {}, min: {}, max: {}, minAt: {}, maxAt: {} };
+  /**
+   * Replaces everything with the server's history: `chunks` are its history events in order
+   * (coarse rows, then raw samples), `end` its history_end. The plots then show what any
+   * other tab shows.
+   */
+  load(chunks, end) {
+    const names = chunks.length ? batchColumns(chunks[chunks.length - 1]) : this.names;
+    this.reset(names);
+    this.server = end.server;
+    for (const chunk of chunks) {
+      this.addRows(names.map((n) => chunk[n] || []), 0, chunk.count, chunk.level === 'coarse');
+      this.total += chunk.count;
     }
-    for (const n of this.names) {
-      const v = get(n);
-      if (b.n === 0) { b.first[n] = v; b.min[n] = v; b.max[n] = v; b.minAt[n] = 0; b.maxAt[n] = 0; continue; }
-      if (v < b.min[n]) { b.min[n] = v; b.minAt[n] = b.n; }
-      if (v > b.max[n]) { b.max[n] = v; b.maxAt[n] = b.n; }
+    this.nextN = typeof end.next_n === 'number' ? end.next_n : null;
+    return 'reset';
+  }
+
+  /**
+   * Rows from..count-1 of columns in the order of this.names (JSON arrays: null is a gap):
+   * into the coarse ring as they are, or into the raw ring and the running bucket.
+   */
+  addRows(columns, from, count, coarse) {
+    const row = this.row;
+    const C = columns.length;
+    for (let i = from; i < count; i++) {
+      for (let c = 0; c < C; c++) {
+        const v = columns[c][i];
+        row[c] = v === null || v === undefined ? NaN : v;
+      }
+      if (coarse) {
+        this.coarse.push(row);
+      } else {
+        this.raw.push(row);
+        this.addToBucket(row);
+      }
     }
-    b.t1 = t;
+  }
+
+  /** The server's buckets: floor(t / BUCKET_S) with a millionth of slack (t = n Ts is rounded). */
+  addToBucket(row) {
+    const b = this.bucket;
+    const index = Math.floor(row[0] / BUCKET_S + 1e-6);
+    if (b.n > 0 && index !== b.index) this.flushBucket();
+    if (b.n === 0) {
+      b.index = index;
+      b.first.set(row); b.min.set(row); b.max.set(row); b.minAt.fill(0); b.maxAt.fill(0);
+    } else {
+      for (let c = 1; c < row.length; c++) {
+        const v = row[c];
+        // NaN (a gap) never becomes an extreme, but gives way to the first number.
+        if (v < b.min[c] || (Number.isNaN(b.min[c]) && !Number.isNaN(v))) { b.min[c] = v; b.minAt[c] = b.n; }
+        if (v > b.max[c] || (Number.isNaN(b.max[c]) && !Number.isNaN(v))) { b.max[c] = v; b.maxAt[c] = b.n; }
+      }
+    }
+    b.last.set(row);
     b.n++;
   }
 
   flushBucket() {
     const b = this.bucket;
-    this.bucket = null;
-    if (!b) return;
-    if (b.n === 1) { this.coarse.push((n) => (n === 't' ? b.t0 : b.first[n])); return; }
-    // Two points: the extreme that came first at t0, the other at t1.
-    const firstOf = (n) => (b.minAt[n] <= b.maxAt[n] ? b.min[n] : b.max[n]);
-    const secondOf = (n) => (b.minAt[n] <= b.maxAt[n] ? b.max[n] : b.min[n]);
-    this.coarse.push((n) => (n === 't' ? b.t0 : firstOf(n)));
-    this.coarse.push((n) => (n === 't' ? b.t1 : secondOf(n)));
+    if (b.n === 1) {
+      this.coarse.push(b.first);
+    } else if (b.n > 1) {
+      // Two points: the extreme that came first at the bucket's first time, the other at its last.
+      const row = this.flushRow;  // not this.row: that is the point being added
+      row[0] = b.first[0];
+      for (let c = 1; c < row.length; c++) row[c] = b.minAt[c] <= b.maxAt[c] ? b.min[c] : b.max[c];
+      this.coarse.push(row);
+      row[0] = b.last[0];
+      for (let c = 1; c < row.length; c++) row[c] = b.minAt[c] <= b.maxAt[c] ? b.max[c] : b.min[c];
+      this.coarse.push(row);
+    }
+    b.n = 0;
   }
 
   get size() { return this.raw.size; }
@@ -146,47 +197,90 @@ export class History {
    */
   view(names, t0, t1, maxPoints) {
     const all = ['t', ...names];
-    const out = all.map(() => []);
-    if (!this.raw.size) return out;
+    if (!this.raw.size) return all.map(() => []);
+    // Coarse points only where the raw ring no longer reaches (it also holds the raw ring's own).
     const rawStart = this.raw.at('t', 0);
-    const wrapped = this.total > this.raw.size;
-    if (wrapped && t0 < rawStart && this.coarse.size) this.coarse.collect(all, t0, Math.min(rawStart, t1), out);
-    this.raw.collect(all, Math.max(t0, wrapped ? rawStart : -Infinity), t1 + 1e-9, out);
-    const result = out[0].length > maxPoints ? thin(out, t0, t1, maxPoints) : out;
-    for (let c = 1; c < result.length; c++) {
-      const col = result[c];
+    const spans = [];
+    if (t0 < rawStart && this.coarse.size) {
+      const a = this.coarse.lowerBound(t0), b = this.coarse.lowerBound(Math.min(rawStart, t1));
+      if (b > a) spans.push([this.coarse, a, b]);
+    }
+    const a = this.raw.lowerBound(t0), b = this.raw.lowerBound(t1 + 1e-9);
+    if (b > a) spans.push([this.raw, a, b]);
+    const points = spans.reduce((n, [, x, y]) => n + y - x, 0);
+    // Straight from the rings into the plot's arrays, thinned on the way when there are more
+    // points than the plot has room for: no intermediate copy of every point.
+    const out = points > maxPoints ? thinSpans(spans, all, t0, t1, maxPoints) : copySpans(spans, all, points);
+    for (let c = 1; c < out.length; c++) {
+      const col = out[c];
       for (let i = 0; i < col.length; i++) if (Number.isNaN(col[i])) col[i] = null;  // a gap for uPlot
     }
-    return result;
+    return out;
   }
 }
 
-/** Min/max per time bucket: at most two points per bucket, in the order they came. */
-export function thin(cols, t0, t1, maxPoints) {
+function copySpans(spans, names, points) {
+  const out = names.map(() => new Array(points));
+  let w = 0;
+  for (const [ring, a, b] of spans) {
+    const cols = names.map((n) => ring.cols[n]);
+    for (let i = a; i < b; i++, w++) {
+      const p = ring.pos(i);
+      for (let c = 0; c < cols.length; c++) out[c][w] = cols[c][p];
+    }
+  }
+  return out;
+}
+
+/**
+ * Min/max per time bucket of (t1 - t0) / (maxPoints / 2): at most two points per bucket, in the
+ * order they came (a bucket of one or two points keeps them as they are). NaN never becomes an
+ * extreme while the bucket has a number.
+ */
+function thinSpans(spans, names, t0, t1, maxPoints) {
   const buckets = Math.max(1, Math.floor(maxPoints / 2));
   const width = (t1 - t0) / buckets || 1;
-  const t = cols[0];
-  const out = cols.map(() => []);
-  let i = 0;
-  while (i < t.length) {
-    const k = Math.floor((t[i] - t0) / width);
-    let j = i;
-    while (j < t.length && Math.floor((t[j] - t0) / width) === k) j++;
-    if (j - i <= 2) {
-      for (let p = i; p < j; p++) for (let c = 0; c < cols.length; c++) out[c].push(cols[c][p]);
+  const C = names.length;
+  const out = names.map(() => []);
+  const lo = new Float64Array(C), hi = new Float64Array(C), loAt = new Int32Array(C), hiAt = new Int32Array(C);
+  const first = new Float64Array(C), second = new Float64Array(C);
+  let bucket = NaN, count = 0, tFirst = 0, tLast = 0;
+  const flush = () => {
+    if (count === 0) return;
+    if (count === 1) {
+      for (let c = 0; c < C; c++) out[c].push(first[c]);
+    } else if (count === 2) {
+      for (let c = 0; c < C; c++) out[c].push(first[c], second[c]);
     } else {
-      out[0].push(t[i], t[j - 1]);
-      for (let c = 1; c < cols.length; c++) {
-        const col = cols[c];
-        let lo = i, hi = i;
-        for (let p = i + 1; p < j; p++) {
-          if (col[p] < col[lo]) lo = p;
-          if (col[p] > col[hi]) hi = p;
-        }
-        if (lo <= hi) out[c].push(col[lo], col[hi]); else out[c].push(col[hi], col[lo]);
+      out[0].push(tFirst, tLast);
+      for (let c = 1; c < C; c++) {
+        if (loAt[c] <= hiAt[c]) out[c].push(lo[c], hi[c]); else out[c].push(hi[c], lo[c]);
       }
     }
-    i = j;
+  };
+  for (const [ring, a, b] of spans) {
+    const cols = names.map((n) => ring.cols[n]);
+    const t = cols[0];
+    for (let i = a; i < b; i++) {
+      const p = ring.pos(i);
+      const k = Math.floor((t[p] - t0) / width);
+      if (k !== bucket) {
+        flush();
+        bucket = k;
+        count = 0;
+        tFirst = t[p];
+      }
+      tLast = t[p];
+      for (let c = 0; c < C; c++) {
+        const v = cols[c][p];
+        if (count === 0) { first[c] = v; lo[c] = v; hi[c] = v; loAt[c] = 0; hiAt[c] = 0; continue; }
+        if (count === 1) second[c] = v;
+        if (v < lo[c] || (Number.isNaN(lo[c]) && !Number.isNaN(v))) { lo[c] = v; loAt[c] = count; }
+        if (v > hi[c] || (Number.isNaN(hi[c]) && !Number.isNaN(v))) { hi[c] = v; hiAt[c] = count; }
+      }
+      count++;
+    }
   }
+  flush();
   return out;
 }

@@ -1,8 +1,8 @@
 // Wiring: the stream feeds the history, the plots and the panels; everything shown comes from
-// the server (status events, and GET api/state once a second for loop timing and poles, which
-// change without a status event).
+// the server: its sample history on connecting, then the live samples, and status events
+// (on every change and at least once a second, for loop timing, poles and run progress).
 
-import { getState, setTokenPrompt } from './api.js';
+import { setTokenPrompt } from './api.js';
 import { Controls } from './controls.js';
 import { History, batchColumns } from './history.js';
 import { Plots } from './plots.js';
@@ -12,7 +12,6 @@ import { Stream } from './stream.js';
 import { askTokenDialog } from './token.js';
 import { ZPlane } from './zplane.js';
 
-const POLL_MS = 1000;
 const $ = (id) => document.getElementById(id);
 
 const history = new History();
@@ -21,7 +20,7 @@ const zplane = new ZPlane($('zplane'), $('zplane-text'));
 const status = new StatusPanel();
 const runs = new RunsList($('runs'));
 const controls = new Controls(document.querySelector('body'), { onRunStarted: () => runs.refresh() });
-const stream = new Stream('api/stream');
+const stream = new Stream('api/stream?history=1');
 setTokenPrompt(askTokenDialog);
 
 let state = null;
@@ -39,7 +38,7 @@ function applyState(next) {
 
 stream.addEventListener('status', (e) => {
   applyState(e.detail);
-  runs.refresh();
+  runs.progress(e.detail.run);
 });
 
 // Arrival latency of each batch (Date.now() - wall_ms of its newest sample), beside the
@@ -52,10 +51,29 @@ stream.addEventListener('samples', (e) => {
     arrivals.push(Date.now() - wall);
     if (arrivals.length > 2000) arrivals.splice(0, arrivals.length - 2000);
   }
-  if (history.append(batch) === 'reset') {
-    columns = batchColumns(batch);
-    plots.configure(columns, state && state.true_parameters);
-    plots.historyReset();
+  if (history.append(batch) === 'reset') historyReset(batch);
+  plots.requestDraw();
+});
+
+function historyReset(batch) {
+  columns = batchColumns(batch);
+  plots.configure(columns, state && state.true_parameters);
+  plots.historyReset();
+}
+
+// The server's history on every connection: it replaces what this page had (a reconnect's
+// gap included); the view stays where it was unless the server is another one.
+stream.addEventListener('history', (e) => {
+  const { chunks, end } = e.detail;
+  const otherServer = history.server !== undefined && history.server !== end.server;
+  history.load(chunks, end);
+  if (!chunks.length) return;
+  const last = chunks[chunks.length - 1];
+  const names = batchColumns(last);
+  if (otherServer || names.join() !== columns.join()) {
+    historyReset(last);
+  } else {
+    plots.dataReplaced();
   }
   plots.requestDraw();
 });
@@ -91,11 +109,6 @@ $('zplane-fit').addEventListener('click', (e) => {
   zplane.setFit(on);
 });
 
-setInterval(async () => {
-  if (stream.state !== 'connected' || document.hidden) return;
-  try { applyState(await getState()); } catch { /* the stream shows the connection state */ }
-}, POLL_MS);
-
 stream.start();
 runs.refresh();
 
@@ -108,4 +121,5 @@ window.selftune = {
   latencies: () => plots.latencies.slice(),
   arrivals: () => arrivals.slice(),
   draws: () => plots.draws,
+  firstDrawAt: () => plots.firstDrawAt,
 };

@@ -1,7 +1,10 @@
 // The live plots: uPlot charts over the sample history, redrawn at most once per frame.
 //
 // A plot window is either live (the newest `span` seconds, scrolling) or fixed (paused, or
-// zoomed by dragging on a plot); double-click or Resume goes back to live. Every drawn batch
+// zoomed by dragging on a plot); double-click or Resume goes back to live. The time axis never
+// starts before the oldest sample kept. A live window is redrawn when the newest sample has
+// moved by a pixel column or more: every frame at 10 s, about twice a second at 10 minutes,
+// where redrawing at every batch would only repaint the same pixels. Every drawn batch
 // records its display latency: Date.now() minus the wall_ms of the newest sample drawn.
 
 /* global uPlot */
@@ -101,8 +104,10 @@ export class Plots {
     this.frame = 0;
     this.dirtyFixed = true;      // a fixed window must be redrawn once
     this.lastDrawnTotal = -1;
+    this.lastDrawnT = NaN;       // the newest sample time of the last live draw
     this.latencies = [];
     this.draws = 0;
+    this.firstDrawAt = NaN;      // performance.now() of the first frame with samples
     this.onChange = () => {};    // view state changed (live, paused, zoomed)
     this.onDraw = () => {};      // after each drawn frame
     new ResizeObserver(() => this.resize()).observe(root);
@@ -168,7 +173,12 @@ export class Plots {
 
   selected(u) {
     const { left, width } = u.select;
-    if (width > 3) this.zoom(u.posToVal(left, 'x'), u.posToVal(left + width, 'x'));
+    if (width > 3) {
+      // Only where there are samples: a drag over the empty part zooms onto nothing.
+      const oldest = this.history.oldestTime(), newest = this.history.latest('t');
+      const a = Math.max(u.posToVal(left, 'x'), oldest), b = Math.min(u.posToVal(left + width, 'x'), newest);
+      if (b > a) this.zoom(a, b);
+    }
     u.setSelect({ left: 0, top: 0, width: 0, height: 0 }, false);
   }
 
@@ -197,6 +207,7 @@ export class Plots {
 
   resume() {
     this.mode = 'live';
+    this.dirtyFixed = true;  // the live window's first frame is drawn whatever moved
     this.onChange(this.mode);
     this.requestDraw();
   }
@@ -213,8 +224,24 @@ export class Plots {
   /** Clears a fixed window when the history started again (a new server). */
   historyReset() {
     this.lastDrawnTotal = -1;
+    this.lastDrawnT = NaN;
     if (this.mode !== 'live') this.resume();
     this.requestDraw();
+  }
+
+  /** The same server's history came again (a reconnect): redraw whatever the view. */
+  dataReplaced() {
+    this.lastDrawnTotal = -1;
+    this.lastDrawnT = NaN;
+    this.dirtyFixed = true;
+    this.requestDraw();
+  }
+
+  /** Seconds per pixel column of the narrowest plot in a live window. */
+  pixelSeconds() {
+    let width = Infinity;
+    for (const u of Object.values(this.plots)) width = Math.min(width, u.width);
+    return Number.isFinite(width) && width > 0 ? this.span / width : 0;
   }
 
   requestDraw() {
@@ -229,7 +256,9 @@ export class Plots {
     if (!live && !this.dirtyFixed) { this.onDraw(); return; }
     if (live && h.total === this.lastDrawnTotal && !this.dirtyFixed) { this.onDraw(); return; }
     const tEnd = h.latest('t');
-    this.x = live ? [tEnd - this.span, tEnd] : this.range.slice();
+    // Less than a pixel column newer than what is drawn: the same picture. The next batch asks again.
+    if (live && !this.dirtyFixed && tEnd - this.lastDrawnT < this.pixelSeconds()) { this.onDraw(); return; }
+    this.x = live ? [Math.max(tEnd - this.span, h.oldestTime()), tEnd] : this.range.slice();
     if (!(this.x[1] > this.x[0])) this.x[1] = this.x[0] + 1e-3;
     for (const def of this.defs) {
       const u = this.plots[def.id];
@@ -270,6 +299,8 @@ export class Plots {
     }
     this.dirtyFixed = false;
     this.draws++;
+    if (Number.isNaN(this.firstDrawAt)) this.firstDrawAt = performance.now();
+    if (live) this.lastDrawnT = tEnd;
     if (live && h.total !== this.lastDrawnTotal) {
       this.lastDrawnTotal = h.total;
       const wall = h.latest('wall_ms');

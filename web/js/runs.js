@@ -31,13 +31,12 @@ function result(run) {
 export class RunsList {
   constructor(table) {
     this.tbody = table.tBodies[0];
-    this.timer = 0;
     this.loading = false;
     this.again = false;
     this.signature = '';
   }
 
-  /** Fetches the list again; while a run is recording, keeps doing so every second. */
+  /** Fetches the list again (on connecting, and on every run event of the stream). */
   async refresh() {
     if (this.loading) { this.again = true; return; }
     this.loading = true;
@@ -45,10 +44,17 @@ export class RunsList {
     try { runs = await getRuns(); } catch { /* the stream shows the connection state */ }
     this.loading = false;
     if (runs) this.render(runs);
-    clearTimeout(this.timer);
-    if (this.again) { this.again = false; this.refresh(); return; }
-    const active = runs && runs.some((r) => r.state === 'pending' || r.state === 'recording');
-    if (active) this.timer = setTimeout(() => this.refresh(), 1000);
+    if (this.again) { this.again = false; this.refresh(); }
+  }
+
+  /** The active run as the status events show it: its row's progress, without a request. */
+  progress(run) {
+    if (!run || typeof run.id !== 'number') return;
+    const row = this.tbody.querySelector(`tr[data-run-id="${run.id}"]`);
+    if (!row) { this.refresh(); return; }  // started in another tab: its run event may be on the way
+    const text = `${run.samples}/${run.samples_wanted}`;
+    if (row.cells[3] && row.cells[3].textContent !== text) row.cells[3].textContent = text;
+    if (row.dataset.state !== run.state) this.refresh();
   }
 
   render(runs) {

@@ -4,9 +4,11 @@
 // connections per server across all its tabs, and every open EventSource holds one, so six
 // dashboards would leave none for a STOP. WebSockets do not count against that limit.
 //
-// Events dispatched: "status" (detail: the state, as GET api/state), "samples" (detail: one
-// columnar batch), "run" (detail: a run that changed state), "connection" (detail:
-// "connecting" | "connected" | "reconnecting").
+// It asks for the server's sample history, which comes after the first status on every
+// connection: a reconnect fills the gap it left. Events dispatched: "status" (detail: the
+// state, as GET api/state), "history" (detail: {chunks, end}, the history events gathered up
+// to history_end), "samples" (detail: one columnar batch), "run" (detail: a run that changed
+// state), "connection" (detail: "connecting" | "connected" | "reconnecting").
 
 const STALL_MS = 5000;   // no event for this long while connected: the connection is dead
 const RETRY_MS = 1000;   // wait before opening again after a close
@@ -18,7 +20,7 @@ function streamUrl(path) {
 }
 
 export class Stream extends EventTarget {
-  constructor(url = 'api/stream') {
+  constructor(url = 'api/stream?history=1') {
     super();
     this.url = url;
     this.state = 'connecting';
@@ -55,6 +57,7 @@ export class Stream extends EventTarget {
       return;
     }
     this.socket = socket;
+    this.chunks = [];
     this.lastEvent = performance.now();
     socket.onopen = () => {
       if (socket !== this.socket) return;
@@ -74,6 +77,12 @@ export class Stream extends EventTarget {
       try { message = JSON.parse(m.data); } catch { return; }
       if (!message || typeof message.event !== 'string') return;
       if (message.event === 'samples') this.batches++;
+      if (message.event === 'history') { this.chunks.push(message.data); this.lastEvent = performance.now(); return; }
+      if (message.event === 'history_end') {
+        const chunks = this.chunks;
+        this.chunks = [];
+        return this.deliver('history', { chunks, end: message.data });
+      }
       this.deliver(message.event, message.data);
     };
   }
