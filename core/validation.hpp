@@ -24,13 +24,23 @@ inline std::string format_value(double v) {
   return std::string(buffer, result.ptr);
 }
 
+/// A limit for a message: as it is when short (0.0005, 1e6), else to 6 significant digits
+/// and said to be rounded ("about 62.8319" for pi / 0.05).
+inline std::string format_limit(double v) {
+  std::string exact = format_value(v);
+  if (exact.size() <= 9) return exact;
+  char buffer[32];
+  const auto result = std::to_chars(buffer, buffer + sizeof buffer, v, std::chars_format::general, 6);
+  return "about " + std::string(buffer, result.ptr);
+}
+
 /// Fails unless lo < v < hi (open bounds) or lo <= v <= hi (closed), and v is finite.
 inline std::optional<ValidationError> check_range(const std::string& field, double v, double lo,
                                                   double hi, bool lo_closed, bool hi_closed) {
   const bool ok = std::isfinite(v) && (lo_closed ? v >= lo : v > lo) && (hi_closed ? v <= hi : v < hi);
   if (ok) return std::nullopt;
-  std::string range = std::string(lo_closed ? "[" : "(") + format_value(lo) + ", " +
-                      format_value(hi) + (hi_closed ? "]" : ")");
+  std::string range = std::string(lo_closed ? "[" : "(") + format_limit(lo) + ", " +
+                      format_limit(hi) + (hi_closed ? "]" : ")");
   return ValidationError{field, field + " " + format_value(v) + " must be in " + range};
 }
 

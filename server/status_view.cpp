@@ -19,6 +19,11 @@ void StatusView::update(const std::vector<LoopRecord>& records) {
     compute_.add(r.compute_ns);
     overruns_total_ += r.missed_deadlines;
     if (r.missed_deadlines > 0) ++late_samples_total_;
+    if (!r.sample.converged) {
+      converged_since_t_ = NAN;
+    } else if (std::isnan(converged_since_t_)) {
+      converged_since_t_ = r.sample.t;
+    }
   }
   records_total_ += static_cast<std::int64_t>(records.size());
   latest_ = records.back();
@@ -41,6 +46,7 @@ LoopSnapshot StatusView::snapshot() const {
   s.compute_max_s = compute_.max_s();
   s.compute_sum_s = compute_.sum_s();
   s.compute_count = compute_.count();
+  s.converged_since_t = converged_since_t_;
   return s;
 }
 
@@ -205,6 +211,7 @@ json state_json(const StateInputs& in) {
                    {"form", to_string(settings.pole_placement.form)},
                    {"identification", to_string(s.ident)},
                    {"converged", s.converged},
+                   {"converged_since", json_number(loop.converged_since_t)},
                    {"estimate_valid", s.estimate_valid},
                    {"design", to_string(s.design)},
                    {"fallback", to_string(s.fallback)},

@@ -5,6 +5,7 @@
 
 #include <nlohmann/json.hpp>
 
+#include <cmath>
 #include <cstdint>
 #include <mutex>
 #include <optional>
@@ -27,6 +28,8 @@ struct LoopSnapshot {
   std::uint64_t jitter_count = 0;
   double compute_p50_s = 0, compute_p99_s = 0, compute_max_s = 0, compute_sum_s = 0;
   std::uint64_t compute_count = 0;
+  /// Loop time at which the estimate last became converged; NaN while it is not.
+  double converged_since_t = NAN;
 };
 
 class StatusView {
@@ -44,6 +47,7 @@ class StatusView {
   std::uint64_t late_samples_total_ = 0;
   LatencyHistogram jitter_;
   LatencyHistogram compute_;
+  double converged_since_t_ = NAN;
 };
 
 /// Facts fixed at start-up, for the views.

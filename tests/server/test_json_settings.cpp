@@ -135,7 +135,8 @@ TEST_CASE("every field rejects out-of-range values, naming the field") {
   }
   refused({{"pole_placement", {{"zeta", 0}}}}, "pole_placement.zeta");
   refused({{"pole_placement", {{"wn", -1}}}}, "pole_placement.wn");
-  refused({{"pole_placement", {{"wn", 100}}}}, "pole_placement.wn");  // beyond pi / Ts
+  // Beyond pi / Ts: the limit is rounded for reading, and says so.
+  CHECK(refused({{"pole_placement", {{"wn", 100}}}}, "pole_placement.wn").find("[0.1, about 62.8319)") != std::string::npos);
   refused({{"pole_placement", {{"form", "3dof"}}}}, "pole_placement.form");
   refused({{"pole_placement", {{"min_rcond", 1}}}}, "pole_placement.min_rcond");
   refused({{"pole_placement", {{"observer_pole", 1}}}}, "pole_placement.observer_pole");
