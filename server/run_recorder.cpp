@@ -382,7 +382,9 @@ json RunRecorder::finish_locked(RunRecord& run, RunState state, const SettingsSt
                              {"to", f.to},
                              {"overshoot_pct", f.overshoot_pct},
                              {"settling_time", f.settling_time ? json(*f.settling_time) : json(nullptr)},
-                             {"steady_state_error", f.steady_state_error}};
+                             {"steady_state_error", f.steady_state_error},
+                             {"tail_std", f.tail_std},
+                             {"prbs_on", prbs_seen_}};
     }
     steps_.reset();
   }
@@ -408,12 +410,14 @@ void RunRecorder::observe(const std::vector<LoopRecord>& records, const Settings
         run.first_sample = r.sample.n;
         // The step starts from where the motor is, so the figures measure this step alone.
         steps_.emplace(run.kind == "step" ? r.sample.y : r.sample.r, period_s_);
+        prbs_seen_ = false;
         in_fault_ = false;
         try_save_meta_locked(run);
         changed.push_back(run_json(run));
       }
       log_->write(r.sample);
       steps_->observe(r.sample);
+      prbs_seen_ = prbs_seen_ || r.sample.prbs != 0.0;
       // Faults are part of the run's record: where they began and why.
       const bool faulted = r.health == LoopHealth::fault;
       if (faulted && !in_fault_) {

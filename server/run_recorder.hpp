@@ -108,6 +108,7 @@ class RunRecorder {
   int next_id_ = 1;
   std::unique_ptr<CsvLog> log_;
   std::optional<StepTracker> steps_;
+  bool prbs_seen_ = false;  ///< a sample of the active run had a PRBS part
   bool in_fault_ = false;
   std::string storage_error_;
   StateListener listener_;

@@ -18,6 +18,9 @@ struct StepFigures {
   double overshoot_pct = 0.0;  ///< peak beyond `to`, % of the step size
   std::optional<double> settling_time;  ///< s after t until |y - to| stays within 2 % of the step
   double steady_state_error = 0.0;      ///< to - mean(y) over the segment's last second, rad
+  /// Standard deviation of y over the segment's last second, rad: the noise (and any
+  /// excitation) left once settled. An overshoot of a step not much larger means little.
+  double tail_std = 0.0;
 };
 
 /// Step-response figures, accumulated sample by sample for the current setpoint segment.
@@ -56,7 +59,11 @@ class StepTracker {
     const std::size_t n = std::min(count_, tail_.size());
     double mean = 0.0;
     for (std::size_t i = 0; i < n; ++i) mean += tail_[i];
-    current_.steady_state_error = current_.to - mean / static_cast<double>(n);
+    mean /= static_cast<double>(n);
+    double square = 0.0;
+    for (std::size_t i = 0; i < n; ++i) square += (tail_[i] - mean) * (tail_[i] - mean);
+    current_.steady_state_error = current_.to - mean;
+    current_.tail_std = n > 1 ? std::sqrt(square / static_cast<double>(n - 1)) : 0.0;
     steps_.push_back(current_);
   }
 
@@ -65,7 +72,7 @@ class StepTracker {
  private:
   void begin(double t, double from, double to) {
     active_ = true;
-    current_ = StepFigures{t, from, to, 0.0, std::nullopt, 0.0};
+    current_ = StepFigures{t, from, to, 0.0, std::nullopt, 0.0, 0.0};
     count_ = 0;
     ever_outside_ = false;
   }

@@ -72,7 +72,7 @@ describe('dashboard', { timeout: 120000 }, () => {
     assert.ok(b.t > a.t + 1, `plotted time went from ${a.t} to ${b.t}`);
     assert.ok(b.n > a.n, `points ${a.n} -> ${b.n}`);
     assert.ok(batchesB - batchesA >= 15, `${batchesB - batchesA} batches in 1.5 s`);
-    for (const id of ['position', 'control', 'estimates', 'error', 'controller']) {
+    for (const id of ['position', 'control', 'estimates', 'estimates-b', 'error', 'controller']) {
       const n = Number(await page.locator(`#plot-${id}`).getAttribute('data-points'));
       assert.ok(n > 10, `plot ${id} has ${n} points`);
     }
@@ -203,8 +203,9 @@ describe('dashboard', { timeout: 120000 }, () => {
     report.converge_s = (Date.now() - started) / 1000;
     // The plotted estimates and the dashed true lines agree too.
     for (const p of ['a1', 'a2', 'b1', 'b2']) {
-      const est = await lastPlotted(page, 'estimates', p);
-      const tru = await lastPlotted(page, 'estimates', `${p} true`);
+      const plot = p[0] === 'a' ? 'estimates' : 'estimates-b';
+      const est = await lastPlotted(page, plot, p);
+      const tru = await lastPlotted(page, plot, `${p} true`);
       assert.ok(Math.abs(tru.v - truth[p]) < 1e-12, `${p} true line ${tru.v}, server ${truth[p]}`);
       assert.ok(Math.abs(est.v - truth[p]) <= 0.02 * Math.abs(truth[p]), `${p} plotted ${est.v}, true ${truth[p]}`);
     }

@@ -659,3 +659,22 @@ TEST_CASE("iv without external excitation: its freeze measures the instrument's 
     }
   }
 }
+
+TEST_CASE("a step's tail_std is the standard deviation of y over the segment's last second") {
+  const double Ts = 0.01;
+  StepTracker tracker(0.0, Ts);
+  Sample s;
+  // 3 s after a step to 1: y settles at 1, then alternates 1 +- 0.004 over the last 1.5 s.
+  for (int n = 0; n < 300; ++n) {
+    s.t = n * Ts;
+    s.r = 1.0;
+    s.y = n < 150 ? 1.0 : 1.0 + (n % 2 == 0 ? 0.004 : -0.004);
+    tracker.observe(s);
+  }
+  tracker.finish();
+  REQUIRE(tracker.steps().size() == 1);
+  const StepFigures& f = tracker.steps()[0];
+  // The last second is 100 samples, 50 of each sign: mean 1, sample deviation 0.004 sqrt(100/99).
+  CHECK(std::abs(f.tail_std - 0.004 * std::sqrt(100.0 / 99.0)) < 1e-12);
+  CHECK(std::abs(f.steady_state_error) < 1e-12);
+}

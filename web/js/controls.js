@@ -6,6 +6,7 @@
 // A 400 answer names the field; the message is shown beside that input.
 
 import { sendCommand, startRun, stopNow } from './api.js';
+import { FIELDS, HELP, check, hint } from './fields.js';
 
 const ANSWER_CLEAR_MS = 6000;
 
@@ -39,7 +40,35 @@ export class Controls {
     this.seq = -1;
     this.onRunStarted = onRunStarted;
     for (const form of root.querySelectorAll('form.cmd')) this.bindForm(form);
+    for (const [id, text] of Object.entries(HELP)) {
+      const el = document.getElementById(id);
+      if (el) (el.closest('label') || el).title = text;
+    }
     this.bindStop();
+  }
+
+  /** The local check of a number input: shows its error or warning; true when it may be sent. */
+  checkInput(input) {
+    if (input.type !== 'number' || !FIELDS[input.dataset.field]) return true;
+    const result = check(input.dataset.field, { text: input.value, badInput: input.validity.badInput }, this.settings);
+    const el = document.getElementById(input.getAttribute('aria-describedby'));
+    if (result.error) {
+      input.setAttribute('aria-invalid', 'true');
+      if (el) { el.textContent = result.error; el.dataset.kind = 'error'; }
+      return false;
+    }
+    input.removeAttribute('aria-invalid');
+    if (el) { el.textContent = result.warning || ''; el.dataset.kind = result.warning ? 'warning' : ''; }
+    return true;
+  }
+
+  /** The range beside every input, from the server's settings (wn's depends on the period). */
+  showRanges() {
+    for (const input of this.root.querySelectorAll('input[type="number"][data-field]')) {
+      const range = input.parentElement.querySelector('.range');
+      const text = hint(input.dataset.field, this.settings);
+      if (range && range.textContent !== text) range.textContent = text;
+    }
   }
 
   fieldInputs(form) { return [...form.querySelectorAll('input[data-field]')]; }
@@ -53,6 +82,14 @@ export class Controls {
       error.setAttribute('aria-live', 'polite');
       (input.closest('label') || input).after(error);
       input.setAttribute('aria-describedby', error.id);
+      const info = FIELDS[input.dataset.field];
+      if (info && input.type === 'number') {
+        const label = input.closest('label');
+        if (label) label.title = info.help;
+        const range = document.createElement('span');
+        range.className = 'range';
+        input.after(range);
+      }
       if (input.type === 'checkbox') {
         input.addEventListener('change', async () => {
           const cmd = setPath({}, input.dataset.field, input.checked);
@@ -64,6 +101,7 @@ export class Controls {
         if (form.dataset.kind === 'command') {
           input.addEventListener('input', () => { input.dataset.dirty = '1'; input.classList.add('dirty'); });
         }
+        input.addEventListener('input', () => this.checkInput(input));
         input.addEventListener('keydown', (e) => {
           if (e.key === 'Escape') { e.stopPropagation(); this.revert(input); }
         });
@@ -81,6 +119,13 @@ export class Controls {
     form.addEventListener('submit', (e) => {
       e.preventDefault();
       const inputs = this.fieldInputs(form).filter((i) => i.type !== 'checkbox');
+      // Checked here first: a letter, an empty field or a value out of range is not sent.
+      const bad = inputs.filter((i) => !this.checkInput(i));
+      if (bad.length) {
+        this.answer(form.querySelector('.answer'), 'not sent: correct the field above', 'error');
+        bad[0].focus();
+        return;
+      }
       const body = {};
       for (const input of inputs) setPath(body, input.dataset.field, inputValue(input));
       if (form.dataset.kind === 'run') this.run(form, body, inputs);
@@ -154,7 +199,7 @@ export class Controls {
       input.setAttribute('aria-invalid', 'true');
       const el = document.getElementById(input.getAttribute('aria-describedby'));
       const now = this.settings && form && form.dataset.kind === 'command' ? getPath(this.settings, field) : undefined;
-      if (el) el.textContent = err.message + (now !== undefined ? ` (still ${show(now)})` : '');
+      if (el) { el.textContent = err.message + (now !== undefined ? ` (still ${show(now)})` : ''); el.dataset.kind = 'error'; }
       this.answer(answerEl, `not applied (HTTP ${err.status})`, 'error');
     } else {
       this.answer(answerEl, `not applied: ${err.message}${err.status ? ` (HTTP ${err.status})` : ''}`, 'error');
@@ -171,7 +216,7 @@ export class Controls {
     const latest = () => !answerEl || answerEl.ticket === ticket;
     try {
       const res = await sendCommand(command);
-      for (const i of inputs) { delete i.dataset.dirty; i.classList.remove('dirty'); }
+      for (const i of inputs) { delete i.dataset.dirty; i.classList.remove('dirty'); this.checkInput(i); }
       if (latest()) this.answer(answerEl, `${okText}${res && res.seq !== undefined ? ` (#${res.seq})` : ''}`, 'ok');
       if (res && res.settings) this.sync(res.settings, res.seq);
       return res;
@@ -187,6 +232,7 @@ export class Controls {
     this.answer(answerEl, 'starting…', 'pending');
     try {
       const run = await startRun(body);
+      for (const i of inputs) this.checkInput(i);  // its warnings stay in view
       this.answer(answerEl, `run ${run.id} started (${run.kind}, ${run.samples_wanted} samples)`, 'ok');
       this.onRunStarted(run);
     } catch (err) {
@@ -215,6 +261,7 @@ export class Controls {
       this.seq = seq;
     }
     this.settings = settings;
+    this.showRanges();
     for (const form of this.root.querySelectorAll('form.cmd[data-kind="command"]')) {
       for (const input of this.fieldInputs(form)) {
         if (input.dataset.dirty || input.dataset.pending) continue;

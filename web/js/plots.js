@@ -11,7 +11,7 @@
 
 const COLORS = {
   r: '#7a7a7a', y: '#1565c0', u: '#c62828', prbs: '#ef6c00', e: '#6a1b9a',
-  a1: '#1565c0', a2: '#2e7d32', a3: '#6d4c41', b1: '#c62828', b2: '#ef6c00', b3: '#ad1457',
+  a1: '#1565c0', a2: '#2e7d32', a3: '#6d4c41', b1: '#c62828', b2: '#6a1b9a', b3: '#00838f',
   beta0: '#1565c0', beta1: '#2e7d32', beta2: '#c62828', beta3: '#6d4c41', alpha: '#ef6c00', alpha2: '#ad1457',
 };
 const HEIGHT = 170;
@@ -28,13 +28,38 @@ function yRange(u, min, max) {
 }
 const LATENCY_KEEP = 2000;
 
-/** Number with about five significant digits and a unit. */
+/** Below this a displayed value is rounding noise (3.6e-15 V after a subtraction): shown as 0. */
+const NOISE = 1e-12;
+
+/** Number with about five significant digits and a unit; rounding noise and -0 as 0. */
 export function fmt(v, unit = '', digits = 5) {
   if (v === null || v === undefined || Number.isNaN(v)) return '–';
   if (!Number.isFinite(v)) return String(v);
   const a = Math.abs(v);
-  const s = a !== 0 && (a < 1e-4 || a >= 1e6) ? v.toExponential(digits - 1) : String(Number(v.toPrecision(digits)));
+  let s;
+  if (a < NOISE) s = '0';
+  else if (a < 1e-4 || a >= 1e6) s = v.toExponential(digits - 1).replace(/\.?0+e/, 'e');
+  else s = String(Number(v.toPrecision(digits)));
   return unit ? `${s} ${unit}` : s;
+}
+
+/**
+ * Axis tick labels with as many decimals as the tick step needs, so neighbours never read the
+ * same ("0, 0, -0" on a ±3e-4 axis); exponents for steps below 1e-3 or above 1e5.
+ */
+export function tickLabels(u, splits) {
+  if (splits.length < 2) return splits.map((v) => fmt(v));
+  const step = Math.abs(splits[1] - splits[0]) || Math.abs(splits[0]) || 1;
+  if (step < 1e-3 || step >= 1e5) {
+    const exp = Math.floor(Math.log10(step));
+    const mantissaDigits = Math.max(1, Math.floor(Math.log10(Math.max(...splits.map((v) => Math.abs(v)))) - exp) + 1);
+    return splits.map((v) => (Math.abs(v) < step * 1e-6 ? '0' : v.toExponential(Math.min(6, mantissaDigits - 1)).replace(/\.?0+e/, 'e')));
+  }
+  const decimals = Math.max(0, Math.ceil(-Math.log10(step) - 1e-9));
+  return splits.map((v) => {
+    const s = v.toFixed(decimals);
+    return /^-0(\.0*)?$/.test(s) ? s.slice(1) : s;
+  });
 }
 
 /** The plot definitions for the columns the stream sends (order 2 or 3). */
@@ -57,10 +82,15 @@ function definitions(columns, trueParams) {
       { col: 'u', label: 'u applied', unit: 'V', width: 1.5 },
       { col: 'prbs', label: 'PRBS part', unit: 'V', width: 1, stepped: true },
     ] },
-    { id: 'estimates', scales: [{ key: 'a', label: 'a coefficients' }, { key: 'b', label: 'b coefficients', side: 1 }], series: [
+    // a and b in plots of their own: on two auto-scaled axes of one plot, a2 (0.8) and b1
+    // (0.045) fall on the same pixels and four estimates look like two.
+    { id: 'estimates', scales: [{ key: 'a', label: 'a' }], series: [
       ...aCols.map((c) => ({ col: c, label: c, scale: 'a', width: 1.75 })),
+      ...trueSeries(aCols, 'a'),
+    ] },
+    { id: 'estimates-b', scales: [{ key: 'b', label: 'b' }], series: [
       ...bCols.map((c) => ({ col: c, label: c, scale: 'b', width: 1.75 })),
-      ...trueSeries(aCols, 'a'), ...trueSeries(bCols, 'b'),
+      ...trueSeries(bCols, 'b'),
     ] },
     { id: 'error', unit: 'rad', series: [{ col: 'e', label: 'e', unit: 'rad', width: 1.25 }] },
     { id: 'controller', robust: true, scales: [{ key: 'beta', label: 'V/rad' }, { key: 'alpha', label: 'alpha', side: 1 }], series: [
@@ -135,11 +165,11 @@ export class Plots {
     if (def.scales) {
       for (const s of def.scales) {
         scales[s.key] = { auto: true, range: def.robust ? (u, min, max) => robustRange(u, s.key, min, max) : yRange };
-        axes.push({ scale: s.key, label: s.label, labelSize: 16, size: 58, side: s.side === 1 ? 1 : 3, grid: { show: s.side !== 1 } });
+        axes.push({ scale: s.key, label: s.label, labelSize: 16, size: 62, side: s.side === 1 ? 1 : 3, grid: { show: s.side !== 1 }, values: tickLabels });
       }
     } else {
       scales.v = { auto: true, range: yRange };
-      axes.push({ scale: 'v', label: def.unit, labelSize: 16, size: 58 });
+      axes.push({ scale: 'v', label: def.unit, labelSize: 16, size: 62, values: tickLabels });
     }
     const series = [{ label: 't', value: (u, v) => fmt(v, 's', 6) }];
     for (const s of def.series) {
