@@ -383,7 +383,7 @@ json RunRecorder::finish_locked(RunRecord& run, RunState state, const SettingsSt
                              {"overshoot_pct", f.overshoot_pct},
                              {"settling_time", f.settling_time ? json(*f.settling_time) : json(nullptr)},
                              {"steady_state_error", f.steady_state_error},
-                             {"tail_std", f.tail_std},
+                             {"noise", f.noise},
                              {"prbs_on", prbs_seen_}};
     }
     steps_.reset();

@@ -18,9 +18,11 @@ struct StepFigures {
   double overshoot_pct = 0.0;  ///< peak beyond `to`, % of the step size
   std::optional<double> settling_time;  ///< s after t until |y - to| stays within 2 % of the step
   double steady_state_error = 0.0;      ///< to - mean(y) over the segment's last second, rad
-  /// Standard deviation of y over the segment's last second, rad: the noise (and any
-  /// excitation) left once settled. An overshoot of a step not much larger means little.
-  double tail_std = 0.0;
+  /// The sample-to-sample noise of y over the segment's last second, rad: the RMS of its
+  /// second difference over sqrt(6), which is the standard deviation of white sensor noise
+  /// and leaves out smooth motion (a response still rising), but not what an excitation such
+  /// as the PRBS shakes in. An overshoot of a step not well above it means little.
+  double noise = 0.0;
 };
 
 /// Step-response figures, accumulated sample by sample for the current setpoint segment.
@@ -59,11 +61,16 @@ class StepTracker {
     const std::size_t n = std::min(count_, tail_.size());
     double mean = 0.0;
     for (std::size_t i = 0; i < n; ++i) mean += tail_[i];
-    mean /= static_cast<double>(n);
+    current_.steady_state_error = current_.to - mean / static_cast<double>(n);
+    // The tail in time order: it starts at the oldest entry once the ring has wrapped.
+    const std::size_t oldest = count_ > tail_.size() ? count_ % tail_.size() : 0;
+    auto at = [&](std::size_t i) { return tail_[(oldest + i) % tail_.size()]; };
     double square = 0.0;
-    for (std::size_t i = 0; i < n; ++i) square += (tail_[i] - mean) * (tail_[i] - mean);
-    current_.steady_state_error = current_.to - mean;
-    current_.tail_std = n > 1 ? std::sqrt(square / static_cast<double>(n - 1)) : 0.0;
+    for (std::size_t i = 2; i < n; ++i) {
+      const double d2 = at(i) - 2.0 * at(i - 1) + at(i - 2);
+      square += d2 * d2;
+    }
+    current_.noise = n > 2 ? std::sqrt(square / static_cast<double>(n - 2) / 6.0) : 0.0;
     steps_.push_back(current_);
   }
 

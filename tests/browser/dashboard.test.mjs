@@ -219,21 +219,55 @@ describe('dashboard', { timeout: 120000 }, () => {
     await waitFor('identification off', async () => !(await state()).settings.identification);
   });
 
-  it('a bad value (lambda = 2) shows the server error inline and changes nothing', async () => {
+  it('a bad value (lambda = 2) is refused at the field in plain words, before sending; a server refusal shows inline too', async () => {
     const before = (await api(server, 'api/config')).body;
+    // The range is shown before anything is typed.
+    assert.equal(await page.locator('#f-ident label:has(#in-lambda) .range').textContent(), 'above 0, up to 1');
     await page.fill('#in-lambda', '2');
-    await page.click('#apply-lambda');
     const error = page.locator('#err-f-ident-estimator-lambda');
-    await waitFor('the inline error', () => error.textContent().then((x) => x.includes('must be in (0, 1]')));
-    assert.match(await error.textContent(), /estimator\.lambda 2 must be in \(0, 1\] \(still 0\.95\)/);
+    await waitFor('the local error', () => error.textContent().then((x) => x === 'λ must be above 0, up to 1'));
+    await page.click('#apply-lambda');
     assert.equal(await page.getAttribute('#in-lambda', 'aria-invalid'), 'true');
+    assert.match(await page.locator('#f-ident .answer').textContent(), /not sent: correct the field above/);
+    assert.deepEqual((await api(server, 'api/config')).body, before);
+    // Half a number ("1e": the only letter a number field takes) reads as "not a number", not as JSON's null.
+    await page.fill('#in-setpoint', '');
+    await page.locator('#in-setpoint').pressSequentially('1e');
+    await page.click('#f-setpoint button[type=submit]');
+    assert.equal(await page.locator('#err-f-setpoint-setpoint').textContent(), 'r: not a number');
+    await page.press('#in-setpoint', 'Escape');
+    assert.deepEqual((await api(server, 'api/config')).body, before);
+    // The server has the last word: what it refuses appears at the field with its value kept.
+    await page.fill('#in-lambda', '2');
+    await page.evaluate(() => {
+      const input = document.getElementById('in-lambda');
+      return window.selftune.controls.send(input.form, { estimator: { lambda: 2 } }, [input]);
+    });
+    await waitFor('the server error', () => error.textContent().then((x) => x.includes('must be in (0, 1]')));
+    assert.match(await error.textContent(), /estimator\.lambda 2 must be in \(0, 1\] \(still 0\.95\)/);
     assert.match(await page.locator('#f-ident .answer').textContent(), /not applied \(HTTP 400\)/);
-    const afterConfig = (await api(server, 'api/config')).body;
-    assert.deepEqual(afterConfig, before);
+    assert.deepEqual((await api(server, 'api/config')).body, before);
     // Esc in the field goes back to the server's value.
     await page.press('#in-lambda', 'Escape');
     assert.equal(await page.inputValue('#in-lambda'), '0.95');
     assert.equal(await error.textContent(), '');
+    // Legal but suspicious: a warning, and the value is sent.
+    await page.fill('#in-prbs-amplitude', '50');
+    await page.click('#f-prbs button[type=submit]');
+    await waitFor('amplitude 50 applied', async () => (await state()).settings.prbs.amplitude === 50);
+    await waitFor('the warning after the answer', () => page.locator('#err-f-prbs-prbs-amplitude').textContent()
+      .then((x) => /above the voltage limit \(10 V\)/.test(x)));
+    assert.equal(await page.locator('#err-f-prbs-prbs-amplitude').getAttribute('data-kind'), 'warning');
+    await api(server, 'api/commands', { method: 'POST', body: { prbs: { amplitude: before.prbs.amplitude } } });
+    // Every setting has its help.
+    for (const id of ['in-lambda', 'in-zeta', 'in-wn', 'in-kp', 'in-kd', 'in-pd-alpha', 'in-prbs-amplitude', 'in-setpoint']) {
+      const title = await page.locator(`label:has(#${id})`).getAttribute('title');
+      assert.ok(title && title.length > 30, `help for ${id}: ${title}`);
+    }
+    for (const id of ['in-mode', 'in-method', 'in-form', 'in-ident', 'in-prbs-enabled']) {
+      const title = await page.evaluate((x) => { const el = document.getElementById(x); return (el.closest('label') || el).title; }, id);
+      assert.ok(title && title.length > 30, `help for ${id}: ${title}`);
+    }
     assert.deepEqual(unexpectedErrors([400]), []);
   });
 

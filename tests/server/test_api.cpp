@@ -418,9 +418,9 @@ TEST_CASE("a step run's log downloads as CSV and shows the position reaching the
   const json step = run["summary"]["step"];
   CHECK(step["to"] == 1.0);
   CHECK(step["prbs_on"] == false);
-  // Settled on the noiseless simulator: the last second's spread is (almost) nothing.
-  CHECK(step["tail_std"].get<double>() >= 0.0);
-  CHECK(step["tail_std"].get<double>() < 1e-3);
+  // Settled on the noiseless simulator: no sample-to-sample noise to speak of.
+  CHECK(step["noise"].get<double>() >= 0.0);
+  CHECK(step["noise"].get<double>() < 1e-4);
 
   res = c->Get("/api/runs/" + std::to_string(id) + "/log.csv");
   REQUIRE(res);

@@ -660,21 +660,43 @@ TEST_CASE("iv without external excitation: its freeze measures the instrument's 
   }
 }
 
-TEST_CASE("a step's tail_std is the standard deviation of y over the segment's last second") {
+TEST_CASE("a step's noise is the RMS second difference of y over its last second, over sqrt 6") {
   const double Ts = 0.01;
-  StepTracker tracker(0.0, Ts);
-  Sample s;
-  // 3 s after a step to 1: y settles at 1, then alternates 1 +- 0.004 over the last 1.5 s.
-  for (int n = 0; n < 300; ++n) {
-    s.t = n * Ts;
-    s.r = 1.0;
-    s.y = n < 150 ? 1.0 : 1.0 + (n % 2 == 0 ? 0.004 : -0.004);
-    tracker.observe(s);
-  }
-  tracker.finish();
-  REQUIRE(tracker.steps().size() == 1);
-  const StepFigures& f = tracker.steps()[0];
-  // The last second is 100 samples, 50 of each sign: mean 1, sample deviation 0.004 sqrt(100/99).
-  CHECK(std::abs(f.tail_std - 0.004 * std::sqrt(100.0 / 99.0)) < 1e-12);
-  CHECK(std::abs(f.steady_state_error) < 1e-12);
+  auto noise_of = [Ts](auto y_of) {
+    StepTracker tracker(0.0, Ts);
+    Sample s;
+    for (int n = 0; n < 300; ++n) {
+      s.t = n * Ts;
+      s.r = 1.0;
+      s.y = y_of(n);
+      tracker.observe(s);
+    }
+    tracker.finish();
+    REQUIRE(tracker.steps().size() == 1);
+    return tracker.steps()[0];
+  };
+  // Smooth motion is not noise: a ramp has no second difference, a parabola a constant one.
+  CHECK(noise_of([&](int n) { return 0.5 * n * Ts; }).noise < 1e-15);
+  const double parabola = noise_of([&](int n) { return 3.0 * (n * Ts) * (n * Ts); }).noise;
+  CHECK(std::abs(parabola - 6.0 * Ts * Ts / std::sqrt(6.0)) < 1e-12);  // d2 = 2 * 3 Ts^2
+  // y alternating 1 +- a over the last second: d2 = +-4a.
+  const StepFigures alternating = noise_of([](int n) { return n < 150 ? 1.0 : 1.0 + (n % 2 == 0 ? 0.004 : -0.004); });
+  CHECK(std::abs(alternating.noise - 4 * 0.004 / std::sqrt(6.0)) < 1e-12);
+  CHECK(std::abs(alternating.steady_state_error) < 1e-12);
+  // White noise of standard deviation sigma: sigma on average. One estimate from 100 samples
+  // spreads by about 10 %; the mean of 20 by about 2.2 %.
+  std::uint64_t state = 12345;
+  auto gaussian = [&state]() {  // Box-Muller on a splitmix64 stream
+    auto next = [&state]() {
+      std::uint64_t z = (state += 0x9E3779B97F4A7C15ull);
+      z = (z ^ (z >> 30)) * 0xBF58476D1CE4E5B9ull;
+      z = (z ^ (z >> 27)) * 0x94D049BB133111EBull;
+      return static_cast<double>((z ^ (z >> 31)) >> 11) * 0x1.0p-53;
+    };
+    return std::sqrt(-2.0 * std::log(1.0 - next())) * std::cos(2.0 * M_PI * next());
+  };
+  double mean = 0.0;
+  for (int run = 0; run < 20; ++run) mean += noise_of([&](int) { return 1.0 + 0.002 * gaussian(); }).noise / 20.0;
+  CHECK(mean > 0.93 * 0.002);
+  CHECK(mean < 1.07 * 0.002);
 }

@@ -5,7 +5,7 @@
 // the user is not editing. An input being edited is "dirty" until it is sent (or Esc).
 // A 400 answer names the field; the message is shown beside that input.
 
-import { sendCommand, startRun, stopNow } from './api.js';
+import { getState, sendCommand, startRun, stopNow } from './api.js';
 import { FIELDS, HELP, check, hint } from './fields.js';
 
 const ANSWER_CLEAR_MS = 6000;
@@ -141,9 +141,24 @@ export class Controls {
     stop.addEventListener('click', () => this.stop(answer));
     resume.addEventListener('click', () => this.send(null, { resume: true }, [], answer, 'resumed: choose a mode'));
     clear.addEventListener('click', async () => {
-      const res = await this.send(null, { clear_fault: true }, [], answer, 'fault cleared');
-      // A fault latches a STOP: say that clearing it did not restart anything.
-      if (res && res.stopped) this.answer(answer, 'fault cleared; still stopped: Resume, then choose a mode', 'ok');
+      const before = this.state && this.state.status && this.state.status.fault;
+      const res = await this.send(null, { clear_fault: true }, [], answer, 'sent');
+      if (!res) return;
+      // What happened, from the state after the loop applied it: the fault may come back at
+      // once (a sensor that still fails), and a fault latches a STOP that clearing keeps.
+      let after = null;
+      try { after = await getState(); } catch { /* the stream shows the connection state */ }
+      const fault = after && after.status && after.status.fault;
+      if (fault) {
+        this.answer(answer, `the fault is still there: ${fault.reason}${before ? '' : ' (a new one)'}`, 'error');
+      } else if (!before) {
+        this.answer(answer, 'there was no fault to clear', 'ok');
+      } else if (after && after.stopped) {
+        this.answer(answer, `fault (${before.reason}) cleared; still stopped: Resume, then choose a mode`, 'ok');
+      } else {
+        this.answer(answer, `fault (${before.reason}) cleared`, 'ok');
+      }
+      if (after) this.observe(after);
     });
     // Esc anywhere but in a field or a dialog is the emergency stop.
     document.addEventListener('keydown', (e) => {
@@ -245,6 +260,22 @@ export class Controls {
     if (v === undefined) return;
     if (input.type === 'checkbox') input.checked = Boolean(v);
     else if (input.value !== show(v)) input.value = show(v);
+  }
+
+  /**
+   * The server's whole state (each status event): kept for what the answers say, and the run
+   * buttons are disabled while a run is pending or recording (one run at a time).
+   */
+  observe(state) {
+    this.state = state;
+    const run = state && state.run;
+    const busy = Boolean(run && (run.state === 'pending' || run.state === 'recording'));
+    for (const form of this.root.querySelectorAll('form.cmd[data-kind="run"]')) {
+      const button = form.querySelector('button[type="submit"]');
+      if (!button) continue;
+      button.disabled = busy;
+      button.title = busy ? `run ${run.id} is ${run.state}: one run at a time` : '';
+    }
   }
 
   /** A new server (or a restart): its command numbers start again. */

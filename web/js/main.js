@@ -31,7 +31,8 @@ function applyState(next) {
   state = next;
   status.render(next);
   controls.sync(next.settings, next.applied_seq);
-  zplane.render(next.poles);
+  controls.observe(next);
+  zplane.render(next.poles, next.status && next.status.active);
   if (columns.length) plots.configure(columns, next.true_parameters);
   status.connection(stream.state, stream.batches, next.stream_clients);
 }
@@ -103,11 +104,26 @@ for (const button of document.querySelectorAll('#span button')) {
   });
 }
 $('pause').addEventListener('click', () => (plots.mode === 'live' ? plots.pause() : plots.resume()));
+
+// Shortcuts, outside fields and dialogs: P pauses or resumes, 1-4 choose the window (Esc is
+// STOP, in controls.js).
+document.addEventListener('keydown', (e) => {
+  if (e.defaultPrevented || e.ctrlKey || e.metaKey || e.altKey) return;
+  const t = e.target;
+  if (t.closest && (t.closest('dialog') || t.matches('input, select, textarea'))) return;
+  if (e.key === 'p' || e.key === 'P') { $('pause').click(); e.preventDefault(); return; }
+  const span = document.querySelectorAll('#span button')[Number(e.key) - 1];
+  if (/^[1-4]$/.test(e.key) && span) { span.click(); e.preventDefault(); }
+});
 $('zplane-fit').addEventListener('click', (e) => {
   const on = e.currentTarget.getAttribute('aria-pressed') !== 'true';
   e.currentTarget.setAttribute('aria-pressed', String(on));
   zplane.setFit(on);
 });
+
+// The header wraps on narrow screens: the sticky plots sit under its real height.
+const header = document.querySelector('header.top');
+new ResizeObserver(() => document.documentElement.style.setProperty('--header-h', `${header.offsetHeight}px`)).observe(header);
 
 stream.start();
 runs.refresh();

@@ -15,7 +15,17 @@ function result(run) {
   if (run.failure) parts.push(`${run.state === 'failed' ? 'failed' : 'note'}: ${run.failure}`);
   if (s.step) {
     const st = s.step;
-    parts.push(`overshoot ${fmt(st.overshoot_pct, '%', 3)}, settling ${fmt(st.settling_time, 's', 3)}, error ${fmt(st.steady_state_error, 'rad', 3)}`);
+    const size = Math.abs(st.to - st.from);
+    // An overshoot of a step not well above the noise is a percentage of noise.
+    if (Number.isFinite(st.noise) && size < 5 * st.noise) {
+      parts.push(`overshoot not reported: the step (${fmt(size, 'rad', 3)}) is less than 5 × the noise (${fmt(st.noise, 'rad', 2)})`);
+    } else {
+      parts.push(`overshoot ${fmt(st.overshoot_pct, '%', 3)}`);
+    }
+    parts.push(st.settling_time === null || st.settling_time === undefined
+      ? 'settling: did not settle within the run (2 % band)' : `settling ${fmt(st.settling_time, 's', 3)} (2 % band)`);
+    parts.push(`steady error ${fmt(st.steady_state_error, 'rad', 3)}`);
+    if (st.prbs_on) parts.push('warning: the PRBS was on, so its excitation is part of these figures');
   } else if (s.final_sample && s.final_sample.estimates) {
     const std = s.final_sample.estimates_std || {};
     parts.push(Object.entries(s.final_sample.estimates).map(([k, v]) =>
@@ -76,8 +86,10 @@ export class RunsList {
       row.dataset.state = run.state;
       cell(row, String(run.id));
       const req = run.request || {};
-      cell(row, run.kind === 'step' ? `step to ${fmt(req.to, 'rad')}, ${fmt(req.duration, 's')}`
-        : `${run.kind}, ${fmt(req.duration, 's')}${req.amplitude !== undefined ? `, ${fmt(req.amplitude, 'V')}` : ''}`);
+      const step = run.summary && run.summary.step;
+      const duration = fmt(req.duration ?? (run.kind === 'prbs' ? 20 : 10), 's');
+      cell(row, run.kind === 'step' ? `step ${step ? `${fmt(step.from, '', 4)} → ${fmt(step.to, 'rad', 4)}` : `to ${fmt(req.to, 'rad')}`}, ${duration}`
+        : `${run.kind}, ${duration}${req.amplitude !== undefined ? `, ${fmt(req.amplitude, 'V')}` : ''}`);
       cell(row, run.state).className = `run-state ${run.state}`;
       cell(row, `${run.samples}/${run.samples_wanted}`);
       cell(row, result(run)).className = 'small';

@@ -3,6 +3,13 @@
 import { fmt } from './plots.js';
 
 const $ = (id) => document.getElementById(id);
+/** 42 s, 3 min 5 s, 2 h 4 min. */
+export function formatDuration(s) {
+  if (!Number.isFinite(s) || s < 0) return '–';
+  if (s < 60) return `${Math.floor(s)} s`;
+  if (s < 3600) return `${Math.floor(s / 60)} min ${Math.floor(s % 60)} s`;
+  return `${Math.floor(s / 3600)} h ${Math.floor((s % 3600) / 60)} min`;
+}
 const us = (s) => (Number.isFinite(s) ? `${Math.round(s * 1e6)} µs` : '–');
 
 function set(id, text, state) {
@@ -65,6 +72,34 @@ export class StatusPanel {
     badgeHealth.textContent = fault ? `FAULT: ${fault.reason}` : (st.health ?? '–');
     badgeHealth.dataset.state = fault ? 'bad' : 'ok';
     document.getElementById('clear-fault').dataset.state = fault ? 'bad' : '';
+    this.renderModel(state);
+  }
+
+  /** The header's model badge: identifying, or converged for how long and how sure. */
+  renderModel(state) {
+    const st = state.status || {};
+    const sample = state.sample || {};
+    const badge = $('badge-model');
+    let text, kind;
+    if (st.converged) {
+      const since = Number.isFinite(st.converged_since) && Number.isFinite(sample.t) ? sample.t - st.converged_since : NaN;
+      // The gain estimates' spread: the b's standard deviations against the largest |b|.
+      const est = sample.estimates || {}, std = sample.estimates_std || {};
+      const bs = Object.keys(est).filter((k) => k[0] === 'b');
+      const scale = Math.max(...bs.map((k) => Math.abs(est[k])));
+      const spread = Math.max(...bs.map((k) => std[k]));
+      const uncertainty = Number.isFinite(spread) && scale > 0 ? ` · b ± ${fmt(100 * spread / scale, '%', 2)}` : '';
+      text = `converged${Number.isFinite(since) ? ` ${formatDuration(since)} ago` : ''}${uncertainty}`;
+      kind = st.estimate_valid === false ? 'warn' : 'ok';
+    } else if (st.identification && st.identification !== 'off') {
+      text = `identifying (${st.identification})`;
+      kind = 'warn';
+    } else {
+      text = 'model not identified';
+      kind = '';
+    }
+    badge.textContent = text;
+    badge.dataset.state = kind;
   }
 
   /** The supervisor's judgement: a fall-back and its reason, a refused design, an order to try. */

@@ -1,6 +1,7 @@
 // The z-plane map (SVG): unit circle, estimated plant poles (x) and zeros (o), the desired
-// closed-loop poles and the observer poles (diamonds) and the closed-loop poles of the current
-// design (dots).
+// closed-loop poles and the observer poles (diamonds) and, while the pole-placement controller
+// runs, the closed-loop poles of its design (dots). "Fit" zooms onto the dominant poles, the
+// ones near the unit circle, with z = 1 in view: at fast loop rates they crowd there.
 
 const NS = 'http://www.w3.org/2000/svg';
 const SIZE = 300;
@@ -31,27 +32,36 @@ export class ZPlane {
     this.svg = el('svg', { viewBox: `0 0 ${SIZE} ${SIZE}`, role: 'img', 'aria-label': 'z-plane map of poles and zeros' }, container);
   }
 
-  setFit(fit) { this.fit = fit; this.render(this.poles); }
+  setFit(fit) { this.fit = fit; this.render(this.poles, this.active); }
 
   /** The window [cx, cy, half-width] that shows what matters. */
-  window(points) {
+  window(points, dominant) {
     if (this.fit && points.length) {
-      const re = points.map((p) => p[0]), im = points.map((p) => p[1]);
+      // The poles that set the response (|z| >= 0.5), and z = 1 where they converge as Ts shrinks;
+      // the zeros and the poles near the origin would only widen the window.
+      const near = dominant.filter((p) => Math.hypot(p[0], p[1]) >= 0.5);
+      const fitted = [...(near.length ? near : points), [1, 0]];
+      const re = fitted.map((p) => p[0]), im = fitted.map((p) => p[1]);
       const x0 = Math.min(...re), x1 = Math.max(...re), y0 = Math.min(...im), y1 = Math.max(...im);
-      const half = Math.max(0.02, 0.6 * Math.max(x1 - x0, y1 - y0));
+      const half = Math.max(0.01, 0.6 * Math.max(x1 - x0, y1 - y0));
       return [(x0 + x1) / 2, (y0 + y1) / 2, half];
     }
     const far = points.reduce((m, p) => Math.max(m, Math.abs(p[0]), Math.abs(p[1])), 0);
     return [0, 0, Math.min(4, Math.max(1.2, far * 1.08))];
   }
 
-  render(poles) {
+  /** poles: the state's poles; active: the controller running (closed-loop poles for adaptive only). */
+  render(poles, active) {
     this.poles = poles;
+    this.active = active;
     const svg = this.svg;
     while (svg.firstChild) svg.removeChild(svg.firstChild);
     if (!poles) return;
-    const all = KINDS.flatMap(([key]) => (poles[key] || []).filter(finitePoint));
-    const [cx, cy, half] = this.window(all);
+    const shown = (key) => key !== 'closed_loop_poles' || active === 'adaptive';
+    const all = KINDS.filter(([key]) => shown(key)).flatMap(([key]) => (poles[key] || []).filter(finitePoint));
+    const dominant = ['plant_poles', 'desired_poles', 'closed_loop_poles'].filter(shown)
+      .flatMap((key) => (poles[key] || []).filter(finitePoint));
+    const [cx, cy, half] = this.window(all, dominant);
     const scale = SIZE / (2 * half);
     const px = (re) => SIZE / 2 + (re - cx) * scale;
     const py = (im) => SIZE / 2 - (im - cy) * scale;
@@ -68,6 +78,10 @@ export class ZPlane {
 
     const lines = [];
     for (const [key, cls, name] of KINDS) {
+      if (!shown(key)) {
+        lines.push(`${name}s: not shown (the ${active || 'no'} controller is running, not pole placement)`);
+        continue;
+      }
       const list = (poles[key] || []).filter(finitePoint);
       lines.push(`${name}s: ${list.length ? list.map(complex).join(', ') : 'none'}`);
       for (const p of list) {
@@ -88,7 +102,8 @@ export class ZPlane {
       }
     }
     this.container.dataset.plantPoles = String((poles.plant_poles || []).length);
-    this.container.dataset.closedLoopPoles = String((poles.closed_loop_poles || []).length);
+    this.container.dataset.closedLoopPoles = shown('closed_loop_poles') ? String((poles.closed_loop_poles || []).length) : '0';
+    this.container.dataset.window = JSON.stringify([cx, cy, half]);
     if (this.textEl) this.textEl.textContent = lines.join('; ');
   }
 }
