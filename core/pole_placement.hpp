@@ -235,8 +235,23 @@ bool roots_inside(std::array<double, K> c, double radius) {
 /// overshoots 79 % at zeta 0.5 and Ts 0.1 s where the poles alone say 16 %). 0 when it never
 /// passes the step; infinity when the response diverges. No allocation.
 template <int N>
+double designed_step_response(const std::array<double, N>& a, const std::array<double, N>& b,
+                              const ControllerCoefficients<N>& controller, ControllerForm form, int samples,
+                              double* response);
+
+template <int N>
 double designed_step_overshoot(const std::array<double, N>& a, const std::array<double, N>& b,
                                const ControllerCoefficients<N>& controller, ControllerForm form, int samples) {
+  return designed_step_response<N>(a, b, controller, form, samples, nullptr);
+}
+
+/// The same simulation, writing y of each sample to `response` (when not null, `samples`
+/// long) for a unit step: what the design promises, to draw beside a measured step. After a
+/// divergence the rest of `response` is NaN.
+template <int N>
+double designed_step_response(const std::array<double, N>& a, const std::array<double, N>& b,
+                              const ControllerCoefficients<N>& controller, ControllerForm form, int samples,
+                              double* response) {
   // (1 - z^-1) F(z^-1) = 1 + s1 z^-1 + .. + sN z^-N, F = 1 + alpha1 z^-1 + ..
   std::array<double, N> s{};
   for (int k = 1; k <= N; ++k) {
@@ -251,7 +266,11 @@ double designed_step_overshoot(const std::array<double, N>& a, const std::array<
   for (int n = 0; n < samples; ++n) {
     double y = 0.0;
     for (int k = 0; k < N; ++k) y += -a[k] * y_past[k] + b[k] * u_past[k];
-    if (!(std::abs(y) < 1e6)) return std::numeric_limits<double>::infinity();
+    if (!(std::abs(y) < 1e6)) {
+      if (response != nullptr) std::fill(response + n, response + samples, std::numeric_limits<double>::quiet_NaN());
+      return std::numeric_limits<double>::infinity();
+    }
+    if (response != nullptr) response[n] = y;
     peak = std::max(peak, y);
     const double e = 1.0 - y;
     double u = 0.0;

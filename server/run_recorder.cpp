@@ -10,6 +10,7 @@
 #include <fstream>
 #include <sstream>
 
+#include "core/pole_placement.hpp"
 #include "server/iso_time.hpp"
 #include "server/status_view.hpp"
 
@@ -72,6 +73,36 @@ InputError renamed(const InputError& e, bool has_extra) {
 
 /// Writes `text` to `path` so that the file is either its old content or all of `text`:
 /// a temporary file, checked writes, fsync, rename. Throws StorageError.
+/// The step response the pole-placement design promises for the estimate of `s` (a unit step
+/// from rest, `samples` long, the controller's zeros included), as the summary's
+/// designed_step: {"y": [...]} or {"y": null, "why": ...} when none applies.
+template <int N>
+json designed_step_of(const Sample& s, const LoopSettings& settings, std::size_t samples) {
+  std::array<double, N> a{}, b{};
+  for (int k = 0; k < N; ++k) {
+    a[k] = s.theta[k];
+    b[k] = s.theta[N + k];
+  }
+  const PolePlacementConfig& pp = settings.pole_placement;
+  const auto design = design_pole_placement<N>(a, b, desired_polynomial(pp.zeta, pp.wn, settings.sample_time),
+                                               pp.min_rcond, pp.observer_pole);
+  if (!design.ok) return {{"y", nullptr}, {"why", "the estimate at the step gives no design"}};
+  std::vector<double> y(samples);
+  designed_step_response<N>(a, b, design.controller, pp.form, static_cast<int>(samples), y.data());
+  json out = json::array();
+  for (double v : y) out.push_back(json_number(v));
+  return {{"y", std::move(out)}, {"zeta", pp.zeta}, {"wn", pp.wn}, {"form", to_string(pp.form)}};
+}
+
+json designed_step_json(const Sample& s, const LoopSettings& settings, std::int64_t samples_wanted) {
+  if (s.active != ActiveController::adaptive) {
+    return {{"y", nullptr}, {"why", std::string("the ") + to_string(s.active) + " controller ran, not pole placement"}};
+  }
+  // Enough to compare shapes; a long run's tail is flat.
+  const auto samples = static_cast<std::size_t>(std::clamp<std::int64_t>(samples_wanted, 1, 5000));
+  return s.order == 3 ? designed_step_of<3>(s, settings, samples) : designed_step_of<2>(s, settings, samples);
+}
+
 void write_file_atomically(const fs::path& path, const std::string& text) {
   const fs::path tmp = path.string() + ".tmp";
   const std::string name = path.filename().string();
@@ -385,6 +416,7 @@ json RunRecorder::finish_locked(RunRecord& run, RunState state, const SettingsSt
                              {"steady_state_error", f.steady_state_error},
                              {"noise", f.noise},
                              {"prbs_on", prbs_seen_}};
+      run.summary["designed_step"] = designed_step_;
     }
     steps_.reset();
   }
@@ -411,6 +443,7 @@ void RunRecorder::observe(const std::vector<LoopRecord>& records, const Settings
         // The step starts from where the motor is, so the figures measure this step alone.
         steps_.emplace(run.kind == "step" ? r.sample.y : r.sample.r, period_s_);
         prbs_seen_ = false;
+        designed_step_ = run.kind == "step" ? designed_step_json(r.sample, settings.settings, run.samples_wanted) : json();
         in_fault_ = false;
         try_save_meta_locked(run);
         changed.push_back(run_json(run));

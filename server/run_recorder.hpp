@@ -109,6 +109,7 @@ class RunRecorder {
   std::unique_ptr<CsvLog> log_;
   std::optional<StepTracker> steps_;
   bool prbs_seen_ = false;  ///< a sample of the active run had a PRBS part
+  nlohmann::json designed_step_;  ///< of the active step run, from its first sample's estimate
   bool in_fault_ = false;
   std::string storage_error_;
   StateListener listener_;

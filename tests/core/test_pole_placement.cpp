@@ -329,7 +329,8 @@ namespace {
 /// simulation of plant and law.
 template <int N>
 double overshoot_by_transfer_function(const std::array<double, N>& a, const std::array<double, N>& b,
-                                      const ControllerCoefficients<N>& c, ControllerForm form, int samples) {
+                                      const ControllerCoefficients<N>& c, ControllerForm form, int samples,
+                                      std::vector<double>* response = nullptr) {
   std::vector<double> B = {0.0}, G, T;
   for (int k = 0; k < N; ++k) B.push_back(b[k]);
   for (int k = 0; k <= N; ++k) G.push_back(c.beta[k]);
@@ -351,10 +352,36 @@ double overshoot_by_transfer_function(const std::array<double, N>& a, const std:
     y[n] = v / den[0];
     peak = std::max(peak, y[n]);
   }
+  if (response != nullptr) *response = y;
   return std::max(0.0, peak - 1.0);
 }
 
 }  // namespace
+
+TEST_CASE("the designed step response, sample by sample, is the closed loop's transfer function's") {
+  for (const auto form : {ControllerForm::paper, ControllerForm::two_dof}) {
+    for (double observer : {0.0, 0.5}) {
+      const auto r = design_pole_placement<2>(kEq13a, kEq13b, desired_polynomial(0.7, 3.0, 0.05), 1e-12, observer);
+      REQUIRE(r.ok);
+      std::vector<double> simulated(300), by_polynomials;
+      const double overshoot = designed_step_response<2>(kEq13a, kEq13b, r.controller, form, 300, simulated.data());
+      overshoot_by_transfer_function<2>(kEq13a, kEq13b, r.controller, form, 300, &by_polynomials);
+      double peak = 0.0;
+      for (std::size_t n = 0; n < simulated.size(); ++n) {
+        CHECK(std::abs(simulated[n] - by_polynomials[n]) < 1e-9);
+        peak = std::max(peak, simulated[n]);
+      }
+      CHECK(overshoot == doctest::Approx(std::max(0.0, peak - 1.0)));
+      CHECK(std::abs(simulated.back() - 1.0) < 1e-6);  // integral action: no steady error
+    }
+  }
+  // A diverging response is NaN from the sample it leaves +-1e6.
+  ControllerCoefficients<2> wild;
+  wild.beta = {-50.0, 0.0, 0.0};
+  std::vector<double> y(400);
+  CHECK(std::isinf(designed_step_response<2>(kEq13a, kEq13b, wild, ControllerForm::paper, 400, y.data())));
+  CHECK(std::isnan(y.back()));
+}
 
 TEST_CASE("the designed step's overshoot: plant and law simulated agree with the closed loop's transfer function") {
   const MotorParams motor;

@@ -399,6 +399,45 @@ TEST_CASE("--fast-forward runs the first seconds in virtual time, then the loop 
   CHECK(rows >= 6000);
 }
 
+TEST_CASE("a step run under pole placement carries the designed step response, and the motor follows it") {
+  ServerProcess server({"--period", "0.01", "--no-realtime"});
+  auto c = server.client();
+  // Identify under the PD, then pole placement (2dof: the response has the design's poles only).
+  REQUIRE(post(*c, "/api/commands",
+               R"([{"identification": true, "prbs": {"enabled": true, "amplitude": 0.5}, "mode": "pd"},
+                   {"pole_placement": {"zeta": 0.9, "wn": 4, "form": "2dof"}}])")->status == 200);
+  wait_for_state(*c, [](const json& s) { return s["status"]["converged"] == true; }, 30.0);
+  REQUIRE(post(*c, "/api/commands", R"({"prbs": {"enabled": false}, "identification": false, "mode": "adaptive"})")->status == 200);
+  std::this_thread::sleep_for(std::chrono::seconds(3));
+  auto res = post(*c, "/api/runs", R"({"kind": "step", "to": 1.0, "duration": 3})");
+  REQUIRE(res->status == 201);
+  const json run = wait_for_run(*c, json::parse(res->body)["id"].get<int>(), 15.0);
+  REQUIRE(run["state"] == "done");
+  const json& designed = run["summary"]["designed_step"];
+  REQUIRE(designed["y"].is_array());
+  CHECK(designed["y"].size() == 300);
+  CHECK(designed["form"] == "2dof");
+  CHECK(std::abs(designed["y"].back().get<double>() - 1.0) < 1e-3);
+  // The measured step, normalized to its size, against the design: the simulated motor is the
+  // third-order one, the model second order, so a little apart, never far.
+  res = c->Get("/api/runs/" + std::to_string(run["id"].get<int>()) + "/log.csv");
+  const Csv csv = parse_csv(res->body);
+  const double from = run["summary"]["step"]["from"].get<double>(), to = 1.0;
+  double worst = 0.0;
+  for (std::size_t i = 0; i < csv.rows.size() && i < designed["y"].size(); ++i) {
+    const double y = (std::stod(csv.rows[i][column(csv, "y")]) - from) / (to - from);
+    worst = std::max(worst, std::abs(y - designed["y"][i].get<double>()));
+  }
+  MESSAGE("largest gap between measured and designed step: ", worst);
+  CHECK(worst < 0.01);  // measured 0.0019
+  // Under the PD there is no design to compare with, and the summary says why.
+  REQUIRE(post(*c, "/api/commands", R"({"mode": "pd"})")->status == 200);
+  res = post(*c, "/api/runs", R"({"kind": "step", "to": 0.0, "duration": 0.5})");
+  const json pd_run = wait_for_run(*c, json::parse(res->body)["id"].get<int>(), 15.0);
+  CHECK(pd_run["summary"]["designed_step"]["y"].is_null());
+  CHECK(pd_run["summary"]["designed_step"]["why"] == "the pd controller ran, not pole placement");
+}
+
 TEST_CASE("a step run's log downloads as CSV and shows the position reaching the setpoint") {
   ServerProcess server({"--period", "0.01", "--no-realtime"});
   auto c = server.client();
