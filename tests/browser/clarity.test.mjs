@@ -40,6 +40,7 @@ describe('clarity and layout', { timeout: 180000 }, () => {
         noise: fmt(3.5527e-15, 'V'), tiny: fmt(8.1175e-136, 'V'), negZero: fmt(-0), small: fmt(2.5e-5, 'rad'),
         normal: fmt(0.123456789, 'rad'), big: fmt(1234567), ticks: tickLabels(null, [-0.0004, -0.0002, 0, 0.0002, 0.0004]),
         ticksMid: tickLabels(null, [-0.5, 0, 0.5, 1]), ticksFine: tickLabels(null, [0.9, 0.95, 1, 1.05]),
+        ticksQuarter: tickLabels(null, [0, 0.25, 0.5, 0.75]), ticksWhole: tickLabels(null, [0, 2, 4]),
       };
     });
     assert.equal(r.noise, '0 V');
@@ -52,6 +53,8 @@ describe('clarity and layout', { timeout: 180000 }, () => {
     assert.ok(!r.ticks.some((t) => t.startsWith('-0') && Number(t) === 0), `ticks ${r.ticks}`);
     assert.deepEqual(r.ticksMid, ['-0.5', '0.0', '0.5', '1.0']);
     assert.deepEqual(r.ticksFine, ['0.90', '0.95', '1.00', '1.05']);
+    assert.deepEqual(r.ticksQuarter, ['0.00', '0.25', '0.50', '0.75']);
+    assert.deepEqual(r.ticksWhole, ['0', '2', '4']);
     // On the page: the status card's numbers carry no e-15 noise.
     const texts = await page.locator('.kv dd, #estimates td').allTextContents();
     assert.ok(!texts.some((t) => /e-(1[3-9]|[2-9]\d|\d{3})/.test(t)), texts.join(' | '));

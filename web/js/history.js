@@ -54,12 +54,16 @@ export function batchColumns(batch) {
 }
 
 export class History {
-  constructor() { this.reset([]); }
+  /** capacity: raw samples kept (a log viewer's history holds a whole log). */
+  constructor(capacity = CAPACITY) {
+    this.capacity = capacity;
+    this.reset([]);
+  }
 
   reset(names) {
     this.names = names;
-    this.raw = new Ring(names, CAPACITY);
-    this.coarse = new Ring(names, CAPACITY + 400);
+    this.raw = new Ring(names, this.capacity);
+    this.coarse = new Ring(names, CAPACITY + 400);  // 10 minutes and more at two points per bucket
     const C = names.length;
     this.row = new Float64Array(C);       // scratch: a point being added
     this.flushRow = new Float64Array(C);  // scratch: a bucket's point
@@ -189,6 +193,30 @@ export class History {
   oldestTime() {
     if (this.coarse.size) return Math.min(this.coarse.at('t', 0), this.raw.at('t', 0));
     return this.raw.size ? this.raw.at('t', 0) : NaN;
+  }
+
+  /**
+   * Every point with t0 <= t <= t1 as rows of all columns, oldest first: the coarse level's
+   * where the raw ring no longer reaches (coarseBefore: the time up to which rows are coarse,
+   * or null), then the raw samples.
+   */
+  rows(t0, t1) {
+    const out = [];
+    let coarseBefore = null;
+    if (!this.raw.size) return { names: this.names, rows: out, coarseBefore };
+    const rawStart = this.raw.at('t', 0);
+    const take = (ring, a, b) => {
+      for (let i = a; i < b; i++) {
+        const p = ring.pos(i);
+        out.push(ring.list.map((col) => col[p]));
+      }
+    };
+    if (t0 < rawStart && this.coarse.size) {
+      const a = this.coarse.lowerBound(t0), b = this.coarse.lowerBound(Math.min(rawStart, t1));
+      if (b > a) { take(this.coarse, a, b); coarseBefore = rawStart; }
+    }
+    take(this.raw, this.raw.lowerBound(t0), this.raw.lowerBound(t1 + 1e-9));
+    return { names: this.names, rows: out, coarseBefore };
   }
 
   /**

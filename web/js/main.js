@@ -9,6 +9,7 @@ import { Plots } from './plots.js';
 import { RunsList } from './runs.js';
 import { StatusPanel } from './status.js';
 import { Stream } from './stream.js';
+import { Tools } from './tools.js';
 import { askTokenDialog } from './token.js';
 import { ZPlane } from './zplane.js';
 
@@ -18,7 +19,15 @@ const history = new History();
 const plots = new Plots(history, document.querySelector('.plots'));
 const zplane = new ZPlane($('zplane'), $('zplane-text'));
 const status = new StatusPanel();
-const runs = new RunsList($('runs'));
+const tools = new Tools(plots, history, {
+  banner: $('viewer-banner'), label: $('viewer-label'), back: $('viewer-back'), message: $('tools-message'),
+  png: $('export-png'), csv: $('export-csv'), file: $('open-log'), overlay: $('plot-overlay'),
+});
+const runs = new RunsList($('runs'), {
+  view: (run) => tools.openRun(run),
+  overlay: (run, on) => tools.toggleOverlay(run, on),
+  overlaid: (id) => tools.selected.has(id),
+});
 const controls = new Controls(document.querySelector('body'), { onRunStarted: () => runs.refresh() });
 const stream = new Stream('api/stream?history=1');
 setTokenPrompt(askTokenDialog);
@@ -33,7 +42,7 @@ function applyState(next) {
   controls.sync(next.settings, next.applied_seq);
   controls.observe(next);
   zplane.render(next.poles, next.status && next.status.active);
-  if (columns.length) plots.configure(columns, next.true_parameters);
+  if (columns.length && !tools.viewing) plots.configure(columns, next.true_parameters);
   status.connection(stream.state, stream.batches, next.stream_clients);
 }
 
@@ -58,6 +67,7 @@ stream.addEventListener('samples', (e) => {
 
 function historyReset(batch) {
   columns = batchColumns(batch);
+  if (tools.viewing) return;  // the viewer's plots stay; Back to live builds them again
   plots.configure(columns, state && state.true_parameters);
   plots.historyReset();
 }
@@ -73,7 +83,7 @@ stream.addEventListener('history', (e) => {
   const names = batchColumns(last);
   if (otherServer || names.join() !== columns.join()) {
     historyReset(last);
-  } else {
+  } else if (!tools.viewing) {
     plots.dataReplaced();
   }
   plots.requestDraw();
@@ -130,7 +140,7 @@ runs.refresh();
 
 // For the browser tests and for curious users: the live objects, read-only by convention.
 window.selftune = {
-  history, stream, controls, runs, zplane,
+  history, stream, controls, runs, zplane, tools,
   get plots() { return plots.plots; },
   get view() { return { mode: plots.mode, x: (plots.mode === 'live' ? plots.x : plots.range).slice(), span: plots.span }; },
   get state() { return state; },

@@ -55,7 +55,9 @@ export function tickLabels(u, splits) {
     const mantissaDigits = Math.max(1, Math.floor(Math.log10(Math.max(...splits.map((v) => Math.abs(v)))) - exp) + 1);
     return splits.map((v) => (Math.abs(v) < step * 1e-6 ? '0' : v.toExponential(Math.min(6, mantissaDigits - 1)).replace(/\.?0+e/, 'e')));
   }
-  const decimals = Math.max(0, Math.ceil(-Math.log10(step) - 1e-9));
+  // The fewest decimals that write the step exactly: 0.25 needs two, 0.5 one, 2 none.
+  let decimals = 0;
+  while (decimals < 12 && Math.abs(step * 10 ** decimals - Math.round(step * 10 ** decimals)) > 1e-6 * step * 10 ** decimals) decimals++;
   return splits.map((v) => {
     const s = v.toFixed(decimals);
     return /^-0(\.0*)?$/.test(s) ? s.slice(1) : s;
@@ -123,6 +125,7 @@ export class Plots {
   /** history: the History; root: element holding figure#plot-<id> > .plot-body. */
   constructor(history, root) {
     this.history = history;
+    this.liveHistory = history;
     this.root = root;
     this.span = 30;
     this.mode = 'live';          // 'live' | 'paused' | 'zoomed'
@@ -145,6 +148,8 @@ export class Plots {
 
   /** Builds the plots for these columns and true values (again only when they change). */
   configure(columns, trueParams) {
+    if (this.history === this.liveHistory) this.trueParamsLive = trueParams;
+    else trueParams = null;  // a log's motor is not the simulator's now
     const defs = definitions(columns, trueParams);
     const signature = JSON.stringify(defs.map((d) => d.series.map((s) => s.col || s.label)));
     this.trueParams = trueParams;
@@ -236,6 +241,15 @@ export class Plots {
   }
 
   resume() {
+    if (this.history !== this.liveHistory) {
+      // A log has no live end: back to the whole of it (the viewer's banner goes back to live).
+      this.mode = 'zoomed';
+      this.range = [this.history.oldestTime(), this.history.latest('t')];
+      this.dirtyFixed = true;
+      this.onChange(this.mode);
+      this.requestDraw();
+      return;
+    }
     this.mode = 'live';
     this.dirtyFixed = true;  // the live window's first frame is drawn whatever moved
     this.onChange(this.mode);
@@ -249,6 +263,28 @@ export class Plots {
     this.dirtyFixed = true;
     this.onChange(this.mode);
     this.requestDraw();
+  }
+
+  /**
+   * Draws another history (a log in the viewer) or the live one again. A log is shown whole
+   * and paused; the live history goes back to live.
+   */
+  showHistory(history) {
+    const log = history !== this.liveHistory;
+    this.history = history;
+    this.lastDrawnTotal = -1;
+    this.lastDrawnT = NaN;
+    this.signature = '';  // its columns may differ: build the plots again
+    this.configure(history.names, log ? null : this.trueParamsLive);
+    if (log) {
+      this.mode = 'zoomed';
+      this.range = [history.oldestTime(), history.latest('t')];
+      this.dirtyFixed = true;
+      this.onChange(this.mode);
+      this.requestDraw();
+    } else {
+      this.resume();
+    }
   }
 
   /** Clears a fixed window when the history started again (a new server). */

@@ -39,7 +39,10 @@ function result(run) {
 }
 
 export class RunsList {
-  constructor(table) {
+  /** hooks: view(run) opens its log in the plots; overlay(run, on) adds it to the step overlay
+   * (resolves to false when it could not); overlaid(id) says whether it is there. */
+  constructor(table, hooks = {}) {
+    this.hooks = { view: () => {}, overlay: async () => true, overlaid: () => false, ...hooks };
     this.tbody = table.tBodies[0];
     this.loading = false;
     this.again = false;
@@ -76,7 +79,7 @@ export class RunsList {
     if (!runs.length) {
       const row = tbody.insertRow();
       const td = cell(row, 'no runs yet');
-      td.colSpan = 6;
+      td.colSpan = 7;
       td.className = 'small';
       return;
     }
@@ -101,6 +104,27 @@ export class RunsList {
         a.textContent = 'CSV';
         a.setAttribute('aria-label', `download the log of run ${run.id} (CSV)`);
         link.appendChild(a);
+        const view = document.createElement('button');
+        view.type = 'button';
+        view.className = 'secondary small-button';
+        view.textContent = 'view';
+        view.title = `open the log of run ${run.id} in the plots`;
+        view.addEventListener('click', () => this.hooks.view(run));
+        link.append(' ', view);
+      }
+      const overlay = cell(row, '');
+      if (run.kind === 'step' && run.state === 'done' && run.samples > 1) {
+        const box = document.createElement('input');
+        box.type = 'checkbox';
+        box.checked = this.hooks.overlaid(run.id);
+        box.setAttribute('aria-label', `run ${run.id} in the step overlay`);
+        box.addEventListener('change', async () => {
+          box.disabled = true;
+          const ok = await this.hooks.overlay(run, box.checked);
+          if (!ok) box.checked = false;
+          box.disabled = false;
+        });
+        overlay.appendChild(box);
       }
     }
   }
