@@ -44,6 +44,7 @@ ControlServer::ControlServer(const ServeOptions& options, const LoopSettings& se
   runs_ = std::make_unique<RunRecorder>(options_.log_dir, options_.period_s, facts_.driver_description, settings_);
   commissioning_ = std::make_unique<CommissioningStore>(options_.log_dir, options_.rig_fingerprint,
                                                         options_.require_commissioning, settings_);
+  presets_ = std::make_unique<PresetStore>(options_.log_dir, settings_);
   runs_->set_listener([this](const json& run) {
     hub_.broadcast(StreamEvent::make("run", run.dump()));
   });

@@ -135,6 +135,20 @@ void install_http_api(http::Server& http, ControlServer& server) {
     });
   });
 
+  http.route("GET", "/api/presets", [&server](const Request&, Responder respond) {
+    guarded(respond, [&] { respond.send(Response::json(200, server.presets().list())); });
+  });
+  // The name as the path gives it, percent-decoded ("Slow%20and%20safe").
+  const std::string preset = "([^/]{1,200})";
+  http.route("PUT", "/api/presets/" + preset, [&server](const Request& req, Responder respond) {
+    guarded(respond, [&] { respond.send(Response::json(200, server.presets().put(req.params[0], parse_json_text(req.body)))); });
+  });
+  http.route("DELETE", "/api/presets/" + preset, [&server](const Request& req, Responder respond) {
+    guarded(respond, [&] {
+      server.presets().remove(req.params[0]);
+      respond.send(Response::json(200, {{"deleted", req.params[0]}}));
+    });
+  });
   http.route("GET", "/metrics", [&server, &http](const Request&, Responder respond) {
     guarded(respond, [&] {
       MetricsInputs in = server.metrics_inputs();

@@ -903,7 +903,11 @@ std::optional<Response> Server::Impl::refuse(const bhttp::request_parser<bhttp::
     }
   }
   // A cross-site page can send text/plain or a form without asking; application/json needs a
-  // CORS preflight, which this server never grants.
+  // CORS preflight, which this server never grants. A DELETE needs a preflight whatever its
+  // type, and has no body to read: `curl -X DELETE` needs no header.
+  if (method == "DELETE" && header[bhttp::field::content_length].empty() && header[bhttp::field::transfer_encoding].empty()) {
+    return std::nullopt;
+  }
   const std::string type = lower(trim(std::string(header[bhttp::field::content_type]).substr(
       0, std::string(header[bhttp::field::content_type]).find(';'))));
   if (type != "application/json") {

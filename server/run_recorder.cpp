@@ -11,6 +11,7 @@
 #include <sstream>
 
 #include "core/pole_placement.hpp"
+#include "server/atomic_file.hpp"
 #include "server/iso_time.hpp"
 #include "server/status_view.hpp"
 
@@ -71,8 +72,6 @@ InputError renamed(const InputError& e, bool has_extra) {
   return {field, message};
 }
 
-/// Writes `text` to `path` so that the file is either its old content or all of `text`:
-/// a temporary file, checked writes, fsync, rename. Throws StorageError.
 /// The step response the pole-placement design promises for the estimate of `s` (a unit step
 /// from rest, `samples` long, the controller's zeros included), as the summary's
 /// designed_step: {"y": [...]} or {"y": null, "why": ...} when none applies.
@@ -101,33 +100,6 @@ json designed_step_json(const Sample& s, const LoopSettings& settings, std::int6
   // Enough to compare shapes; a long run's tail is flat.
   const auto samples = static_cast<std::size_t>(std::clamp<std::int64_t>(samples_wanted, 1, 5000));
   return s.order == 3 ? designed_step_of<3>(s, settings, samples) : designed_step_of<2>(s, settings, samples);
-}
-
-void write_file_atomically(const fs::path& path, const std::string& text) {
-  const fs::path tmp = path.string() + ".tmp";
-  const std::string name = path.filename().string();
-  const int fd = ::open(tmp.c_str(), O_WRONLY | O_CREAT | O_TRUNC | O_CLOEXEC, 0644);
-  if (fd < 0) throw StorageError("metadata write " + name + ": " + std::strerror(errno));
-  const char* data = text.data();
-  std::size_t left = text.size();
-  int error = 0;
-  while (left > 0 && error == 0) {
-    const ssize_t n = ::write(fd, data, left);
-    if (n < 0 && errno == EINTR) continue;
-    if (n <= 0) {
-      error = n < 0 ? errno : EIO;
-    } else {
-      data += n;
-      left -= static_cast<std::size_t>(n);
-    }
-  }
-  if (error == 0 && ::fsync(fd) != 0 && errno != EINVAL) error = errno;
-  if (::close(fd) != 0 && error == 0 && errno != EINTR) error = errno;
-  if (error == 0 && ::rename(tmp.c_str(), path.c_str()) != 0) error = errno;
-  if (error != 0) {
-    ::unlink(tmp.c_str());
-    throw StorageError("metadata write " + name + ": " + std::strerror(error));
-  }
 }
 
 }  // namespace

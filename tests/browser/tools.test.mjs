@@ -133,6 +133,32 @@ describe('tuning tools', { timeout: 180000 }, () => {
     await page.locator('#plot-overlay').screenshot({ path: file });
   });
 
+  it('presets: saved on the server, seen by another tab, applied in one click, deleted', async () => {
+    const before = (await state()).settings;
+    await page.fill('#preset-name', 'lab default');
+    await page.click('#f-preset-save button[type=submit]');
+    const item = page.locator('#presets li[data-preset="lab default"]');
+    await waitFor('the preset listed', () => item.count().then((n) => n === 1));
+    assert.match(await item.textContent(), new RegExp(`ζ ${before.pole_placement.zeta}, ωn ${before.pole_placement.wn} rad/s, 2dof`));
+    // Another browser tab sees it.
+    const other = await openDashboard(browser.context, server);
+    await waitFor('the other tab', () => other.page.locator('#presets li[data-preset="lab default"]').count().then((n) => n === 1));
+    await other.page.close();
+    // Change the tuning, then one click puts it back.
+    await command({ pole_placement: { zeta: 2, wn: 1 }, estimator: { lambda: 0.9 } });
+    await item.locator('button', { hasText: 'lab default' }).click();
+    await waitFor('applied', async () => {
+      const s = (await state()).settings;
+      return s.pole_placement.zeta === before.pole_placement.zeta && s.pole_placement.wn === before.pole_placement.wn
+        && s.estimator.lambda === before.estimator.lambda;
+    });
+    await waitFor('the answer', () => page.locator('#presets .answer').textContent().then((x) => /^lab default applied/.test(x)));
+    assert.equal((await api(server, 'api/presets')).body.presets[0].name, 'lab default');
+    await item.locator('button', { hasText: 'delete' }).click();
+    await waitFor('deleted', () => item.count().then((n) => n === 0));
+    assert.deepEqual((await api(server, 'api/presets')).body.presets, []);
+  });
+
   it('exports the plots as PNG and the visible window as CSV', async () => {
     await page.click('#span button[data-span="10"]');
     await page.click('#pause');

@@ -438,6 +438,52 @@ TEST_CASE("a step run under pole placement carries the designed step response, a
   CHECK(pd_run["summary"]["designed_step"]["why"] == "the pd controller ran, not pole placement");
 }
 
+TEST_CASE("presets: saved on the server, validated, listed by name, kept across a restart, deleted") {
+  const std::string dir = make_temp_dir("selftune-presets");
+  {
+    ServerProcess server({"--period", "0.01", "--no-realtime", "--token", "s3cret-token"}, dir);
+    auto c = server.client();
+    httplib::Headers auth = {{"Authorization", "Bearer s3cret-token"}};
+    const std::string slow = R"({"pole_placement": {"zeta": 1, "wn": 1.5, "form": "2dof"}, "estimator": {"lambda": 0.98}})";
+    CHECK(c->Put("/api/presets/slow%20and%20safe", slow, "application/json")->status == 401);  // a write: the token
+    auto res = c->Put("/api/presets/slow%20and%20safe", auth, slow, "application/json");
+    REQUIRE(res->status == 200);
+    CHECK(json::parse(res->body)["name"] == "slow and safe");
+    REQUIRE(c->Put("/api/presets/Fast", auth, R"({"pole_placement": {"zeta": 0.7, "wn": 6}, "pd": {"kp": 2}})",
+                   "application/json")->status == 200);
+    // Refused, naming the field, and nothing saved.
+    const std::vector<std::pair<std::string, std::string>> bad = {
+        {"/api/presets/x", R"({"setpoint": 1})"},                      // moves the motor: not a preset
+        {"/api/presets/x", R"({"pole_placement": {"wn": 1000}})"},     // beyond pi / Ts
+        {"/api/presets/x", R"({"pole_placement": {"hold_band": 1}})"}, // not a tuner's setting
+        {"/api/presets/x", R"({})"},
+        {"/api/presets/x", R"([1, 2])"},
+        {"/api/presets/%20x", R"({"pd": {"kp": 1}})"},                  // a name with a leading space
+        {"/api/presets/a%2Fb", R"({"pd": {"kp": 1}})"},
+    };
+    for (const auto& [path, body] : bad) {
+      res = c->Put(path, auth, body, "application/json");
+      REQUIRE(res);
+      CAPTURE(path);
+      CAPTURE(body);
+      CHECK(((res->status == 400) || (res->status == 404)));
+    }
+    const json list = get_json(*c, "/api/presets");
+    REQUIRE(list["presets"].size() == 2);
+    CHECK(list["presets"][0]["name"] == "Fast");  // by name
+    CHECK(list["presets"][1]["settings"] == json::parse(slow));
+    // Applying one is a command like any other.
+    REQUIRE(c->Post("/api/commands", auth, list["presets"][1]["settings"].dump(), "application/json")->status == 200);
+    CHECK(get_json(*c, "/api/config")["pole_placement"]["wn"] == 1.5);
+  }
+  ServerProcess again({"--period", "0.01", "--no-realtime"}, dir);
+  auto c = again.client();
+  CHECK(get_json(*c, "/api/presets")["presets"].size() == 2);
+  CHECK(c->Delete("/api/presets/Fast")->status == 200);
+  CHECK(c->Delete("/api/presets/Fast")->status == 404);
+  CHECK(get_json(*c, "/api/presets")["presets"].size() == 1);
+}
+
 TEST_CASE("a step run's log downloads as CSV and shows the position reaching the setpoint") {
   ServerProcess server({"--period", "0.01", "--no-realtime"});
   auto c = server.client();

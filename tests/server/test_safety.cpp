@@ -485,6 +485,12 @@ TEST_CASE("storage: an unwritable log folder refuses runs with the reason and ch
   CHECK(health["ok"] == true);
   CHECK(health["storage"]["ok"] == false);
   CHECK(c->Post("/api/commands", R"({"setpoint": 0.2})", "application/json")->status == 200);  // the loop is unaffected
+  // A preset cannot be saved either: the reason, and no preset appears.
+  res = c->Put("/api/presets/fast", R"({"pole_placement": {"wn": 3}})", "application/json");
+  REQUIRE(res);
+  CHECK(res->status == 507);
+  CHECK(json::parse(res->body)["error"].get<std::string>().find("presets not saved: presets.json") != std::string::npos);
+  CHECK(get_json(*c, "/api/presets")["presets"].empty());
 }
 
 TEST_CASE("storage: a full disk fails the run with the reason, the loop runs on, nothing is torn or reused") {

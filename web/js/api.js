@@ -69,3 +69,7 @@ export const stopNow = () => request('POST', 'api/stop');
 /** {kind: "step", to, duration} or {kind: "prbs", duration, amplitude}; resolves to the run. */
 export const startRun = (run) => request('POST', 'api/runs', run);
 export const runLogUrl = (id) => `api/runs/${encodeURIComponent(id)}/log.csv`;
+export const getPresets = () => request('GET', 'api/presets');
+/** Creates or replaces the preset `name` with a partial settings object. */
+export const putPreset = (name, settings) => request('PUT', `api/presets/${encodeURIComponent(name)}`, settings);
+export const deletePreset = (name) => request('DELETE', `api/presets/${encodeURIComponent(name)}`);

@@ -8,6 +8,7 @@ import { History, batchColumns } from './history.js';
 import { Plots } from './plots.js';
 import { RunsList } from './runs.js';
 import { StatusPanel } from './status.js';
+import { Presets } from './presets.js';
 import { Stream } from './stream.js';
 import { Tools } from './tools.js';
 import { askTokenDialog } from './token.js';
@@ -30,6 +31,10 @@ const runs = new RunsList($('runs'), {
 });
 const controls = new Controls(document.querySelector('body'), { onRunStarted: () => runs.refresh() });
 const stream = new Stream('api/stream?history=1');
+const presets = new Presets($('presets'), {
+  settings: () => state && state.settings,
+  onApplied: (res) => controls.sync(res.settings, res.seq),
+});
 setTokenPrompt(askTokenDialog);
 
 let state = null;
@@ -97,6 +102,7 @@ stream.addEventListener('connection', (e) => {
   if (e.detail === 'connected') {
     controls.resetSeq();  // perhaps a new server, whose command numbers start at 0
     runs.refresh();
+    presets.refresh();
   }
 });
 
@@ -140,7 +146,7 @@ runs.refresh();
 
 // For the browser tests and for curious users: the live objects, read-only by convention.
 window.selftune = {
-  history, stream, controls, runs, zplane, tools,
+  history, stream, controls, runs, zplane, tools, presets,
   get plots() { return plots.plots; },
   get view() { return { mode: plots.mode, x: (plots.mode === 'live' ? plots.x : plots.range).slice(), span: plots.span }; },
   get state() { return state; },
