@@ -49,7 +49,7 @@ add_library(selftune_app STATIC server/json_settings.cpp server/experiment.cpp s
                                 server/external_plant_settings.cpp
                                 server/csv_log.cpp server/cli.cpp server/rt_loop.cpp server/settings_store.cpp
                                 server/status_view.cpp server/stream_hub.cpp server/sample_history.cpp server/run_recorder.cpp
-                                server/publisher.cpp server/commissioning_store.cpp server/preset_store.cpp server/control_server.cpp
+                                server/publisher.cpp server/commissioning_store.cpp server/preset_store.cpp server/experiment_service.cpp server/control_server.cpp
                                 server/http_server.cpp
                                 server/http_api.cpp server/serve.cpp server/driver_factory.cpp server/replay.cpp)
 target_link_libraries(selftune_app PUBLIC selftune_core selftune_sim selftune_external nlohmann_json::nlohmann_json

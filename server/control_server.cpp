@@ -78,6 +78,7 @@ void ControlServer::stop() {
   if (publisher_) publisher_->stop();  // logs what the loop produced up to its last sample
   runs_->interrupt_active();
   settings_.shutdown();  // requests waiting for an acknowledgement are answered now
+  experiments_.shutdown();
   hub_.shutdown();
 }
 

@@ -14,6 +14,7 @@
 #include <string>
 
 #include "server/commissioning_store.hpp"
+#include "server/experiment_service.hpp"
 #include "server/preset_store.hpp"
 #include "server/publisher.hpp"
 #include "server/rt_loop.hpp"
@@ -80,6 +81,7 @@ class ControlServer {
   SettingsStore& settings() { return settings_; }
   RunRecorder& runs() { return *runs_; }
   PresetStore& presets() { return *presets_; }
+  ExperimentService& experiments() { return experiments_; }
   [[nodiscard]] const ServeOptions& options() const { return options_; }
   /// How long a command's answer waits for the loop to apply it.
   [[nodiscard]] std::chrono::milliseconds apply_timeout() const;
@@ -95,6 +97,7 @@ class ControlServer {
   std::unique_ptr<RunRecorder> runs_;
   std::unique_ptr<CommissioningStore> commissioning_;
   std::unique_ptr<PresetStore> presets_;
+  ExperimentService experiments_;
   std::unique_ptr<Publisher> publisher_;
   ServerFacts facts_;
   bool started_ = false;

@@ -135,6 +135,19 @@ void install_http_api(http::Server& http, ControlServer& server) {
     });
   });
 
+  // An experiment file, run in virtual time on the simulator beside the live loop; the answer
+  // (summary and CSV log) comes when it has run.
+  http.route("POST", "/api/experiments", [&server](const Request& req, Responder respond) {
+    guarded(respond, [&] {
+      server.experiments().start(parse_json_text(req.body), [respond](json result) {
+        if (result.contains("error")) {
+          respond.send(Response::error(500, "the experiment failed: " + result["error"].get<std::string>()));
+        } else {
+          respond.send(Response::json(200, result));
+        }
+      });
+    });
+  });
   http.route("GET", "/api/presets", [&server](const Request&, Responder respond) {
     guarded(respond, [&] { respond.send(Response::json(200, server.presets().list())); });
   });

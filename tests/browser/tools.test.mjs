@@ -159,6 +159,25 @@ describe('tuning tools', { timeout: 180000 }, () => {
     assert.deepEqual((await api(server, 'api/presets')).body.presets, []);
   });
 
+  it('runs an experiment file on the server in virtual time and opens its log; refuses what it must', async () => {
+    const file = path.resolve(path.dirname(new URL(import.meta.url).pathname), '../../experiments/adaptive-step.json');
+    const doc = JSON.parse(await readFile(file, 'utf8'));
+    await page.setInputFiles('#run-experiment', file);
+    await waitFor('the experiment in the viewer', () => page.locator('#viewer-label').textContent()
+      .then((x) => x.startsWith(`Viewing experiment ${doc.name}: `)), { timeoutMs: 20000 });
+    assert.match(await page.locator('#tools-message').textContent(), /ran on the simulator: \d+ samples/);
+    const n = await page.evaluate(() => window.selftune.plots.position.data[0].length);
+    assert.ok(n > 100, `${n} samples drawn`);
+    await page.click('#viewer-back');
+    const bad = path.join(OUT_DIR, 'bad-experiment.json');
+    await writeFile(bad, '{"duration": 5,');
+    await page.setInputFiles('#run-experiment', bad);
+    await waitFor('not JSON', () => page.locator('#tools-message').textContent().then((x) => x.startsWith('bad-experiment.json: not JSON')));
+    await writeFile(bad, JSON.stringify({ plant: { external: { command: ['sh', '-c', 'true'] } } }));
+    await page.setInputFiles('#run-experiment', bad);
+    await waitFor('external refused', () => page.locator('#tools-message').textContent().then((x) => /simulator only/.test(x)));
+  });
+
   it('exports the plots as PNG and the visible window as CSV', async () => {
     await page.click('#span button[data-span="10"]');
     await page.click('#pause');

@@ -484,6 +484,54 @@ TEST_CASE("presets: saved on the server, validated, listed by name, kept across 
   CHECK(get_json(*c, "/api/presets")["presets"].size() == 1);
 }
 
+TEST_CASE("an uploaded experiment runs in virtual time beside the live loop, with selftune run's summary and log") {
+  ServerProcess server({"--period", "0.01", "--no-realtime"});
+  auto c = server.client();
+  const std::string file = std::string(SELFTUNE_SOURCE_DIR) + "/experiments/adaptive-step.json";
+  std::ifstream in(file);
+  std::stringstream text;
+  text << in.rdbuf();
+  const double t_before = get_json(*c, "/api/state")["sample"]["t"].get<double>();
+  auto res = post(*c, "/api/experiments", text.str());
+  REQUIRE(res);
+  REQUIRE(res->status == 200);
+  const json result = json::parse(res->body);
+  // The same as the command line's, number for number: one code path.
+  const auto [status, out] = run_selftune("run " + file);
+  REQUIRE(status == 0);
+  CHECK(result["summary"] == json::parse(out));
+  const Csv csv = parse_csv(result["csv"].get<std::string>());
+  CHECK(static_cast<std::int64_t>(csv.rows.size()) == result["samples"].get<std::int64_t>());
+  CHECK(csv.header[0] == "t");
+  // The live loop ran on meanwhile, untouched.
+  std::this_thread::sleep_for(std::chrono::milliseconds(300));
+  const json after = get_json(*c, "/api/state");
+  CHECK(after["sample"]["t"].get<double>() > t_before);
+  CHECK(after["status"]["health"] == "running");
+  // Refused: an external plant (the server would run the program it names), too many samples, bad JSON.
+  res = post(*c, "/api/experiments", R"({"plant": {"external": {"command": ["sh", "-c", "touch /tmp/selftune-pwned"]}}})");
+  CHECK(res->status == 400);
+  CHECK(json::parse(res->body)["field"] == "plant.external");
+  CHECK(!std::filesystem::exists("/tmp/selftune-pwned"));
+  res = post(*c, "/api/experiments", R"({"duration": 3600, "sample_time": 0.001})");
+  CHECK(res->status == 400);
+  CHECK(json::parse(res->body)["error"].get<std::string>().find("at most 200000") != std::string::npos);
+  CHECK(post(*c, "/api/experiments", R"({"duration": )")->status == 400);
+  // One at a time: a second while the first runs (0.4 s: the rig model's substeps) is 409.
+  std::thread first([&server] {
+    auto c2 = server.client();
+    post(*c2, "/api/experiments",
+         R"({"duration": 1900, "sample_time": 0.01, "plant": {"substep": 0.0001, "friction": {"coulomb": 0.01}}})");
+  });
+  std::this_thread::sleep_for(std::chrono::milliseconds(50));
+  bool busy = false;
+  for (int i = 0; i < 200 && !busy; ++i) {
+    busy = post(*c, "/api/experiments", R"({"duration": 1, "sample_time": 0.01})")->status == 409;
+  }
+  first.join();
+  CHECK(busy);
+}
+
 TEST_CASE("a step run's log downloads as CSV and shows the position reaching the setpoint") {
   ServerProcess server({"--period", "0.01", "--no-realtime"});
   auto c = server.client();

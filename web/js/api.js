@@ -73,3 +73,5 @@ export const getPresets = () => request('GET', 'api/presets');
 /** Creates or replaces the preset `name` with a partial settings object. */
 export const putPreset = (name, settings) => request('PUT', `api/presets/${encodeURIComponent(name)}`, settings);
 export const deletePreset = (name) => request('DELETE', `api/presets/${encodeURIComponent(name)}`);
+/** An experiment document, run in virtual time on the server's simulator; resolves to {name, summary, samples, csv}. */
+export const runExperiment = (doc) => request('POST', 'api/experiments', doc);

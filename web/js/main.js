@@ -22,8 +22,9 @@ const zplane = new ZPlane($('zplane'), $('zplane-text'));
 const status = new StatusPanel();
 const tools = new Tools(plots, history, {
   banner: $('viewer-banner'), label: $('viewer-label'), back: $('viewer-back'), message: $('tools-message'),
-  png: $('export-png'), csv: $('export-csv'), file: $('open-log'), overlay: $('plot-overlay'),
+  png: $('export-png'), csv: $('export-csv'), file: $('open-log'), experiment: $('run-experiment'), overlay: $('plot-overlay'),
 });
+tools.driver = () => (state && state.driver && state.driver.name) || '';
 const runs = new RunsList($('runs'), {
   view: (run) => tools.openRun(run),
   overlay: (run, on) => tools.toggleOverlay(run, on),

@@ -5,6 +5,7 @@
 
 /* global uPlot */
 
+import { runExperiment } from './api.js';
 import { History } from './history.js';
 import { fmt, tickLabels } from './plots.js';
 
@@ -85,6 +86,12 @@ export class Tools {
       if (f) this.openFile(f);
       elements.file.value = '';
     });
+    elements.experiment.addEventListener('change', () => {
+      const f = elements.experiment.files[0];
+      if (f) this.runExperimentFile(f);
+      elements.experiment.value = '';
+    });
+    this.driver = () => '';  // set by main.js: the server's driver name
   }
 
   bindDrop() {
@@ -113,6 +120,36 @@ export class Tools {
     if (file.size > 200e6) return this.say(`${file.name}: ${fmt(file.size / 1e6, 'MB', 3)} is more than this page opens (200 MB)`, 'error');
     try {
       this.show(parseLog(await file.text()), `file ${file.name}`);
+    } catch (e) {
+      this.say(`${file.name}: ${e.message}`, 'error');
+    }
+  }
+
+  /**
+   * Runs an experiment file (the JSON of `selftune run`) on the server's simulator in virtual
+   * time, then opens its log in the viewer. On a rig it still runs on the simulator: asked first.
+   */
+  async runExperimentFile(file) {
+    let doc;
+    try {
+      doc = JSON.parse(await file.text());
+    } catch (e) {
+      return this.say(`${file.name}: not JSON (${e.message})`, 'error');
+    }
+    if (this.driver() && this.driver() !== 'sim'
+        && !window.confirm(`${file.name} runs on the simulator, in virtual time, not on the rig (${this.driver()}). Run it?`)) {
+      return this.say(`${file.name}: not run`, '');
+    }
+    this.say(`running ${file.name} on the simulator…`, 'pending');
+    try {
+      const result = await runExperiment(doc);
+      const s = result.summary || {};
+      const label = `experiment ${result.name || file.name}`;
+      this.show(parseLog(result.csv), label);
+      const facts = [`${result.samples} samples`];
+      if (Number.isFinite(s.converged_at)) facts.push(`converged at ${fmt(s.converged_at, 's')}`);
+      if (s.fault) facts.push(`fault: ${s.fault.reason} at ${fmt(s.fault.t, 's')}`);
+      this.say(`${file.name} ran on the simulator: ${facts.join(', ')}`, s.fault ? 'error' : 'ok');
     } catch (e) {
       this.say(`${file.name}: ${e.message}`, 'error');
     }
