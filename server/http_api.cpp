@@ -90,11 +90,21 @@ void install_http_api(http::Server& http, ControlServer& server) {
 
   http.route("GET", "/api/stream", [&server](const Request& req, Responder respond) {
     guarded(respond, [&] {
-      const auto history = req.query_param("history");
-      if (history && *history != "0" && *history != "1") {
-        return respond.send(Response::error(400, "history must be 0 or 1, not \"" + *history + "\""));
+      // Read strictly from the raw query: once, exactly 0 or 1 (a %00 that does not decode is
+      // not "no parameter").
+      int history = -1;
+      for (std::string_view rest = req.query; !rest.empty();) {
+        const auto amp = rest.find('&');
+        const std::string_view part = rest.substr(0, amp);
+        rest = amp == std::string_view::npos ? std::string_view() : rest.substr(amp + 1);
+        if (part.substr(0, part.find('=')) != "history") continue;
+        if (history != -1) return respond.send(Response::error(400, "history is given twice", "history"));
+        if (part != "history=0" && part != "history=1") {
+          return respond.send(Response::error(400, "history must be 0 or 1, not \"" + std::string(part.substr(std::min(part.size(), std::size_t{8}))) + "\"", "history"));
+        }
+        history = part.back() - '0';
       }
-      auto source = server.connect_stream(history == "1");
+      auto source = server.connect_stream(history == 1);
       if (!source) {
         return respond.send(Response::error(
             503, "too many stream clients (" + std::to_string(server.options().max_stream_clients) + ")"));

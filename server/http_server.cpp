@@ -672,9 +672,21 @@ class Session : public std::enable_shared_from_this<Session> {
     }
     next_event_ = 0;
     if (ws_) return write_next_message();
-    pending_.clear();
-    for (const auto& e : events_) pending_ += e->sse;
-    write_pending();
+    // The events' own text, not a copy: a history is megabytes, shared by every client.
+    buffers_.clear();
+    for (const auto& e : events_) buffers_.emplace_back(e->sse.data(), e->sse.size());
+    write_buffers();
+  }
+
+  void write_buffers() {
+    writing_ = true;
+    arm_write_timer();
+    auto done = [self = shared_from_this()](beast::error_code ec, std::size_t) { self->written(ec); };
+    if (chunked_) {
+      net::async_write(stream_, bhttp::make_chunk(buffers_), std::move(done));
+    } else {
+      net::async_write(stream_, buffers_, std::move(done));
+    }
   }
 
   /// A client that takes longer than this to accept one write has stopped reading: dropped.
@@ -747,6 +759,7 @@ class Session : public std::enable_shared_from_this<Session> {
   std::vector<EventSource::Event> events_;
   std::size_t next_event_ = 0;
   std::string pending_;
+  std::vector<net::const_buffer> buffers_;  ///< into events_, while an SSE write is in flight
   std::atomic<bool> wake_pending_{false};
   bool writing_ = false;
   bool chunked_ = true;

@@ -3,6 +3,8 @@
 #include <algorithm>
 #include <chrono>
 #include <iostream>
+
+#include <malloc.h>
 #include <memory>
 
 namespace selftune {
@@ -36,6 +38,10 @@ void Publisher::main() {
     }
     batch.clear();
     if (last_round) break;
+    // A history client's connection allocates megabytes for a moment (on an HTTP thread,
+    // in that thread's arena): give what is free back to the system now and then, so that
+    // the resident size is what is in use, not the high-water mark of the busiest second.
+    if (++rounds_ % static_cast<std::uint64_t>(10 * parts_.publish_hz) == 0) malloc_trim(0);
     next += interval;
     const auto now = std::chrono::steady_clock::now();
     if (next < now) next = now;  // after a stall, no burst of catch-up rounds
@@ -48,9 +54,16 @@ void Publisher::round(std::vector<LoopRecord>& batch) {
   while (parts_.loop.records().pop(record)) batch.push_back(record);
   // A STOP the loop applied between samples is acknowledged without waiting for a sample.
   const std::uint64_t early = parts_.early_acks ? parts_.loop.early_applied_seq() : 0;
+  const auto now = std::chrono::steady_clock::now();
+  const bool status_due = now - last_status_sent_ >= std::chrono::duration<double>(parts_.status_interval_s);
   if (batch.empty()) {
     last_applied_ = std::max(last_applied_, early);
     parts_.settings.applied(last_applied_);  // also expires acknowledgements that waited too long
+    // A slow loop (a period of 1 s) still gets its status event on time.
+    if (status_due) {
+      last_status_sent_ = now;
+      parts_.hub.broadcast(StreamEvent::make("status", parts_.status_json()));
+    }
     return;
   }
   // A fault latches a STOP: clearing the fault must not restart the motor by itself. Latched
@@ -74,9 +87,7 @@ void Publisher::round(std::vector<LoopRecord>& batch) {
   // A status event whenever something a user watches changes state, and at least once per
   // status interval.
   std::string signature = status_signature(batch.back());
-  const auto now = std::chrono::steady_clock::now();
-  if (signature != last_status_ ||
-      now - last_status_sent_ >= std::chrono::duration<double>(parts_.status_interval_s)) {
+  if (signature != last_status_ || status_due) {
     last_status_ = std::move(signature);
     last_status_sent_ = now;
     parts_.hub.broadcast(StreamEvent::make("status", parts_.status_json()));

@@ -42,9 +42,10 @@ class Publisher {
     /// Acknowledge a STOP the loop applied between samples without waiting for the next sample
     /// (and the state that shows it): worth it only where samples are far apart.
     bool early_acks = false;
-    /// A status event at least this often (loop timing, poles and run progress change
-    /// without a change of state), so that a dashboard needs no polling.
-    double status_interval_s = 1.0;
+    /// A status event at least once a second (loop timing, poles and run progress change
+    /// without a change of state), so that a dashboard needs no polling: this interval, plus
+    /// at most one publish round (50 ms).
+    double status_interval_s = 0.9;
   };
 
   explicit Publisher(Parts parts) : parts_(std::move(parts)) {}
@@ -70,6 +71,7 @@ class Publisher {
   std::chrono::steady_clock::time_point last_status_sent_{};
   std::uint64_t last_applied_ = 0;
   std::uint32_t last_faults_entered_ = 0;
+  std::uint64_t rounds_ = 0;
 };
 
 }  // namespace selftune

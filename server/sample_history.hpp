@@ -32,7 +32,8 @@ class SampleHistory {
     std::size_t raw_capacity = 12000;
     double bucket_s = 0.1;
     double span_s = 600.0;
-    std::size_t chunk_rows = 500;
+    /// Small: a connection serializes the partial blocks itself, on an HTTP thread.
+    std::size_t chunk_rows = 250;
   };
 
   SampleHistory(Limits limits, std::string server, std::int64_t monotonic_to_wall_ns);

@@ -15,6 +15,7 @@ class StreamHub::Client final : public EventSource, public std::enable_shared_fr
     out.insert(out.end(), queue_.begin(), queue_.end());
     queue_.clear();
     bound_ = max_queued_;  // a backlog, once taken, no longer widens it
+    queued_bytes_ = 0;
     return true;
   }
 
@@ -48,11 +49,14 @@ class StreamHub::Client final : public EventSource, public std::enable_shared_fr
     {
       std::lock_guard lock(mutex_);
       if (dropped_ || closed_) return false;
-      if (queue_.size() >= bound_) {
+      // Bounded in events and in bytes: a fast-forwarding loop's batches are megabytes each.
+      const std::size_t bytes = event->json.size();
+      if (queue_.size() >= bound_ || queued_bytes_ + bytes > kMaxQueuedBytes) {
         dropped_ = dropped_now = true;
         queue_.clear();
       } else {
         queue_.push_back(event);
+        queued_bytes_ += bytes;
       }
     }
     notify();
@@ -95,6 +99,8 @@ class StreamHub::Client final : public EventSource, public std::enable_shared_fr
   const std::size_t max_queued_;
   std::mutex mutex_;
   std::size_t bound_;  ///< max_queued_, plus the backlog while it is queued
+  std::size_t queued_bytes_ = 0;  ///< of the broadcasts queued (the backlog not counted)
+  static constexpr std::size_t kMaxQueuedBytes = 32u << 20;
   std::deque<Event> queue_;
   std::function<void()> wake_;
   bool dropped_ = false;

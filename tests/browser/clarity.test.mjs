@@ -157,7 +157,10 @@ describe('clarity and layout', { timeout: 180000 }, () => {
     await page.focus('#in-zeta');
     await page.keyboard.press('3');
     assert.equal(await page.evaluate(() => window.selftune.view.span), 10, 'a digit typed in a field is not a shortcut');
+    // Esc in a field is STOP too.
     await page.press('#in-zeta', 'Escape');
+    await waitFor('stopped', async () => Boolean((await state()).stopped));
+    await command({ resume: true });
   });
 
   it('the plots stay in view while the controls and the runs table are used: laptop, tablet, phone', async (t) => {

@@ -39,6 +39,13 @@ async function clearFaultIfAny(t) {
   if ((await state()).stopped) await api(server, 'api/commands', { method: 'POST', body: { resume: true } });
 }
 
+/** Esc in a field: the loop stops (latched); released and put back in `mode` for the next checks. */
+async function escStops(selector, mode) {
+  await page.press(selector, 'Escape');
+  await waitFor(`stopped by Esc in ${selector}`, async () => Boolean((await state()).stopped));
+  await api(server, 'api/commands', { method: 'POST', body: [{ resume: true }, { mode }] });
+}
+
 describe('dashboard', { timeout: 120000 }, () => {
   before(async () => {
     browser = await launchBrowser();
@@ -235,7 +242,8 @@ describe('dashboard', { timeout: 120000 }, () => {
     await page.locator('#in-setpoint').pressSequentially('1e');
     await page.click('#f-setpoint button[type=submit]');
     assert.equal(await page.locator('#err-f-setpoint-setpoint').textContent(), 'r: not a number');
-    await page.press('#in-setpoint', 'Escape');
+    await escStops('#in-setpoint', before.mode);  // puts the edit back, and is STOP, as everywhere
+    assert.equal(await page.inputValue('#in-setpoint'), String(before.setpoint));
     assert.deepEqual((await api(server, 'api/config')).body, before);
     // The server has the last word: what it refuses appears at the field with its value kept.
     await page.fill('#in-lambda', '2');
@@ -247,10 +255,20 @@ describe('dashboard', { timeout: 120000 }, () => {
     assert.match(await error.textContent(), /estimator\.lambda 2 must be in \(0, 1\] \(still 0\.95\)/);
     assert.match(await page.locator('#f-ident .answer').textContent(), /not applied \(HTTP 400\)/);
     assert.deepEqual((await api(server, 'api/config')).body, before);
-    // Esc in the field goes back to the server's value.
-    await page.press('#in-lambda', 'Escape');
+    // Esc in the field goes back to the server's value (and stops the loop).
+    await escStops('#in-lambda', before.mode);
     assert.equal(await page.inputValue('#in-lambda'), '0.95');
     assert.equal(await error.textContent(), '');
+    // A decimal comma is not read as a number (a number field made "1,5" 15 and sent it).
+    await page.fill('#in-setpoint', '1,5');
+    await page.click('#f-setpoint button[type=submit]');
+    assert.equal(await page.locator('#err-f-setpoint-setpoint').textContent(), 'r: a decimal point, not a comma (1.5)');
+    for (const text of ['1 000', '0x10', '1e', '--1', 'NaN', 'Infinity', '1e400']) {
+      await page.fill('#in-setpoint', text);
+      await page.click('#f-setpoint button[type=submit]');
+      assert.match(await page.locator('#err-f-setpoint-setpoint').textContent(), /^r: (not a number|out of range for a number)$/, text);
+    }
+    await page.fill('#in-setpoint', String(before.setpoint));
     // Legal but suspicious: a warning, and the value is sent.
     await page.fill('#in-prbs-amplitude', '50');
     await page.click('#f-prbs button[type=submit]');

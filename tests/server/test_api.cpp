@@ -365,10 +365,14 @@ TEST_CASE("a stream client that asks for the history gets every sample since the
   // Without the parameter, no history; a bad value is refused.
   const auto plain = sse_events(read_stream(*c, "/api/stream", 0.5));
   for (const auto& [type, data] : plain) CHECK(type != "history");
-  auto res = c->Get("/api/stream?history=yes");
-  REQUIRE(res);
-  CHECK(res->status == 400);
-  CHECK(json::parse(res->body)["error"].get<std::string>().find("history") != std::string::npos);
+  for (const char* query : {"history=yes", "history=%00", "history=1%00", "history=%", "history=", "history",
+                            "history=1&history=0", "x=1&history=2"}) {
+    CAPTURE(query);
+    auto res = c->Get(std::string("/api/stream?") + query);
+    REQUIRE(res);
+    CHECK(res->status == 400);
+    CHECK(json::parse(res->body)["field"] == "history");
+  }
 }
 
 TEST_CASE("--fast-forward runs the first seconds in virtual time, then the loop keeps the wall clock") {

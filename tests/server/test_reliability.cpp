@@ -416,18 +416,22 @@ TEST_CASE("SIGKILL during a run: the log is valid CSV to the last flush, a new s
 }
 
 TEST_CASE("memory stays flat under serve with stream clients (90 s here, 10 minutes in bench/)") {
-  ServerProcess server({"--period", "0.001", "--no-realtime"});
+  // The stream's sample history grows for its first 10 minutes, then holds: fast-forwarded
+  // through them first, so what is measured is the steady state.
+  ServerProcess server({"--period", "0.001", "--no-realtime", "--fast-forward", "600"});
   auto c = server.client();
+  wait_for_state(*c, [](const json& s) { return s["sample"].is_object() && s["sample"]["t"] >= 600.0; }, 60.0);
   REQUIRE(post_status(*c, "/api/commands", R"({"setpoint": 1.0, "identification": true, "prbs": {"enabled": true}})") ==
           200);
   std::atomic<bool> stop{false};
   std::vector<std::thread> threads;
   for (int i = 0; i < 5; ++i) {
-    threads.emplace_back([&] {
-      while (!stop.load()) {  // clients come and go
+    threads.emplace_back([&, i] {
+      while (!stop.load()) {  // clients come and go, three of them with the history
         auto sc = server.client();
         const auto until = std::chrono::steady_clock::now() + std::chrono::seconds(5);
-        sc->Get("/api/stream", [&](const char*, std::size_t) { return !stop.load() && std::chrono::steady_clock::now() < until; });
+        sc->Get(i < 3 ? "/api/stream?history=1" : "/api/stream",
+                [&](const char*, std::size_t) { return !stop.load() && std::chrono::steady_clock::now() < until; });
       }
     });
   }
@@ -447,5 +451,5 @@ TEST_CASE("memory stays flat under serve with stream clients (90 s here, 10 minu
   MESSAGE("RSS after warm-up " << first << " kB, 70 s later " << last << " kB");
   CHECK(first > 0);
   CHECK(last - first < 1024);
-  CHECK(last < 30 * 1024);
+  CHECK(last < 48 * 1024);  // 30 MB before the history, which holds about 14 MB at 1 kHz
 }

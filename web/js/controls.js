@@ -24,7 +24,7 @@ function setPath(obj, path, value) {
 
 function inputValue(input) {
   if (input.type === 'checkbox') return input.checked;
-  if (input.type === 'number') return input.value.trim() === '' ? null : Number(input.value);
+  if (input.dataset.number !== undefined) return input.value.trim() === '' ? null : Number(input.value.trim());
   return input.value;
 }
 
@@ -49,8 +49,8 @@ export class Controls {
 
   /** The local check of a number input: shows its error or warning; true when it may be sent. */
   checkInput(input) {
-    if (input.type !== 'number' || !FIELDS[input.dataset.field]) return true;
-    const result = check(input.dataset.field, { text: input.value, badInput: input.validity.badInput }, this.settings);
+    if (input.dataset.number === undefined || !FIELDS[input.dataset.field]) return true;
+    const result = check(input.dataset.field, { text: input.value }, this.settings);
     const el = document.getElementById(input.getAttribute('aria-describedby'));
     if (result.error) {
       input.setAttribute('aria-invalid', 'true');
@@ -64,7 +64,7 @@ export class Controls {
 
   /** The range beside every input, from the server's settings (wn's depends on the period). */
   showRanges() {
-    for (const input of this.root.querySelectorAll('input[type="number"][data-field]')) {
+    for (const input of this.root.querySelectorAll('input[data-number][data-field]')) {
       const range = input.parentElement.querySelector('.range');
       const text = hint(input.dataset.field, this.settings);
       if (range && range.textContent !== text) range.textContent = text;
@@ -83,7 +83,7 @@ export class Controls {
       (input.closest('label') || input).after(error);
       input.setAttribute('aria-describedby', error.id);
       const info = FIELDS[input.dataset.field];
-      if (info && input.type === 'number') {
+      if (info && input.dataset.number !== undefined) {
         const label = input.closest('label');
         if (label) label.title = info.help;
         const range = document.createElement('span');
@@ -102,8 +102,10 @@ export class Controls {
           input.addEventListener('input', () => { input.dataset.dirty = '1'; input.classList.add('dirty'); });
         }
         input.addEventListener('input', () => this.checkInput(input));
+        // Esc in a field puts its edit back, and is STOP as everywhere (the document's handler):
+        // the focus is often still in the setpoint field as the motor moves.
         input.addEventListener('keydown', (e) => {
-          if (e.key === 'Escape') { e.stopPropagation(); this.revert(input); }
+          if (e.key === 'Escape') this.revert(input);
         });
       }
     }
@@ -160,13 +162,13 @@ export class Controls {
       }
       if (after) this.observe(after);
     });
-    // Esc anywhere but in a field or a dialog is the emergency stop.
+    // Esc is the emergency stop wherever the focus is: in a field, on a checkbox, in the
+    // token dialog (which it also closes), held down or pressed again. Captured first, so no
+    // other handler can swallow it.
     document.addEventListener('keydown', (e) => {
-      if (e.key !== 'Escape' || e.defaultPrevented) return;
-      const t = e.target;
-      if (t.closest && (t.closest('dialog') || t.matches('input, select, textarea'))) return;
-      stop.click();
-    });
+      if (e.key !== 'Escape' || e.repeat) return;
+      this.stop(answer);
+    }, { capture: true });
   }
 
   /** STOP: POST api/stop (never a token prompt in the way), latched until Resume. */

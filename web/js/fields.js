@@ -26,14 +26,13 @@ export const FIELDS = {
     warn: (v) => (v < 0.8 ? 'a memory of under 5 samples: the estimates will be noisy' : null),
   },
   'pd.kp': {
-    name: 'Kp', unit: 'V/rad', range: [-1e4, 1e4, true, true],
-    help: 'Proportional gain of the fixed PD controller, volts per radian of error.',
-    warn: (v) => (v < 0 ? 'a negative gain pushes away from the setpoint (only for a reversed rig)' : null),
+    name: 'Kp', unit: 'V/rad', range: (s) => (s && s.supervisor && s.supervisor.gain_sign < 0 ? [-1e4, 0, true, true] : [0, 1e4, true, true]),
+    help: 'Proportional gain of the fixed PD controller, volts per radian of error; its sign is the rig\'s gain sign '
+      + '(supervisor.gain_sign): the other would push the motor away from the setpoint.',
   },
   'pd.kd': {
-    name: 'Kd', unit: 'V·s/rad', range: [-1e4, 1e4, true, true],
-    help: 'Derivative gain of the fixed PD controller, volts per radian per second.',
-    warn: (v) => (v < 0 ? 'a negative derivative gain removes damping' : null),
+    name: 'Kd', unit: 'V·s/rad', range: (s) => (s && s.supervisor && s.supervisor.gain_sign < 0 ? [-1e4, 0, true, true] : [0, 1e4, true, true]),
+    help: 'Derivative gain of the fixed PD controller, volts per radian per second; of the rig\'s gain sign, as Kp.',
   },
   'pd.alpha': {
     name: 'α', range: [0, 1, true, false],
@@ -77,7 +76,7 @@ export const HELP = {
   'commission-run': 'A small voltage ramp each way in mode off: checks the sign and size of the response.',
 };
 
-const trim = (v) => String(Number(v.toPrecision(6)));
+const trim = (v) => String(Number(v.toPrecision(6)) + 0);  // + 0: -0 reads 0
 
 /** The range as words: "from 0 to 1", "above 0, up to 1". */
 export function rangeText(range) {
@@ -88,18 +87,24 @@ export function rangeText(range) {
   return `between ${trim(lo)} and ${trim(hi)}, both excluded`;
 }
 
+/** A plain decimal number: digits, one point, an exponent. Nothing else is read as one. */
+const NUMBER = /^[+-]?(\d+\.?\d*|\.\d+)([eE][+-]?\d+)?$/;
+
 /**
  * Checks an input's text: {error} (do not send), {warning} (send, but say why it is odd), or {}.
- * `empty` and `badInput` come from the input element (a letter in a number field reads as "").
+ * The fields are text, read here strictly: a number field would drop what it does not take
+ * ("1,5" became 15, "1 000" 1000) and send that without a word.
  */
-export function check(field, { text, badInput }, settings) {
+export function check(field, { text }, settings) {
   const info = FIELDS[field];
   if (!info) return {};
   const label = info.name;
-  if (badInput) return { error: `${label}: not a number` };
-  if (text.trim() === '') return { error: `${label}: enter a value` };
-  const v = Number(text);
-  if (!Number.isFinite(v)) return { error: `${label}: not a number` };
+  const t = text.trim();
+  if (t === '') return { error: `${label}: enter a value` };
+  if (/^[+-]?\d+,\d+$/.test(t)) return { error: `${label}: a decimal point, not a comma (${t.replace(',', '.')})` };
+  if (!NUMBER.test(t)) return { error: `${label}: not a number` };
+  const v = Number(t);
+  if (!Number.isFinite(v)) return { error: `${label}: out of range for a number` };
   const range = typeof info.range === 'function' ? info.range(settings) : info.range;
   if (range && (v < range[0] || v > range[1] || (!range[2] && v === range[0]) || (!range[3] && v === range[1]))) {
     return { error: `${label} must be ${rangeText(range)}${info.unit ? ` ${info.unit}` : ''}` };

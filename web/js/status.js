@@ -80,7 +80,7 @@ export class StatusPanel {
     const st = state.status || {};
     const sample = state.sample || {};
     const badge = $('badge-model');
-    let text, kind;
+    let text, kind, extra = '';
     if (st.converged) {
       const since = Number.isFinite(st.converged_since) && Number.isFinite(sample.t) ? sample.t - st.converged_since : NaN;
       // The gain estimates' spread: the b's standard deviations against the largest |b|.
@@ -89,7 +89,8 @@ export class StatusPanel {
       const scale = Math.max(...bs.map((k) => Math.abs(est[k])));
       const spread = Math.max(...bs.map((k) => std[k]));
       const uncertainty = Number.isFinite(spread) && scale > 0 ? ` · b ± ${fmt(100 * spread / scale, '%', 2)}` : '';
-      text = `converged${Number.isFinite(since) ? ` ${formatDuration(since)} ago` : ''}${uncertainty}`;
+      text = `converged${Number.isFinite(since) ? ` ${formatDuration(since)} ago` : ''}`;
+      extra = uncertainty;
       kind = st.estimate_valid === false ? 'warn' : 'ok';
     } else if (st.identification && st.identification !== 'off') {
       text = `identifying (${st.identification})`;
@@ -98,7 +99,15 @@ export class StatusPanel {
       text = 'model not identified';
       kind = '';
     }
-    badge.textContent = text;
+    // The spread in a span of its own: a phone's header has no room for it (the tooltip has).
+    if (badge.dataset.text !== text + extra) {
+      badge.dataset.text = text + extra;
+      const more = document.createElement('span');
+      more.className = 'badge-extra';
+      more.textContent = extra;
+      badge.replaceChildren(text, more);
+      badge.title = `The estimated model: ${text}${extra}`;
+    }
     badge.dataset.state = kind;
   }
 
