@@ -386,7 +386,7 @@ json RunRecorder::finish_locked(RunRecord& run, RunState state, const SettingsSt
                              {"overshoot_pct", f.overshoot_pct},
                              {"settling_time", f.settling_time ? json(*f.settling_time) : json(nullptr)},
                              {"steady_state_error", f.steady_state_error},
-                             {"noise", f.noise},
+                             {"noise", json_number(f.noise)},
                              {"prbs_on", prbs_seen_}};
       run.summary["designed_step"] = designed_step_;
     }

@@ -21,7 +21,8 @@ struct StepFigures {
   /// The sample-to-sample noise of y over the segment's last second, rad: the RMS of its
   /// second difference over sqrt(6), which is the standard deviation of white sensor noise
   /// and leaves out smooth motion (a response still rising), but not what an excitation such
-  /// as the PRBS shakes in. An overshoot of a step not well above it means little.
+  /// as the PRBS shakes in. An overshoot of a step not well above it means little. NaN with
+  /// fewer than three samples.
   double noise = 0.0;
 };
 
@@ -70,7 +71,7 @@ class StepTracker {
       const double d2 = at(i) - 2.0 * at(i - 1) + at(i - 2);
       square += d2 * d2;
     }
-    current_.noise = n > 2 ? std::sqrt(square / static_cast<double>(n - 2) / 6.0) : 0.0;
+    current_.noise = n > 2 ? std::sqrt(square / static_cast<double>(n - 2) / 6.0) : std::nan("");  // unknown
     steps_.push_back(current_);
   }
 

@@ -417,12 +417,13 @@ TEST_CASE("SIGKILL during a run: the log is valid CSV to the last flush, a new s
 
 TEST_CASE("memory stays flat under serve with stream clients (90 s here, 10 minutes in bench/)") {
   // The stream's sample history grows for its first 10 minutes, then holds: fast-forwarded
-  // through them first, so what is measured is the steady state.
-  ServerProcess server({"--period", "0.001", "--no-realtime", "--fast-forward", "600"});
+  // through them first, identifying as during the measurement (estimates print longer than
+  // the zeros before identification), so what is measured is the steady state.
+  const std::string dir = make_temp_dir("selftune-memory");
+  std::ofstream(dir + "/config.json") << R"({"setpoint": 1.0, "identification": true, "prbs": {"enabled": true}})";
+  ServerProcess server({"--period", "0.001", "--no-realtime", "--fast-forward", "600", "--config", dir + "/config.json"});
   auto c = server.client();
   wait_for_state(*c, [](const json& s) { return s["sample"].is_object() && s["sample"]["t"] >= 600.0; }, 60.0);
-  REQUIRE(post_status(*c, "/api/commands", R"({"setpoint": 1.0, "identification": true, "prbs": {"enabled": true}})") ==
-          200);
   std::atomic<bool> stop{false};
   std::vector<std::thread> threads;
   for (int i = 0; i < 5; ++i) {
@@ -451,5 +452,7 @@ TEST_CASE("memory stays flat under serve with stream clients (90 s here, 10 minu
   MESSAGE("RSS after warm-up " << first << " kB, 70 s later " << last << " kB");
   CHECK(first > 0);
   CHECK(last - first < 1024);
-  CHECK(last < 48 * 1024);  // 30 MB before the history, which holds about 14 MB at 1 kHz
+  // 30 MB before the history, which at 1 kHz holds about 25 MB (samples and their text), and
+  // the clients' partial blocks; measured 74-77 MB.
+  CHECK(last < 100 * 1024);
 }

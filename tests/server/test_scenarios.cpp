@@ -675,6 +675,18 @@ TEST_CASE("a step's noise is the RMS second difference of y over its last second
     REQUIRE(tracker.steps().size() == 1);
     return tracker.steps()[0];
   };
+  // Two samples have no second difference: unknown, not 0.
+  {
+    StepTracker tracker(0.0, Ts);
+    Sample s;
+    s.r = 1.0;
+    for (int n = 0; n < 2; ++n) {
+      s.t = n * Ts;
+      tracker.observe(s);
+    }
+    tracker.finish();
+    CHECK(std::isnan(tracker.steps().at(0).noise));
+  }
   // Smooth motion is not noise: a ramp has no second difference, a parabola a constant one.
   CHECK(noise_of([&](int n) { return 0.5 * n * Ts; }).noise < 1e-15);
   const double parabola = noise_of([&](int n) { return 3.0 * (n * Ts) * (n * Ts); }).noise;
