@@ -3,8 +3,6 @@
 #include <algorithm>
 #include <chrono>
 #include <iostream>
-
-#include <malloc.h>
 #include <memory>
 
 namespace selftune {
@@ -38,10 +36,7 @@ void Publisher::main() {
     }
     batch.clear();
     if (last_round) break;
-    // A history client's connection allocates megabytes for a moment (on an HTTP thread,
-    // in that thread's arena): give what is free back to the system now and then, so that
-    // the resident size is what is in use, not the high-water mark of the busiest second.
-    if (++rounds_ % static_cast<std::uint64_t>(10 * parts_.publish_hz) == 0) malloc_trim(0);
+
     next += interval;
     const auto now = std::chrono::steady_clock::now();
     if (next < now) next = now;  // after a stall, no burst of catch-up rounds

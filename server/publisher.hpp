@@ -71,7 +71,6 @@ class Publisher {
   std::chrono::steady_clock::time_point last_status_sent_{};
   std::uint64_t last_applied_ = 0;
   std::uint32_t last_faults_entered_ = 0;
-  std::uint64_t rounds_ = 0;
 };
 
 }  // namespace selftune
