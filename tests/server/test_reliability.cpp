@@ -451,10 +451,7 @@ TEST_CASE("memory stays flat under serve with stream clients (90 s here, 10 minu
   for (auto& t : threads) t.join();
   MESSAGE("RSS after warm-up " << first << " kB, 70 s later " << last << " kB");
   CHECK(first > 0);
-  // A leak of 30 kB a second fails this; the allocator's drift with history clients (each
-  // connection serializes its partial blocks on an HTTP thread's arena) measured 1.4 MB in a
-  // clean-clone CI run, -3 MB here. bench/memory_soak.sh is the 10-minute check.
-  CHECK(last - first < 2048);
+  CHECK(last - first < 1024);
   // 30 MB before the history, which at 1 kHz holds about 25 MB (samples and their text), and
   // the clients' partial blocks; measured 74-77 MB.
   CHECK(last < 100 * 1024);
