@@ -1,6 +1,7 @@
 #include "server/serve.hpp"
 
 #include <arpa/inet.h>
+#include <malloc.h>
 #include <sched.h>
 #include <signal.h>
 #include <sys/resource.h>
@@ -181,6 +182,13 @@ void require_first_run_limits(const json& loop_part) {
 
 int serve_main(ServeArgs args) {
   ServeOptions& options = args.options;
+  // Buffers of 128 kB and more (a client's history backlog, serialized history blocks) are
+  // mapped and unmapped on their own, so that their memory goes back to the system when freed.
+  // By default glibc raises this threshold to the largest block freed so far (up to 32 MB);
+  // such buffers then come from the HTTP threads' arenas, whose freed space stays resident:
+  // with stream clients coming and going RSS grew for minutes (1.9 MB in 70 s, while the heap
+  // in use, measured with heaptrack, was flat). Fixed, it was 17 MB lower and did not grow.
+  mallopt(M_MMAP_THRESHOLD, 128 * 1024);
   try {
     if (!(std::isfinite(options.period_s) && options.period_s >= 0.0005 && options.period_s <= 1.0)) {
       throw InputError("--period", "--period " + detail::format_value(options.period_s) + " must be in [0.0005, 1] s");

@@ -452,7 +452,7 @@ TEST_CASE("memory stays flat under serve with stream clients (90 s here, 10 minu
   MESSAGE("RSS after warm-up " << first << " kB, 70 s later " << last << " kB");
   CHECK(first > 0);
   CHECK(last - first < 1024);
-  // 30 MB before the history, which at 1 kHz holds about 25 MB (samples and their text), and
-  // the clients' partial blocks; measured 74-77 MB.
-  CHECK(last < 100 * 1024);
+  // The history at 1 kHz holds about 25 MB (samples and their text), beside the clients'
+  // partial blocks; measured 43 MB (61-65 MB, growing, before the fixed mmap threshold).
+  CHECK(last < 64 * 1024);
 }
