@@ -122,4 +122,89 @@ Experiment parse_experiment(const json& document) {
 
 Experiment load_experiment(const std::string& path) { return parse_experiment(read_json_file(path, "file")); }
 
+LiveExperiment plan_live_experiment(const json& document, double period_s, bool simulator, const std::string& prefix) {
+  check_depth(document);
+  require_object(document, prefix.empty() ? "" : prefix.substr(0, prefix.size() - 1));
+  auto refuse_plant = [&](const json& plant, const std::string& field) {
+    if (names_external_plant(plant)) {
+      throw InputError(field, field + ".external: an uploaded experiment cannot start a program on the server");
+    }
+    if (!simulator) {
+      throw InputError(field, field + ": this server drives hardware, and the file's plant settings are the "
+                                      "simulator's: leave them out to run it on the rig");
+    }
+  };
+  LiveExperiment live;
+  live.duration = NAN;
+  json settings = json::object();
+  const json* events = nullptr;
+  for (const auto& [key, value] : document.items()) {
+    const std::string field = prefix + key;
+    if (key == "name") {
+      live.name = get_string(value, field);
+    } else if (key == "description") {
+      get_string(value, field);
+    } else if (key == "duration") {
+      live.duration = get_number(value, field);
+    } else if (key == "sample_time") {
+      const double Ts = get_number(value, field);
+      if (std::abs(Ts - period_s) > 1e-9 * period_s) {
+        throw InputError(field, field + " " + detail::format_value(Ts) + " s is not this server's period, " +
+                                    detail::format_value(period_s) + " s (serve --period): leave it out or restart the server");
+      }
+    } else if (key == "events") {
+      if (!value.is_array()) throw InputError(field, field + " must be an array");
+      if (value.size() > LiveExperiment::kMaxEvents) {
+        throw InputError(field, field + ": " + std::to_string(value.size()) + " events, more than " +
+                                    std::to_string(LiveExperiment::kMaxEvents));
+      }
+      events = &value;
+    } else {
+      if (key == "plant") refuse_plant(value, field);
+      settings[key] = value;
+    }
+  }
+  if (std::isnan(live.duration)) throw InputError(prefix + "duration", prefix + "duration is missing, s");
+  if (!(live.duration >= period_s && live.duration <= 3600)) {
+    throw InputError(prefix + "duration", prefix + "duration " + detail::format_value(live.duration) +
+                                              " must be in [the period, 3600] s for a recorded run");
+  }
+  if (!settings.empty()) {
+    live.start.push_back(settings);
+    live.start_fields.push_back(prefix);
+  }
+  if (events == nullptr) return live;
+
+  for (std::size_t i = 0; i < events->size(); ++i) {
+    const std::string field = prefix + "events[" + std::to_string(i) + "]";
+    const json& event = (*events)[i];
+    require_object(event, field);
+    if (!event.contains("t")) throw InputError(field + ".t", field + ".t is missing");
+    const double t = get_number(event["t"], field + ".t");
+    if (t < 0.0 || t > live.duration) {
+      throw InputError(field + ".t", field + ".t " + detail::format_value(t) + " must be in [0, duration]");
+    }
+    json command = event;
+    command.erase("t");
+    if (command.contains("clear_fault")) {
+      throw InputError(field + ".clear_fault", field + ".clear_fault: a live experiment ends at a fault, "
+                                                       "and only a person clears one");
+    }
+    if (command.contains("plant")) refuse_plant(command["plant"], field + ".plant");
+    // As `selftune run` applies events: before the first sample at or after t.
+    const auto offset = static_cast<std::int64_t>(std::ceil(t / period_s - 1e-9));
+    live.events.push_back({offset, t, i, std::move(command)});
+  }
+  std::stable_sort(live.events.begin(), live.events.end(), [](const auto& a, const auto& b) { return a.t < b.t; });
+  // Events of the first sample go with the settings, in the run's start command.
+  auto first_later = live.events.begin();
+  while (first_later != live.events.end() && first_later->offset == 0) {
+    live.start.push_back(first_later->command);
+    live.start_fields.push_back(prefix + "events[" + std::to_string(first_later->index) + "].");
+    ++first_later;
+  }
+  live.events.erase(live.events.begin(), first_later);
+  return live;
+}
+
 }  // namespace selftune

@@ -42,4 +42,32 @@ Experiment parse_experiment(const nlohmann::json& document);
 /// Reads FILE and parses it; a missing file or malformed JSON is an InputError too.
 Experiment load_experiment(const std::string& path);
 
+/// An experiment file as a recorded run of the live loop (POST /api/runs, kind "experiment"):
+/// its settings become the run's first command and each event a command at its sample, just
+/// what a user could send by hand. So the running server's rules (the rig's limits, the
+/// commissioning check, a latched STOP) apply to them as to any command, and the settings the
+/// file leaves out stay as they are (in `selftune run` they are the defaults).
+struct LiveExperiment {
+  struct Event {
+    std::int64_t offset = 0;  ///< samples after the run's first: the first at or after t
+    double t = 0.0;
+    std::size_t index = 0;    ///< in the file's events, for error messages
+    nlohmann::json command;   ///< the event without "t"
+  };
+  static constexpr std::size_t kMaxEvents = 10000;
+  std::string name;
+  double duration = 0.0;
+  nlohmann::json start = nlohmann::json::array();  ///< commands applied at the run's first sample
+  std::vector<std::string> start_fields;           ///< the field prefix of each, as in the file
+  std::vector<Event> events;                       ///< the later ones, in time order
+};
+
+/// Checks the file's structure for a live run at the server's `period_s` (sample_time, if
+/// given, must be it; a duration of at most an hour; no external plant; a simulator plant or
+/// plant event only when `simulator`; no clear_fault: a fault ends a live experiment). The
+/// commands themselves are validated by the caller against the live settings. Field names
+/// start with `prefix`. Throws InputError.
+LiveExperiment plan_live_experiment(const nlohmann::json& document, double period_s, bool simulator,
+                                    const std::string& prefix);
+
 }  // namespace selftune

@@ -72,6 +72,31 @@ InputError renamed(const InputError& e, bool has_extra) {
   return {field, message};
 }
 
+/// The error of element [k] of an experiment's commands, named as in the file (`fields[k]`).
+InputError renamed_element(const InputError& e, const std::vector<std::string>& fields) {
+  std::string field = e.field(), message = e.what();
+  const std::size_t close = field.find("].");
+  if (field.rfind('[', 0) != 0 || close == std::string::npos) return e;
+  const std::size_t k = std::stoul(field.substr(1, close - 1));
+  if (k >= fields.size()) return e;
+  const std::string from = field.substr(0, close + 2);
+  field = fields[k] + field.substr(from.size());
+  if (message.rfind(from, 0) == 0) message = fields[k] + message.substr(from.size());
+  return {field, message};
+}
+
+json step_json(const StepFigures& f, bool prbs_on) {
+  json j = {{"t", f.t},
+            {"from", f.from},
+            {"to", f.to},
+            {"overshoot_pct", f.overshoot_pct},
+            {"settling_time", f.settling_time ? json(*f.settling_time) : json(nullptr)},
+            {"steady_state_error", f.steady_state_error},
+            {"noise", json_number(f.noise)}};
+  if (prbs_on) j["prbs_on"] = true;
+  return j;
+}
+
 /// The step response the pole-placement design promises for the estimate of `s` (a unit step
 /// from rest, `samples` long, the controller's zeros included), as the summary's
 /// designed_step: {"y": [...]} or {"y": null, "why": ...} when none applies.
@@ -110,6 +135,9 @@ struct RunRecorder::Plan {
   json body = json::array();  ///< the commands that start the run, in order
   bool has_extra = false;     ///< body[0] is the request's own `commands`
   json end = nullptr;
+  // An experiment: the field prefix of each element of `body`, and the later events.
+  std::vector<std::string> fields;
+  std::vector<LiveExperiment::Event> events;
 };
 
 RunRecorder::RunRecorder(fs::path log_dir, double period_s, std::string driver_description, SettingsStore& settings)
@@ -239,11 +267,26 @@ void RunRecorder::try_save_meta_locked(RunRecord& run) {
 RunRecorder::Plan RunRecorder::plan_run(const json& request) const {
   using namespace json_detail;
   require_object(request, "");
-  if (!request.contains("kind")) throw InputError("kind", "kind is missing: \"step\", \"prbs\" or \"record\"");
+  const std::string kinds = "\"step\", \"prbs\", \"record\" or \"experiment\"";
+  if (!request.contains("kind")) throw InputError("kind", "kind is missing: " + kinds);
   Plan plan;
   plan.kind = get_string(request["kind"], "kind");
-  if (plan.kind != "step" && plan.kind != "prbs" && plan.kind != "record") {
-    throw InputError("kind", "kind \"" + plan.kind + "\" must be \"step\", \"prbs\" or \"record\"");
+  if (plan.kind != "step" && plan.kind != "prbs" && plan.kind != "record" && plan.kind != "experiment") {
+    throw InputError("kind", "kind \"" + plan.kind + "\" must be " + kinds);
+  }
+  if (plan.kind == "experiment") {
+    const json* document = nullptr;
+    for (const auto& [key, value] : request.items()) {
+      if (key == "experiment") document = &value;
+      else if (key != "kind") unknown_key(key);  // the duration and the commands are the file's
+    }
+    if (document == nullptr) throw InputError("experiment", "experiment is missing: the experiment file's JSON object");
+    LiveExperiment live = plan_live_experiment(*document, period_s_, settings_.snapshot().plant.has_value(), "experiment.");
+    plan.duration = live.duration;
+    plan.body = std::move(live.start);
+    plan.fields = std::move(live.start_fields);
+    plan.events = std::move(live.events);
+    return plan;
   }
   plan.duration = plan.kind == "prbs" ? 20.0 : 10.0;
   json start = json::object(), extra;
@@ -279,12 +322,31 @@ RunRecorder::Plan RunRecorder::plan_run(const json& request) const {
 
 json RunRecorder::start(const json& request) {
   const Plan plan = plan_run(request);
+  const bool experiment = plan.kind == "experiment";
+  auto rename = [&](const InputError& e) { return experiment ? renamed_element(e, plan.fields) : renamed(e, plan.has_extra); };
   SettingsStore::Parsed preview;
   try {
+    if (experiment) {
+      // The whole schedule, each event against the settings the ones before it leave, now:
+      // a mistake in the last event must not surface minutes into a run on the rig.
+      json all = plan.body;
+      std::vector<std::string> fields = plan.fields;
+      for (const auto& event : plan.events) {
+        all.push_back(event.command);
+        fields.push_back("experiment.events[" + std::to_string(event.index) + "].");
+      }
+      try {
+        settings_.validate(all, SettingsStore::Scope::run);
+      } catch (const InputError& e) {
+        throw renamed_element(e, fields);
+      }
+    }
     preview = settings_.validate(plan.body, SettingsStore::Scope::run);
   } catch (const InputError& e) {
-    throw renamed(e, plan.has_extra);
+    if (experiment && e.field().rfind("experiment.", 0) == 0) throw;
+    throw rename(e);
   }
+  const double setpoint_before = settings_.snapshot().settings.setpoint;
 
   json started;
   int id = 0;
@@ -299,6 +361,9 @@ json RunRecorder::start(const json& request) {
     run.request = request;
     run.created = iso_now();
     run.samples_wanted = static_cast<std::int64_t>(std::llround(plan.duration / period_s_));
+    if (experiment) ++run.samples_wanted;  // t = 0 .. duration, as `selftune run` has it
+    run.setpoint_before = setpoint_before;
+    for (const auto& event : plan.events) run.events.push_back({event, 0, -1});
     run.log_file = "run-" + std::to_string(run.id) + "-" + plan.kind + ".csv";
     run.end_command = plan.end;
     // All or nothing: the log and the metadata exist before the loop is told anything.
@@ -329,8 +394,16 @@ json RunRecorder::start(const json& request) {
   }
 
   std::uint64_t seq = 0;
+  bool mode_off = false;
   try {
-    seq = settings_.submit(plan.body, SettingsStore::Scope::run).seq;
+    // An experiment's events would meet a fault in its first sample: refused instead.
+    auto not_in_fault = [](const SettingsStore::Snapshot&, const std::optional<std::string>& fault) {
+      if (fault) throw BusyError("the loop is in fault (" + *fault + "): clear it before starting an experiment");
+    };
+    const auto submitted =
+        settings_.submit(plan.body, SettingsStore::Scope::run, "", experiment ? SettingsStore::Precondition(not_in_fault) : nullptr);
+    seq = submitted.seq;
+    mode_off = submitted.settings.settings.mode == Mode::off;
   } catch (const std::exception& e) {
     // The settings changed since the check, or the queue is full: undo, keeping the id used.
     std::lock_guard lock(mutex_);
@@ -338,7 +411,7 @@ json RunRecorder::start(const json& request) {
     ::unlink((log_dir_ / ("run-" + std::to_string(id) + "-" + plan.kind + ".csv")).c_str());
     ::unlink((log_dir_ / ("run-" + std::to_string(id) + ".json")).c_str());
     std::erase_if(runs_, [id](const RunRecord& r) { return r.id == id; });
-    if (const auto* input = dynamic_cast<const InputError*>(&e)) throw renamed(*input, plan.has_extra);
+    if (const auto* input = dynamic_cast<const InputError*>(&e)) throw rename(*input);
     throw;
   }
   {
@@ -346,6 +419,7 @@ json RunRecorder::start(const json& request) {
     for (auto& run : runs_) {
       if (run.id == id) {
         run.start_seq = seq;
+        run.own_mode_off = mode_off;
         started = run_json(run);
       }
     }
@@ -380,17 +454,35 @@ json RunRecorder::finish_locked(RunRecord& run, RunState state, const SettingsSt
   if (steps_) {
     steps_->finish();
     if (run.kind == "step" && !steps_->steps().empty()) {
-      const StepFigures& f = steps_->steps().back();
-      run.summary["step"] = {{"from", f.from},
-                             {"to", f.to},
-                             {"overshoot_pct", f.overshoot_pct},
-                             {"settling_time", f.settling_time ? json(*f.settling_time) : json(nullptr)},
-                             {"steady_state_error", f.steady_state_error},
-                             {"noise", json_number(f.noise)},
-                             {"prbs_on", prbs_seen_}};
+      json step = step_json(steps_->steps().back(), prbs_seen_);
+      step.erase("t");
+      step["prbs_on"] = prbs_seen_;
+      run.summary["step"] = std::move(step);
       run.summary["designed_step"] = designed_step_;
     }
+    if (run.kind == "experiment") {
+      run.summary["steps"] = json::array();
+      for (StepFigures f : steps_->steps()) {
+        f.t -= static_cast<double>(run.first_sample) * period_s_;  // from the run's start, as in `selftune run`
+        run.summary["steps"].push_back(step_json(f, false));
+      }
+    }
     steps_.reset();
+  }
+  if (run.kind == "experiment") {
+    // When each event was due and when the loop ran with it: late by the publisher's round
+    // at fast rates (docs: "Experiments on the rig").
+    json events = json::array();
+    for (const auto& e : run.events) {
+      const std::int64_t due = run.first_sample + e.event.offset;
+      const bool applied = e.applied_n >= 0 && run.first_sample >= 0;
+      events.push_back({{"index", e.event.index},
+                        {"t", e.event.t},
+                        {"applied_t", applied ? json(static_cast<double>(e.applied_n - run.first_sample) * period_s_) : json(nullptr)},
+                        {"late_samples", applied ? json(e.applied_n - due) : json(nullptr)}});
+    }
+    run.summary["events"] = std::move(events);
+    run.summary["ended_by"] = run.ended_by.empty() ? json(nullptr) : json(run.ended_by);
   }
   if (run.kind == "prbs" && settings != nullptr && settings->plant) {
     run.summary["true_parameters"] = true_parameters(*settings->plant, period_s_, settings->settings.estimator.order);
@@ -399,9 +491,16 @@ json RunRecorder::finish_locked(RunRecord& run, RunState state, const SettingsSt
   return run.end_command;
 }
 
+void RunRecorder::end_experiment_locked(RunRecord& run, const std::string& why) {
+  run.ended_by = why;
+  finish_locked(run, RunState::interrupted, nullptr);
+}
+
 void RunRecorder::observe(const std::vector<LoopRecord>& records, const SettingsStore::Snapshot& settings) {
   json end_command;
   std::vector<json> changed;
+  std::vector<std::size_t> due;  // of an experiment: events to submit now
+  int run_id = 0;
   {
     std::lock_guard lock(mutex_);
     RunRecord* active = active_locked();
@@ -413,7 +512,8 @@ void RunRecorder::observe(const std::vector<LoopRecord>& records, const Settings
         run.state = RunState::recording;
         run.first_sample = r.sample.n;
         // The step starts from where the motor is, so the figures measure this step alone.
-        steps_.emplace(run.kind == "step" ? r.sample.y : r.sample.r, period_s_);
+        steps_.emplace(run.kind == "step" ? r.sample.y : run.kind == "experiment" ? run.setpoint_before : r.sample.r,
+                       period_s_);
         prbs_seen_ = false;
         designed_step_ = run.kind == "step" ? designed_step_json(r.sample, settings.settings, run.samples_wanted) : json();
         in_fault_ = false;
@@ -434,6 +534,23 @@ void RunRecorder::observe(const std::vector<LoopRecord>& records, const Settings
         try_save_meta_locked(run);
       }
       in_fault_ = faulted;
+      if (run.kind == "experiment") {
+        for (std::size_t i = 0; i < run.next_event; ++i) {
+          ScheduledEvent& e = run.events[i];
+          if (e.seq != 0 && e.applied_n < 0 && r.applied_seq >= e.seq) e.applied_n = r.sample.n;
+        }
+        if (faulted && run.next_event < run.events.size()) {
+          end_experiment_locked(run, std::string("fault: ") + to_string(r.fault));
+          changed.push_back(run_json(run));
+          break;
+        }
+        // Due when the loop is one sample before it: applied at the next sample if the
+        // command is there in time, never early.
+        while (run.next_event < run.events.size() &&
+               r.sample.n + 1 >= run.first_sample + run.events[run.next_event].event.offset) {
+          due.push_back(run.next_event++);
+        }
+      }
       if (run.samples_written + 1 >= run.samples_wanted) {
         run.summary["final_sample"] = sample_json(r.sample);
         end_command = finish_locked(run, RunState::done, &settings);
@@ -451,9 +568,64 @@ void RunRecorder::observe(const std::vector<LoopRecord>& records, const Settings
         run.samples_written = log_->rows_on_disk();
       }
     }
+    // A person's STOP or mode off ends an experiment: its next event must not start the motor.
+    if (run.active() && run.kind == "experiment" && run.next_event < run.events.size()) {
+      std::string why;
+      if (settings.stopped) why = "STOP by " + settings.stopped->by;
+      else if (settings.settings.mode == Mode::off && !run.own_mode_off) why = "mode off";
+      if (!why.empty()) {
+        end_experiment_locked(run, why);
+        changed.push_back(run_json(run));
+      }
+    }
+    if (!run.active()) due.clear();
+    run_id = run.id;
   }
   submit_end(end_command);
+  if (!due.empty()) submit_events(run_id, due, changed);
   notify(changed);
+}
+
+void RunRecorder::submit_events(int run_id, const std::vector<std::size_t>& due, std::vector<json>& changed) {
+  for (const std::size_t i : due) {
+    json command;
+    bool own_mode_off = false;
+    {
+      std::lock_guard lock(mutex_);
+      RunRecord* run = active_locked();
+      if (run == nullptr || run->id != run_id) return;
+      command = run->events[i].event.command;
+      own_mode_off = run->own_mode_off;
+    }
+    // The checks of observe() again, under the settings' lock: a STOP between the two must win.
+    auto still_allowed = [own_mode_off](const SettingsStore::Snapshot& now, const std::optional<std::string>& fault) {
+      if (now.stopped) throw BusyError("STOP by " + now.stopped->by);
+      if (fault) throw BusyError("fault: " + *fault);
+      if (now.settings.mode == Mode::off && !own_mode_off) throw BusyError("mode off");
+    };
+    std::uint64_t seq = 0;
+    std::string refused;
+    bool mode_off = false;
+    try {
+      const auto submitted = settings_.submit(command, SettingsStore::Scope::run, "", still_allowed);
+      seq = submitted.seq;
+      mode_off = submitted.settings.settings.mode == Mode::off;
+    } catch (const std::exception& e) {
+      refused = e.what();
+    }
+    std::lock_guard lock(mutex_);
+    RunRecord* run = active_locked();
+    if (run == nullptr || run->id != run_id) return;
+    if (!refused.empty()) {
+      const auto& event = run->events[i].event;
+      end_experiment_locked(*run, refused + " (events[" + std::to_string(event.index) + "] at t = " +
+                                      detail::format_value(event.t) + " s not applied)");
+      changed.push_back(run_json(*run));
+      return;
+    }
+    run->events[i].seq = seq;
+    run->own_mode_off = mode_off;
+  }
 }
 
 void RunRecorder::submit_end(const json& end_command) {

@@ -18,6 +18,7 @@
 #include <vector>
 
 #include "server/csv_log.hpp"
+#include "server/experiment.hpp"
 #include "server/rt_loop.hpp"
 #include "server/settings_store.hpp"
 #include "server/step_metrics.hpp"
@@ -29,14 +30,21 @@ enum class RunState : std::uint8_t {
   recording,
   done,
   failed,       ///< the log could not be written: `failure` says why
-  interrupted,  ///< the server stopped (or died) during it
+  interrupted,  ///< the server stopped (or died) during it, or a STOP or fault ended an experiment
 };
 const char* to_string(RunState state);
 std::optional<RunState> run_state_from_string(const std::string& text);
 
+/// An experiment run's event: submitted when the loop is one sample before it.
+struct ScheduledEvent {
+  LiveExperiment::Event event;
+  std::uint64_t seq = 0;        ///< its command; 0 until submitted
+  std::int64_t applied_n = -1;  ///< the first sample run with it
+};
+
 struct RunRecord {
   int id = 0;
-  std::string kind;  ///< "step", "prbs" or "record"
+  std::string kind;  ///< "step", "prbs", "record" or "experiment"
   nlohmann::json request;
   RunState state = RunState::pending;
   std::string failure;            ///< why a failed run failed
@@ -48,6 +56,12 @@ struct RunRecord {
   std::string created;   ///< ISO 8601 UTC
   nlohmann::json summary = nlohmann::json::object();
   nlohmann::json end_command;  ///< applied when the run ends (may be null)
+  double setpoint_before = 0.0;  ///< the setpoint the run started from
+  // An experiment's schedule: events[next_event..] are still to come.
+  std::vector<ScheduledEvent> events;
+  std::size_t next_event = 0;
+  bool own_mode_off = false;  ///< its own last command set mode off (a person's is a STOP)
+  std::string ended_by;       ///< what ended it early
 
   [[nodiscard]] bool active() const { return state == RunState::pending || state == RunState::recording; }
 };
@@ -97,6 +111,9 @@ class RunRecorder {
   [[nodiscard]] nlohmann::json run_json(const RunRecord& run) const;
   void notify(const std::vector<nlohmann::json>& changed);
   void submit_end(const nlohmann::json& end_command);
+  /// An experiment's due events, after observe() released the lock.
+  void submit_events(int run_id, const std::vector<std::size_t>& due, std::vector<nlohmann::json>& changed);
+  void end_experiment_locked(RunRecord& run, const std::string& why);
 
   const std::filesystem::path log_dir_;
   const double period_s_;

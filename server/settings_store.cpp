@@ -159,7 +159,13 @@ std::uint64_t SettingsStore::queue_locked(Parsed& parsed) {
 }
 
 SettingsStore::Submitted SettingsStore::submit(const json& body, Scope scope, const std::string& prefix) {
+  return submit(body, scope, prefix, nullptr);
+}
+
+SettingsStore::Submitted SettingsStore::submit(const json& body, Scope scope, const std::string& prefix,
+                                               const Precondition& precondition) {
   std::lock_guard lock(mutex_);
+  if (precondition) precondition(current_, fault_);
   Parsed parsed = parse_locked(body, scope, prefix);
   const std::uint64_t seq = queue_locked(parsed);
   return {seq, current_};

@@ -71,6 +71,11 @@ class SettingsStore {
   /// Parses, queues and records `body`. Throws InputError (and nothing changes) or BusyError
   /// when the loop's queue is full.
   Submitted submit(const nlohmann::json& body, Scope scope, const std::string& prefix = "");
+  /// Checked under the store's lock just before a command is queued, and throws to refuse it:
+  /// for a command planned earlier (an experiment's event), that nothing since forbids it (a
+  /// STOP, a fault, mode off from a person). Must call no other class.
+  using Precondition = std::function<void(const Snapshot& current, const std::optional<std::string>& fault)>;
+  Submitted submit(const nlohmann::json& body, Scope scope, const std::string& prefix, const Precondition& precondition);
   /// A latched STOP (POST /api/stop, SIGUSR1, a fault): mode off, never refused, even with the
   /// queue full; applied after every command queued before it. `by` says who stopped it.
   Submitted stop(const std::string& by);

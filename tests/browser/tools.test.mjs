@@ -178,6 +178,50 @@ describe('tuning tools', { timeout: 180000 }, () => {
     await waitFor('external refused', () => page.locator('#tools-message').textContent().then((x) => /simulator only/.test(x)));
   });
 
+  it('on a rig, asks first, then runs the file in real time as a recorded run and opens it when it ends', async () => {
+    // The page's rig branch against the real (simulator) server: the page is told it drives comedi.
+    await page.evaluate(() => { window.selftune.tools.driver = () => 'comedi'; });
+    const file = path.join(OUT_DIR, 'rig-experiment.json');
+    await writeFile(file, JSON.stringify({
+      name: 'rig-check', duration: 2, mode: 'pd', plant: { preset: 'lab-servo' },
+      events: [{ t: 0.5, setpoint: 0.3 }, { t: 1, plant: { load_torque: 0.01 } }, { t: 1.2, setpoint: 0.1, plant: { load_torque: 0 } }],
+    }));
+    const dialogs = [];
+    const answer = (accept) => (d) => { dialogs.push(d.message()); (accept.shift() ? d.accept() : d.dismiss()); };
+    // Declined twice: nothing runs.
+    let handler = answer([false, false]);
+    page.on('dialog', handler);
+    const before = (await api(server, 'api/runs')).body.length;
+    await page.setInputFiles('#run-experiment', file);
+    await waitFor('not run', () => page.locator('#tools-message').textContent().then((x) => x === 'rig-experiment.json: not run'));
+    page.off('dialog', handler);
+    assert.equal(dialogs.length, 2);
+    assert.match(dialogs[0], /^Run rig-check on the rig \(comedi\) in real time\?/);
+    assert.match(dialogs[0], /moves for 2 s: the file's settings first, then 2 events at their times/);
+    assert.match(dialogs[0], /simulator plant settings \(plant, events\[1\]\.plant, events\[2\]\.plant\) do not apply to a rig/);
+    assert.match(dialogs[1], /on the simulator instead/);
+    assert.equal((await api(server, 'api/runs')).body.length, before);
+    // Accepted: a recorded run of kind experiment, without the plant, opened when it ends.
+    handler = answer([true]);
+    page.on('dialog', handler);
+    await page.setInputFiles('#run-experiment', file);
+    await waitFor('recording', () => page.locator('#tools-message').textContent().then((x) => /recording as run \d+ on the rig/.test(x)));
+    page.off('dialog', handler);
+    const list = (await api(server, 'api/runs')).body;
+    const run = list[list.length - 1];
+    assert.equal(run.kind, 'experiment');
+    assert.equal(run.request.experiment.plant, undefined);
+    assert.deepEqual(run.request.experiment.events, [{ t: 0.5, setpoint: 0.3 }, { t: 1.2, setpoint: 0.1 }]);
+    await waitFor('opened when done', () => page.locator('#viewer-label').textContent()
+      .then((x) => x.startsWith(`Viewing run ${run.id} (experiment): 101 samples`)), { timeoutMs: 15000 });
+    assert.match(await page.locator('#tools-message').textContent(), new RegExp(`^run ${run.id} \\(experiment\\): done, 2/2 events applied`));
+    const row = page.locator(`#runs tr[data-run-id="${run.id}"]`);
+    assert.match(await row.textContent(), /experiment rig-check, 2 s/);
+    assert.match(await row.textContent(), /2\/2 events applied/);
+    await page.click('#viewer-back');
+    await page.evaluate(() => { window.selftune.tools.driver = () => 'sim'; });
+  });
+
   it('exports the plots as PNG and the visible window as CSV', async () => {
     await page.click('#span button[data-span="10"]');
     await page.click('#pause');

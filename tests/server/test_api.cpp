@@ -536,6 +536,173 @@ TEST_CASE("an uploaded experiment runs in virtual time beside the live loop, wit
   CHECK(busy);
 }
 
+namespace {
+
+json experiment_run(const json& experiment) { return {{"kind", "experiment"}, {"experiment", experiment}}; }
+
+}  // namespace
+
+TEST_CASE("an experiment file runs on the live loop as a recorded run: each event at its sample, selftune run's motion") {
+  // At 0.1 s the publisher sees every sample within half a period: every event is on time.
+  ServerProcess server({"--period", "0.1", "--no-realtime"});
+  auto c = server.client();
+  const json experiment = json::parse(R"({
+      "name": "live", "duration": 6, "sample_time": 0.1, "mode": "pd", "pd": {"kp": 2.0},
+      "events": [{"t": 0, "setpoint": 1.0}, {"t": 2, "setpoint": 0.4}, {"t": 3.02, "pd": {"kp": 3}},
+                 {"t": 4, "setpoint": -0.5}, {"t": 6, "setpoint": 0}]})");
+  auto res = post(*c, "/api/runs", experiment_run(experiment).dump());
+  REQUIRE(res->status == 201);
+  const json run = wait_for_run(*c, json::parse(res->body)["id"].get<int>(), 20.0);
+  REQUIRE(run["state"] == "done");
+  CHECK(run["kind"] == "experiment");
+  CHECK(run["samples"] == 61);  // t = 0 .. 6 s, as selftune run counts them
+  const json& events = run["summary"]["events"];
+  REQUIRE(events.size() == 4);  // the t = 0 one went with the settings
+  const std::vector<double> applied = {2.0, 3.1, 4.0, 6.0};  // 3.02 s: the first sample after it
+  for (std::size_t i = 0; i < events.size(); ++i) {
+    CAPTURE(i);
+    CHECK(events[i]["late_samples"] == 0);
+    CHECK(std::abs(events[i]["applied_t"].get<double>() - applied[i]) < 1e-9);
+  }
+  CHECK(run["summary"]["ended_by"].is_null());
+  REQUIRE(run["summary"]["steps"].size() == 4);
+  CHECK(std::abs(run["summary"]["steps"][1]["t"].get<double>() - 2.0) < 1e-9);  // from the run's start
+  // The noise-free simulator from rest: the live log is `selftune run`'s, sample for sample.
+  const std::string dir = make_temp_dir("selftune-live-experiment");
+  std::ofstream(dir + "/live.json") << experiment.dump();
+  const auto [status, out] = run_selftune("run " + dir + "/live.json --csv " + dir + "/offline.csv");
+  REQUIRE(status == 0);
+  std::ifstream offline_file(dir + "/offline.csv");
+  std::stringstream offline_text;
+  offline_text << offline_file.rdbuf();
+  const Csv offline = parse_csv(offline_text.str());
+  const Csv live = parse_csv(c->Get("/api/runs/" + std::to_string(run["id"].get<int>()) + "/log.csv")->body);
+  REQUIRE(live.rows.size() == offline.rows.size());
+  double worst = 0.0;
+  for (std::size_t i = 0; i < live.rows.size(); ++i) {
+    for (const char* name : {"r", "y", "u"}) {
+      const double a = std::stod(live.rows[i][column(live, name)]), b = std::stod(offline.rows[i][column(offline, name)]);
+      worst = std::max(worst, std::abs(a - b));
+    }
+  }
+  MESSAGE("largest difference between the live run and selftune run (r, y, u): ", worst);
+  CHECK(worst < 1e-12);
+  // The settings the file left are the loop's now; nothing else changed.
+  const json config = get_json(*c, "/api/config");
+  CHECK(config["pd"]["kp"] == 3.0);
+  CHECK(config["setpoint"] == 0.0);
+}
+
+TEST_CASE("a live experiment at 100 Hz: events late by at most the publisher's round, and the summary says by how much") {
+  ServerProcess server({"--period", "0.01", "--no-realtime"});
+  auto c = server.client();
+  json experiment = {{"duration", 3}, {"mode", "pd"}, {"events", json::array()}};
+  for (int i = 1; i <= 25; ++i) experiment["events"].push_back({{"t", 0.1 * i + 0.003 * i}, {"setpoint", 0.01 * i}});
+  auto res = post(*c, "/api/runs", experiment_run(experiment).dump());
+  REQUIRE(res->status == 201);
+  const int id = json::parse(res->body)["id"].get<int>();
+  const json run = wait_for_run(*c, id, 20.0);
+  REQUIRE(run["state"] == "done");
+  const Csv log = parse_csv(c->Get("/api/runs/" + std::to_string(id) + "/log.csv")->body);
+  std::vector<std::int64_t> late;
+  for (const auto& e : run["summary"]["events"]) {
+    const std::int64_t k = e["late_samples"].get<std::int64_t>();
+    late.push_back(k);
+    CHECK(k >= 0);  // never early
+    CHECK(k <= 7);  // one publish round (5 samples) and a little
+    // The log agrees: the setpoint changes at the sample the summary names.
+    const auto row = static_cast<std::size_t>(std::llround(e["applied_t"].get<double>() / 0.01));
+    REQUIRE(row < log.rows.size());
+    CHECK(std::stod(log.rows[row][column(log, "r")]) == doctest::Approx(0.01 * (e["index"].get<double>() + 1)));
+    CHECK(std::stod(log.rows[row - 1][column(log, "r")]) != doctest::Approx(0.01 * (e["index"].get<double>() + 1)));
+  }
+  std::sort(late.begin(), late.end());
+  MESSAGE("samples late at 100 Hz, 25 events: median " << late[12] << ", worst " << late.back());
+}
+
+TEST_CASE("a STOP, mode off or a fault ends a live experiment: no later event is applied, the log is kept") {
+  ServerProcess server({"--period", "0.02", "--no-realtime"});
+  auto c = server.client();
+  const json experiment = json::parse(R"({"duration": 4, "mode": "pd",
+      "events": [{"t": 0.2, "setpoint": 0.5}, {"t": 1.5, "mode": "pd", "setpoint": 1.0}, {"t": 3, "setpoint": 2.0}]})");
+  struct Case {
+    const char* name;
+    std::string path, body;
+    std::string ended_by;
+  };
+  const std::vector<Case> cases = {
+      {"STOP", "/api/stop", "", "STOP by "},
+      {"mode off", "/api/commands", R"({"mode": "off"})", "mode off"},
+      {"fault", "/api/commands", R"({"inject": {"sensor": "read_error"}})", "fault: sensor_read"},
+  };
+  for (const auto& k : cases) {
+    CAPTURE(k.name);
+    auto res = post(*c, "/api/runs", experiment_run(experiment).dump());
+    REQUIRE(res->status == 201);
+    const int id = json::parse(res->body)["id"].get<int>();
+    std::this_thread::sleep_for(std::chrono::milliseconds(700));
+    res = k.body.empty() ? c->Post(k.path) : post(*c, k.path, k.body);
+    REQUIRE(res->status == 200);
+    const json run = wait_for_run(*c, id, 10.0);
+    CHECK(run["state"] == "interrupted");
+    const std::string ended_by = run["summary"]["ended_by"].is_string() ? run["summary"]["ended_by"].get<std::string>() : "";
+    CHECK(ended_by.rfind(k.ended_by, 0) == 0);
+    const json& events = run["summary"]["events"];
+    REQUIRE(events.size() == 3);
+    CHECK(events[0]["applied_t"].is_number());
+    CHECK(events[1]["applied_t"].is_null());
+    CHECK(events[2]["applied_t"].is_null());
+    // After the events' times the loop still has the state the person left it in.
+    std::this_thread::sleep_for(std::chrono::milliseconds(3000));
+    const json state = get_json(*c, "/api/state");
+    CHECK(state["settings"]["setpoint"] == 0.5);
+    CHECK(state["settings"]["mode"] == "off");
+    const Csv log = parse_csv(c->Get("/api/runs/" + std::to_string(id) + "/log.csv")->body);
+    CHECK(log.rows.size() >= 30);  // the samples up to the end are kept
+    CHECK(static_cast<std::int64_t>(log.rows.size()) == run["samples"].get<std::int64_t>());
+    // Back to a running loop for the next case.
+    REQUIRE(post(*c, "/api/commands", R"([{"inject": {"sensor": "none"}}, {"clear_fault": true}, {"resume": true},
+                                          {"mode": "pd", "setpoint": 0}])")->status == 200);
+    std::this_thread::sleep_for(std::chrono::milliseconds(300));
+  }
+}
+
+TEST_CASE("a live experiment is refused whole, naming the field as in the file, and nothing starts") {
+  ServerProcess server({"--period", "0.05", "--no-realtime"});
+  auto c = server.client();
+  const std::vector<std::pair<std::string, std::string>> bad = {
+      {R"({"kind": "experiment"})", "experiment"},
+      {R"({"kind": "experiment", "experiment": {"duration": 5}, "duration": 3})", "duration"},
+      {R"({"kind": "experiment", "experiment": {"duration": 5, "sample_time": 0.01}})", "experiment.sample_time"},
+      {R"({"kind": "experiment", "experiment": {"duration": 5, "pole_placement": {"zeta": -1}}})", "experiment.pole_placement.zeta"},
+      // The last event is checked against what the ones before it leave, before the run starts.
+      {R"({"kind": "experiment", "experiment": {"duration": 5, "events": [{"t": 1, "setpoint": 1},
+          {"t": 2, "estimator": {"order": 3}}]}})", "experiment.events[1].estimator.order"},
+      {R"({"kind": "experiment", "experiment": {"duration": 5, "events": [{"t": 4, "pd": {"kp": 1e9}}, {"t": 1, "setpoint": 1}]}})",
+       "experiment.events[0].pd.kp"},
+      {R"({"kind": "experiment", "experiment": {"duration": 5, "plant": {"external": {"command": ["touch", "/tmp/selftune-pwned"]}}}})",
+       "experiment.plant"},
+  };
+  for (const auto& [body, field] : bad) {
+    CAPTURE(body);
+    auto res = post(*c, "/api/runs", body);
+    REQUIRE(res);
+    CHECK(res->status == 400);
+    CHECK(json::parse(res->body)["field"] == field);
+  }
+  CHECK(get_json(*c, "/api/runs").empty());
+  CHECK(!std::filesystem::exists("/tmp/selftune-pwned"));
+  // In fault, or while another run records: 409.
+  REQUIRE(post(*c, "/api/commands", R"({"inject": {"sensor": "read_error"}})")->status == 200);
+  wait_for_state(*c, [](const json& s) { return s["status"]["health"] == "fault"; }, 5.0);
+  auto res = post(*c, "/api/runs", R"({"kind": "experiment", "experiment": {"duration": 1}})");
+  CHECK(res->status == 409);
+  CHECK(json::parse(res->body)["error"].get<std::string>().find("in fault") != std::string::npos);
+  REQUIRE(post(*c, "/api/commands", R"([{"inject": {"sensor": "none"}}, {"clear_fault": true}, {"resume": true}])")->status == 200);
+  REQUIRE(post(*c, "/api/runs", R"({"kind": "record", "duration": 2})")->status == 201);
+  CHECK(post(*c, "/api/runs", R"({"kind": "experiment", "experiment": {"duration": 1}})")->status == 409);
+}
+
 TEST_CASE("a step run's log downloads as CSV and shows the position reaching the setpoint") {
   ServerProcess server({"--period", "0.01", "--no-realtime"});
   auto c = server.client();

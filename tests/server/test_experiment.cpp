@@ -155,3 +155,67 @@ TEST_CASE("experiments the fuzzer found: refused cleanly") {
         "plant.motor.La");
   CHECK(refused(R"({"duration": 2, "events": [{"t": 1, "plant": {"Kb": 1e30}}]})") == "events[0].plant.motor.Kb");
 }
+
+namespace {
+
+std::string refused_live(const std::string& text, double period_s = 0.05, bool simulator = true) {
+  try {
+    plan_live_experiment(json::parse(text), period_s, simulator, "experiment.");
+  } catch (const InputError& e) {
+    return e.field();
+  }
+  FAIL("accepted " << text);
+  return "";
+}
+
+}  // namespace
+
+TEST_CASE("a live experiment: settings first, each event at the first sample at or after its t, in time order") {
+  const auto live = plan_live_experiment(json::parse(R"({
+      "name": "x", "description": "d", "duration": 2, "sample_time": 0.05, "mode": "pd",
+      "events": [{"t": 1.01, "setpoint": 2}, {"t": 0, "setpoint": 1}, {"t": 1.0, "setpoint": 3},
+                 {"t": 0.049, "pd": {"kp": 2}}, {"t": 1.02, "setpoint": 4}, {"t": 2, "setpoint": 0}]})"),
+                                         0.05, true, "experiment.");
+  CHECK(live.name == "x");
+  CHECK(live.duration == 2.0);
+  // The file's settings (without name, description, duration, sample_time), then the t = 0 event.
+  REQUIRE(live.start.size() == 2);
+  CHECK(live.start[0] == json::parse(R"({"mode": "pd"})"));
+  CHECK(live.start[1] == json::parse(R"({"setpoint": 1})"));
+  CHECK(live.start_fields == std::vector<std::string>{"experiment.", "experiment.events[1]."});
+  REQUIRE(live.events.size() == 5);
+  // 0.049 s -> sample 1 (never early); 1.0 -> 20 exactly (not 21 by rounding); 1.01 and 1.02 ->
+  // 21 in the order of t; the duration's own sample is the last.
+  const std::vector<std::int64_t> offsets = {1, 20, 21, 21, 40};
+  const std::vector<std::size_t> indexes = {3, 2, 0, 4, 5};
+  for (std::size_t i = 0; i < live.events.size(); ++i) {
+    CAPTURE(i);
+    CHECK(live.events[i].offset == offsets[i]);
+    CHECK(live.events[i].index == indexes[i]);
+    CHECK(!live.events[i].command.contains("t"));
+  }
+}
+
+TEST_CASE("a live experiment refuses what the running server cannot do, naming the field") {
+  CHECK(refused_live(R"({"events": []})") == "experiment.duration");
+  CHECK(refused_live(R"({"duration": 3601})") == "experiment.duration");
+  CHECK(refused_live(R"({"duration": 0.01})") == "experiment.duration");  // shorter than a sample
+  CHECK(refused_live(R"({"duration": 5, "sample_time": 0.01})") == "experiment.sample_time");
+  CHECK(refused_live(R"({"duration": 5, "plant": {"external": {"command": ["sh"]}}})") == "experiment.plant");
+  CHECK(refused_live(R"({"duration": 5, "events": [{"t": 1, "clear_fault": true}]})") == "experiment.events[0].clear_fault");
+  CHECK(refused_live(R"({"duration": 5, "events": [{"t": 6, "setpoint": 1}]})") == "experiment.events[0].t");
+  CHECK(refused_live(R"({"duration": 5, "events": [{"setpoint": 1}]})") == "experiment.events[0].t");
+  CHECK(refused_live(R"({"duration": 5, "events": {}})") == "experiment.events");
+  CHECK(refused_live(R"({"duration": 5, "name": 1})") == "experiment.name");
+  CHECK(refused_live(R"([1])") == "experiment");
+  // Nothing but a duration: a run that changes nothing at its start, as a "record" run.
+  CHECK(plan_live_experiment(json::parse(R"({"duration": 5})"), 0.05, true, "").start.empty());
+  // On hardware the simulator's plant settings cannot apply, at the top or in an event.
+  CHECK(refused_live(R"({"duration": 5, "plant": {"preset": "lab-servo"}})", 0.05, false) == "experiment.plant");
+  CHECK(refused_live(R"({"duration": 5, "events": [{"t": 1, "plant": {"load_torque": 0.1}}]})", 0.05, false) ==
+        "experiment.events[0].plant");
+  CHECK_NOTHROW(plan_live_experiment(json::parse(R"({"duration": 5, "plant": {"preset": "lab-servo"}})"), 0.05, true, ""));
+  json many = {{"duration", 5}, {"events", json::array()}};
+  for (std::size_t i = 0; i <= LiveExperiment::kMaxEvents; ++i) many["events"].push_back({{"t", 1}, {"setpoint", 1}});
+  CHECK(refused_live(many.dump()) == "experiment.events");
+}

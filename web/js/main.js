@@ -29,6 +29,7 @@ const runs = new RunsList($('runs'), {
   view: (run) => tools.openRun(run),
   overlay: (run, on) => tools.toggleOverlay(run, on),
   overlaid: (id) => tools.selected.has(id),
+  listed: (list) => tools.runsChanged(list),
 });
 const controls = new Controls(document.querySelector('body'), { onRunStarted: () => runs.refresh() });
 const stream = new Stream('api/stream?history=1');

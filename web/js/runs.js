@@ -31,6 +31,14 @@ function result(run) {
     parts.push(Object.entries(s.final_sample.estimates).map(([k, v]) =>
       `${k} ${fmt(v, '', 4)}${Number.isFinite(std[k]) ? ` ± ${fmt(std[k], '', 2)}` : ''}`).join(', '));
   }
+  if (Array.isArray(s.events)) {
+    // An experiment: when its events met the loop, and what ended it early.
+    const applied = s.events.filter((e) => e.applied_t !== null && e.applied_t !== undefined);
+    const late = Math.max(0, ...applied.map((e) => e.late_samples));
+    parts.push(`${applied.length}/${s.events.length} events applied${applied.length ? (late ? `, up to ${late} samples late` : ', each at its sample') : ''}`);
+    if (s.ended_by) parts.push(`ended by ${s.ended_by}`);
+    if (Array.isArray(s.steps) && s.steps.length) parts.push(`${s.steps.length} setpoint step${s.steps.length > 1 ? 's' : ''}`);
+  }
   if (Array.isArray(s.faults) && s.faults.length) {
     const f = s.faults[0];
     parts.push(`${s.faults.length} fault${s.faults.length > 1 ? 's' : ''} (first: ${f.reason} at ${fmt(f.t, 's')})`);
@@ -40,9 +48,10 @@ function result(run) {
 
 export class RunsList {
   /** hooks: view(run) opens its log in the plots; overlay(run, on) adds it to the step overlay
-   * (resolves to false when it could not); overlaid(id) says whether it is there. */
+   * (resolves to false when it could not); overlaid(id) says whether it is there; listed(runs)
+   * sees every list fetched. */
   constructor(table, hooks = {}) {
-    this.hooks = { view: () => {}, overlay: async () => true, overlaid: () => false, ...hooks };
+    this.hooks = { view: () => {}, overlay: async () => true, overlaid: () => false, listed: () => {}, ...hooks };
     this.tbody = table.tBodies[0];
     this.loading = false;
     this.again = false;
@@ -56,7 +65,10 @@ export class RunsList {
     let runs = null;
     try { runs = await getRuns(); } catch { /* the stream shows the connection state */ }
     this.loading = false;
-    if (runs) this.render(runs);
+    if (runs) {
+      this.render(runs);
+      this.hooks.listed(runs);
+    }
     if (this.again) { this.again = false; this.refresh(); }
   }
 
@@ -90,9 +102,11 @@ export class RunsList {
       cell(row, String(run.id));
       const req = run.request || {};
       const step = run.summary && run.summary.step;
-      const duration = fmt(req.duration ?? (run.kind === 'prbs' ? 20 : 10), 's');
+      const experiment = run.kind === 'experiment' ? (req.experiment || {}) : null;
+      const duration = fmt(experiment ? experiment.duration : req.duration ?? (run.kind === 'prbs' ? 20 : 10), 's');
       cell(row, run.kind === 'step' ? `step ${step ? `${fmt(step.from, '', 4)} → ${fmt(step.to, 'rad', 4)}` : `to ${fmt(req.to, 'rad')}`}, ${duration}`
-        : `${run.kind}, ${duration}${req.amplitude !== undefined ? `, ${fmt(req.amplitude, 'V')}` : ''}`);
+        : experiment ? `experiment${experiment.name ? ` ${experiment.name}` : ''}, ${duration}`
+          : `${run.kind}, ${duration}${req.amplitude !== undefined ? `, ${fmt(req.amplitude, 'V')}` : ''}`);
       cell(row, run.state).className = `run-state ${run.state}`;
       cell(row, `${run.samples}/${run.samples_wanted}`);
       cell(row, result(run)).className = 'small';

@@ -5,7 +5,7 @@
 
 /* global uPlot */
 
-import { runExperiment } from './api.js';
+import { runExperiment, startRun } from './api.js';
 import { History } from './history.js';
 import { fmt, tickLabels } from './plots.js';
 
@@ -54,6 +54,26 @@ export function logHistory(log) {
   const chunk = { ...log.columns, count: log.rows, level: 'raw', n0: 0 };
   history.load([chunk], { server: 'log', next_n: log.rows });
   return history;
+}
+
+/**
+ * An experiment for a rig: without the simulator's plant settings (at the top and in events;
+ * an event left with nothing but its time is dropped). `dropped` names what was taken out, or ''.
+ */
+export function forRig(doc) {
+  const rig = { ...doc };
+  const dropped = [];
+  if ('plant' in rig) { delete rig.plant; dropped.push('plant'); }
+  if (Array.isArray(doc.events)) {
+    rig.events = [];
+    doc.events.forEach((event, i) => {
+      if (!event || typeof event !== 'object' || !('plant' in event)) { rig.events.push(event); return; }
+      const { plant, ...rest } = event;
+      dropped.push(`events[${i}].plant`);
+      if (Object.keys(rest).some((k) => k !== 't')) rig.events.push(rest);
+    });
+  }
+  return { rig, dropped: dropped.join(', ') };
 }
 
 /** Downloads text or a blob under a file name. */
@@ -126,8 +146,10 @@ export class Tools {
   }
 
   /**
-   * Runs an experiment file (the JSON of `selftune run`) on the server's simulator in virtual
-   * time, then opens its log in the viewer. On a rig it still runs on the simulator: asked first.
+   * Runs an experiment file (the JSON of `selftune run`). On the simulator: in virtual time on
+   * the server, then its log opens in the viewer. On a rig, after a confirmation: its events in
+   * real time as a recorded run (the motor moves; STOP ends it), opened in the viewer when it
+   * ends; or, if declined, on the simulator as above.
    */
   async runExperimentFile(file) {
     let doc;
@@ -136,9 +158,19 @@ export class Tools {
     } catch (e) {
       return this.say(`${file.name}: not JSON (${e.message})`, 'error');
     }
-    if (this.driver() && this.driver() !== 'sim'
-        && !window.confirm(`${file.name} runs on the simulator, in virtual time, not on the rig (${this.driver()}). Run it?`)) {
-      return this.say(`${file.name}: not run`, '');
+    const driver = this.driver();
+    if (driver && driver !== 'sim') {
+      if (!doc || typeof doc !== 'object' || Array.isArray(doc)) return this.say(`${file.name}: not an experiment (a JSON object)`, 'error');
+      const { rig, dropped } = forRig(doc);
+      const events = Array.isArray(rig.events) ? rig.events.length : 0;
+      const question = `Run ${doc.name || file.name} on the rig (${driver}) in real time?\n\n`
+        + `The motor moves for ${fmt(Number(doc.duration), 's')}: the file's settings first, then ${events} event${events === 1 ? '' : 's'} at their times. `
+        + 'STOP (Esc), mode off or a fault ends it before its next event.'
+        + (dropped ? `\n\nThe file's simulator plant settings (${dropped}) do not apply to a rig and are left out.` : '');
+      if (window.confirm(question)) return this.runOnRig(rig, file.name);
+      if (!window.confirm(`Run ${file.name} on the simulator instead, in virtual time? The rig does not move.`)) {
+        return this.say(`${file.name}: not run`, '');
+      }
     }
     this.say(`running ${file.name} on the simulator…`, 'pending');
     try {
@@ -153,6 +185,29 @@ export class Tools {
     } catch (e) {
       this.say(`${file.name}: ${e.message}`, 'error');
     }
+  }
+
+  async runOnRig(experiment, fileName) {
+    try {
+      const run = await startRun({ kind: 'experiment', experiment });
+      this.rigRun = run.id;
+      this.say(`${fileName}: recording as run ${run.id} on the rig; it opens here when it ends`, 'pending');
+    } catch (e) {
+      this.say(`${fileName}: ${e.field ? `${e.field}: ` : ''}${e.message}`, 'error');
+    }
+  }
+
+  /** The runs as listed: the rig experiment started here opens in the viewer once it ends. */
+  runsChanged(runs) {
+    if (this.rigRun === undefined) return;
+    const run = runs.find((r) => r.id === this.rigRun);
+    if (!run || run.state === 'pending' || run.state === 'recording') return;
+    this.rigRun = undefined;
+    const s = run.summary || {};
+    const applied = (s.events || []).filter((e) => e.applied_t !== null).length;
+    const facts = [`${run.state}`, `${applied}/${(s.events || []).length} events applied`];
+    if (s.ended_by) facts.push(`ended by ${s.ended_by}`);
+    this.openRun(run).then(() => this.say(`run ${run.id} (experiment): ${facts.join(', ')}`, run.state === 'done' ? 'ok' : 'error'));
   }
 
   /** Opens a recorded run's log in the plots. */
