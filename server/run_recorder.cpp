@@ -419,6 +419,7 @@ json RunRecorder::start(const json& request) {
     for (auto& run : runs_) {
       if (run.id == id) {
         run.start_seq = seq;
+        run.own_seq = seq;
         run.own_mode_off = mode_off;
         started = run_json(run);
       }
@@ -572,7 +573,7 @@ void RunRecorder::observe(const std::vector<LoopRecord>& records, const Settings
     if (run.active() && run.kind == "experiment" && run.next_event < run.events.size()) {
       std::string why;
       if (settings.stopped) why = "STOP by " + settings.stopped->by;
-      else if (settings.settings.mode == Mode::off && !run.own_mode_off) why = "mode off";
+      else if (settings.settings.mode == Mode::off && (!run.own_mode_off || settings.seq != run.own_seq)) why = "mode off";
       if (!why.empty()) {
         end_experiment_locked(run, why);
         changed.push_back(run_json(run));
@@ -590,18 +591,20 @@ void RunRecorder::submit_events(int run_id, const std::vector<std::size_t>& due,
   for (const std::size_t i : due) {
     json command;
     bool own_mode_off = false;
+    std::uint64_t own_seq = 0;
     {
       std::lock_guard lock(mutex_);
       RunRecord* run = active_locked();
       if (run == nullptr || run->id != run_id) return;
       command = run->events[i].event.command;
       own_mode_off = run->own_mode_off;
+      own_seq = run->own_seq;
     }
     // The checks of observe() again, under the settings' lock: a STOP between the two must win.
-    auto still_allowed = [own_mode_off](const SettingsStore::Snapshot& now, const std::optional<std::string>& fault) {
+    auto still_allowed = [own_mode_off, own_seq](const SettingsStore::Snapshot& now, const std::optional<std::string>& fault) {
       if (now.stopped) throw BusyError("STOP by " + now.stopped->by);
       if (fault) throw BusyError("fault: " + *fault);
-      if (now.settings.mode == Mode::off && !own_mode_off) throw BusyError("mode off");
+      if (now.settings.mode == Mode::off && (!own_mode_off || now.seq != own_seq)) throw BusyError("mode off");
     };
     std::uint64_t seq = 0;
     std::string refused;
@@ -624,6 +627,7 @@ void RunRecorder::submit_events(int run_id, const std::vector<std::size_t>& due,
       return;
     }
     run->events[i].seq = seq;
+    run->own_seq = seq;
     run->own_mode_off = mode_off;
   }
 }

@@ -60,7 +60,10 @@ struct RunRecord {
   // An experiment's schedule: events[next_event..] are still to come.
   std::vector<ScheduledEvent> events;
   std::size_t next_event = 0;
-  bool own_mode_off = false;  ///< its own last command set mode off (a person's is a STOP)
+  /// Its own last command, and whether it left mode off: mode off by any later command is a
+  /// person's, and ends it (the experiment's next event must not start the motor).
+  std::uint64_t own_seq = 0;
+  bool own_mode_off = false;
   std::string ended_by;       ///< what ended it early
 
   [[nodiscard]] bool active() const { return state == RunState::pending || state == RunState::recording; }

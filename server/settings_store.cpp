@@ -153,6 +153,7 @@ std::uint64_t SettingsStore::queue_locked(Parsed& parsed) {
   const std::optional<Stopped> stopped = current_.stopped;
   current_ = parsed.result;
   current_.stopped = stopped;
+  current_.seq = parsed.rt.seq;
   if (parsed.resume) current_.stopped.reset();
   if (parsed.stop && !current_.stopped) current_.stopped = Stopped{"api", iso_now()};
   return parsed.rt.seq;

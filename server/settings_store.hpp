@@ -39,6 +39,7 @@ class SettingsStore {
     LoopSettings settings;
     std::optional<SimPlantSettings> plant;  ///< set with the simulator only
     std::optional<Stopped> stopped;         ///< set while a STOP is latched
+    std::uint64_t seq = 0;                  ///< the command that made these settings (0: none yet)
   };
 
   /// Which keys a body may hold besides settings.

@@ -623,8 +623,8 @@ TEST_CASE("a live experiment at 100 Hz: events late by at most the publisher's r
 TEST_CASE("a STOP, mode off or a fault ends a live experiment: no later event is applied, the log is kept") {
   ServerProcess server({"--period", "0.02", "--no-realtime"});
   auto c = server.client();
-  const json experiment = json::parse(R"({"duration": 4, "mode": "pd",
-      "events": [{"t": 0.2, "setpoint": 0.5}, {"t": 1.5, "mode": "pd", "setpoint": 1.0}, {"t": 3, "setpoint": 2.0}]})");
+  const json experiment = json::parse(R"({"duration": 2, "mode": "pd",
+      "events": [{"t": 0.1, "setpoint": 0.5}, {"t": 0.8, "mode": "pd", "setpoint": 1.0}, {"t": 1.2, "setpoint": 2.0}]})");
   struct Case {
     const char* name;
     std::string path, body;
@@ -640,7 +640,8 @@ TEST_CASE("a STOP, mode off or a fault ends a live experiment: no later event is
     auto res = post(*c, "/api/runs", experiment_run(experiment).dump());
     REQUIRE(res->status == 201);
     const int id = json::parse(res->body)["id"].get<int>();
-    std::this_thread::sleep_for(std::chrono::milliseconds(700));
+    const auto started = std::chrono::steady_clock::now();
+    std::this_thread::sleep_for(std::chrono::milliseconds(400));
     res = k.body.empty() ? c->Post(k.path) : post(*c, k.path, k.body);
     REQUIRE(res->status == 200);
     const json run = wait_for_run(*c, id, 10.0);
@@ -653,18 +654,41 @@ TEST_CASE("a STOP, mode off or a fault ends a live experiment: no later event is
     CHECK(events[1]["applied_t"].is_null());
     CHECK(events[2]["applied_t"].is_null());
     // After the events' times the loop still has the state the person left it in.
-    std::this_thread::sleep_for(std::chrono::milliseconds(3000));
+    std::this_thread::sleep_until(started + std::chrono::milliseconds(1600));
     const json state = get_json(*c, "/api/state");
     CHECK(state["settings"]["setpoint"] == 0.5);
     CHECK(state["settings"]["mode"] == "off");
     const Csv log = parse_csv(c->Get("/api/runs/" + std::to_string(id) + "/log.csv")->body);
-    CHECK(log.rows.size() >= 30);  // the samples up to the end are kept
+    CHECK(log.rows.size() >= 15);  // the samples up to the end are kept
     CHECK(static_cast<std::int64_t>(log.rows.size()) == run["samples"].get<std::int64_t>());
     // Back to a running loop for the next case.
     REQUIRE(post(*c, "/api/commands", R"([{"inject": {"sensor": "none"}}, {"clear_fault": true}, {"resume": true},
                                           {"mode": "pd", "setpoint": 0}])")->status == 200);
     std::this_thread::sleep_for(std::chrono::milliseconds(300));
   }
+  // The experiment's own mode off is not a person's, a person's mode off while it is off is;
+  // a person's tuning while it runs is neither.
+  const json own_off = json::parse(R"({"duration": 1.2, "mode": "off", "events": [{"t": 0.8, "mode": "pd", "setpoint": 1}]})");
+  auto res = post(*c, "/api/runs", experiment_run(own_off).dump());
+  REQUIRE(res->status == 201);
+  int id = json::parse(res->body)["id"].get<int>();
+  std::this_thread::sleep_for(std::chrono::milliseconds(400));
+  CHECK(get_json(*c, "/api/runs/" + std::to_string(id))["state"] == "recording");
+  REQUIRE(post(*c, "/api/commands", R"({"mode": "off"})")->status == 200);
+  json run = wait_for_run(*c, id, 10.0);
+  CHECK(run["state"] == "interrupted");
+  CHECK(run["summary"]["ended_by"] == "mode off");
+  CHECK(get_json(*c, "/api/state")["settings"]["mode"] == "off");
+  const json tuned = json::parse(R"({"duration": 1.2, "mode": "pd", "events": [{"t": 0.8, "setpoint": 0.7}]})");
+  res = post(*c, "/api/runs", experiment_run(tuned).dump());
+  REQUIRE(res->status == 201);
+  id = json::parse(res->body)["id"].get<int>();
+  std::this_thread::sleep_for(std::chrono::milliseconds(400));
+  REQUIRE(post(*c, "/api/commands", R"({"pd": {"kp": 2.5}})")->status == 200);
+  run = wait_for_run(*c, id, 10.0);
+  CHECK(run["state"] == "done");
+  CHECK(run["summary"]["events"][0]["applied_t"].is_number());
+  CHECK(get_json(*c, "/api/state")["settings"]["setpoint"] == 0.7);
 }
 
 TEST_CASE("a live experiment is refused whole, naming the field as in the file, and nothing starts") {
