@@ -1,5 +1,9 @@
 #include "server/http_api.hpp"
 
+#include <algorithm>
+#include <cmath>
+#include <map>
+
 namespace selftune {
 
 using nlohmann::json;
@@ -50,6 +54,40 @@ void answer_when_applied(ControlServer& server, const SettingsStore::Submitted& 
 }
 
 int run_id(const Request& req) { return std::stoi(req.params.at(0)); }
+
+/// The query's parameters, read strictly from the raw text: only `allowed` names, each once,
+/// each with a plain decimal value (digits, at most one '.'). Throws InputError naming it.
+std::map<std::string, double> numeric_query(const Request& req, std::initializer_list<std::string_view> allowed) {
+  std::map<std::string, double> out;
+  for (std::string_view rest = req.query; !rest.empty();) {
+    const auto amp = rest.find('&');
+    const std::string_view part = rest.substr(0, amp);
+    rest = amp == std::string_view::npos ? std::string_view() : rest.substr(amp + 1);
+    const auto eq = part.find('=');
+    const std::string name(part.substr(0, eq));
+    const std::string value(eq == std::string_view::npos ? std::string_view() : part.substr(eq + 1));
+    if (std::find(allowed.begin(), allowed.end(), name) == allowed.end()) {
+      std::string names;
+      for (const auto& a : allowed) names += (names.empty() ? "" : ", ") + std::string(a);
+      throw InputError(name, "unknown query parameter \"" + name.substr(0, 40) + "\" (this path takes " + names + ")");
+    }
+    if (out.count(name) != 0) throw InputError(name, name + " is given twice");
+    const bool plain = !value.empty() && value.size() <= 12 && value.front() != '.' && value.back() != '.' &&
+                       std::count(value.begin(), value.end(), '.') <= 1 &&
+                       std::all_of(value.begin(), value.end(), [](char c) { return (c >= '0' && c <= '9') || c == '.'; });
+    if (!plain) throw InputError(name, name + " must be a plain number, not \"" + value.substr(0, 40) + "\"");
+    out[name] = std::stod(value);
+  }
+  return out;
+}
+
+/// `value` as an integer within [lo, hi]. Throws InputError naming `name`.
+int integer_in(double value, const std::string& name, int lo, int hi) {
+  if (value != std::floor(value) || value < lo || value > hi) {
+    throw InputError(name, name + " must be a whole number in [" + std::to_string(lo) + ", " + std::to_string(hi) + "]");
+  }
+  return static_cast<int>(value);
+}
 
 }  // namespace
 
@@ -113,8 +151,16 @@ void install_http_api(http::Server& http, ControlServer& server) {
     });
   });
 
-  http.route("GET", "/api/runs", [&server](const Request&, Responder respond) {
-    guarded(respond, [&] { respond.send(Response::json(200, server.runs().list())); });
+  http.route("GET", "/api/runs", [&server](const Request& req, Responder respond) {
+    guarded(respond, [&] {
+      // Without a query: every run, oldest first, as before paging (kept for one release).
+      if (req.query.empty()) return respond.send(Response::json(200, server.runs().list()));
+      const auto q = numeric_query(req, {"limit", "before", "summary"});
+      const int limit = q.count("limit") ? integer_in(q.at("limit"), "limit", 1, 1000) : 50;
+      const int before = q.count("before") ? integer_in(q.at("before"), "before", 1, 999999999) : 0;
+      const int summary = q.count("summary") ? integer_in(q.at("summary"), "summary", 0, 1) : 1;
+      respond.send(Response::json(200, server.runs().page(limit, before, summary == 1)));
+    });
   });
   http.route("POST", "/api/runs", [&server](const Request& req, Responder respond) {
     guarded(respond, [&] {
@@ -128,9 +174,30 @@ void install_http_api(http::Server& http, ControlServer& server) {
   const std::string id = "([1-9][0-9]{0,8})";
   http.route("GET", "/api/runs/" + id, [&server](const Request& req, Responder respond) {
     guarded(respond, [&] {
+      const auto q = numeric_query(req, {"wait"});
+      if (q.count("wait")) {
+        // A long poll: the answer comes when the run ends, or after `wait` seconds as it stands.
+        const double wait = q.at("wait");
+        if (!(wait <= 300)) throw InputError("wait", "wait must be in [0, 300] s");
+        server.runs().when_ended(run_id(req), std::chrono::duration_cast<RunRecorder::Clock::duration>(
+                                                   std::chrono::duration<double>(wait)),
+                                 [respond](json run) {
+                                   if (run.is_null()) return respond.send(Response::error(404, "the run is gone"));
+                                   respond.send(Response::json(200, run));
+                                 });
+        return;
+      }
       const auto run = server.runs().get(run_id(req));
       if (!run) throw NotFoundError("no run " + req.params[0]);
       respond.send(Response::json(200, *run));
+    });
+  });
+  http.route("POST", "/api/runs/" + id + "/cancel", [&server](const Request& req, Responder respond) {
+    guarded(respond, [&] {
+      const json body = req.body.empty() ? json::object() : parse_json_text(req.body);
+      json_detail::require_object(body, "");
+      if (!body.empty()) json_detail::unknown_key(body.begin().key());
+      respond.send(Response::json(200, server.runs().cancel(run_id(req))));
     });
   });
   http.route("GET", "/api/runs/" + id + "/log\\.csv", [&server](const Request& req, Responder respond) {

@@ -45,6 +45,7 @@ void Publisher::main() {
 }
 
 void Publisher::round(std::vector<LoopRecord>& batch) {
+  parts_.runs.expire_waiters();  // a wait on a run ends on time even when no sample comes
   LoopRecord record;
   while (parts_.loop.records().pop(record)) batch.push_back(record);
   // A STOP the loop applied between samples is acknowledged without waiting for a sample.

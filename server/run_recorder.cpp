@@ -27,12 +27,14 @@ const char* to_string(RunState state) {
     case RunState::done: return "done";
     case RunState::failed: return "failed";
     case RunState::interrupted: return "interrupted";
+    case RunState::cancelled: return "cancelled";
   }
   return "?";
 }
 
 std::optional<RunState> run_state_from_string(const std::string& text) {
-  for (RunState s : {RunState::pending, RunState::recording, RunState::done, RunState::failed, RunState::interrupted}) {
+  for (RunState s : {RunState::pending, RunState::recording, RunState::done, RunState::failed, RunState::interrupted,
+                     RunState::cancelled}) {
     if (text == to_string(s)) return s;
   }
   return std::nullopt;
@@ -84,6 +86,19 @@ InputError renamed_element(const InputError& e, const std::vector<std::string>& 
   if (message.rfind(from, 0) == 0) message = fields[k] + message.substr(from.size());
   return {field, message};
 }
+
+/// Wall time in ms since 1970 of a CLOCK_MONOTONIC time (the records' clock).
+std::int64_t wall_ms(std::int64_t monotonic_ns) {
+  const auto wall = std::chrono::system_clock::now().time_since_epoch();
+  const auto mono = std::chrono::steady_clock::now().time_since_epoch();
+  return (std::chrono::duration_cast<std::chrono::nanoseconds>(wall - mono).count() + monotonic_ns) / 1'000'000;
+}
+
+std::int64_t now_ms() {
+  return std::chrono::duration_cast<std::chrono::milliseconds>(std::chrono::system_clock::now().time_since_epoch()).count();
+}
+
+json optional_json(const std::optional<std::int64_t>& v) { return v ? json(*v) : json(nullptr); }
 
 json step_json(const StepFigures& f, bool prbs_on) {
   json j = {{"t", f.t},
@@ -193,12 +208,23 @@ void RunRecorder::load_previous_locked() {
       run.samples_wanted = std::max<std::int64_t>(0, meta.value("samples_wanted", std::int64_t{0}));
       run.first_sample = meta.value("first_sample", std::int64_t{-1});
       run.created = meta.value("created", "");
+      for (auto [key, field] : {std::pair{"started_at", &run.started_at_ms}, std::pair{"ended_at", &run.ended_at_ms}}) {
+        if (meta.contains(key) && meta[key].is_number_integer()) *field = meta[key].get<std::int64_t>();
+      }
       run.log_file = meta.value("log_file", "");
       run.summary = meta.value("summary", json::object());
       if (run.active()) {
         // The previous server died during it, or could not record its end (a full disk):
         // report what its log really holds.
         run.state = RunState::interrupted;
+        std::error_code time_error;
+        const auto log_written = fs::last_write_time(log_dir_ / run.log_file, time_error);
+        if (!time_error && run.started_at_ms) {
+          // Its end as well as we know it: the last write of its log.
+          run.ended_at_ms = std::chrono::duration_cast<std::chrono::milliseconds>(
+                                std::chrono::file_clock::to_sys(log_written).time_since_epoch())
+                                .count();
+        }
         if (run.failure.empty()) {
           run.failure = "the server stopped during the run, or could not record how it ended (its metadata said " +
                         meta.value("state", std::string("recording")) + ")";
@@ -243,6 +269,8 @@ json RunRecorder::run_json(const RunRecord& run) const {
           {"samples_wanted", run.samples_wanted},
           {"first_sample", run.first_sample},
           {"created", run.created},
+          {"started_at", optional_json(run.started_at_ms)},
+          {"ended_at", optional_json(run.ended_at_ms)},
           {"log", "/api/runs/" + std::to_string(run.id) + "/log.csv"},
           {"summary", run.summary}};
 }
@@ -444,6 +472,7 @@ void RunRecorder::fail_locked(RunRecord& run, const std::string& reason, const S
 
 json RunRecorder::finish_locked(RunRecord& run, RunState state, const SettingsStore::Snapshot* settings) {
   run.state = state;
+  if (!run.ended_at_ms) run.ended_at_ms = now_ms();
   if (log_) {
     if (log_->close() != 0 && state != RunState::failed) {
       run.state = RunState::failed;
@@ -512,6 +541,7 @@ void RunRecorder::observe(const std::vector<LoopRecord>& records, const Settings
         if (r.applied_seq < run.start_seq) continue;
         run.state = RunState::recording;
         run.first_sample = r.sample.n;
+        run.started_at_ms = wall_ms(r.monotonic_ns);
         // The step starts from where the motor is, so the figures measure this step alone.
         steps_.emplace(run.kind == "step" ? r.sample.y : run.kind == "experiment" ? run.setpoint_before : r.sample.r,
                        period_s_);
@@ -554,6 +584,7 @@ void RunRecorder::observe(const std::vector<LoopRecord>& records, const Settings
       }
       if (run.samples_written + 1 >= run.samples_wanted) {
         run.summary["final_sample"] = sample_json(r.sample);
+        run.ended_at_ms = wall_ms(r.monotonic_ns);
         end_command = finish_locked(run, RunState::done, &settings);
         changed.push_back(run_json(run));
         break;
@@ -651,24 +682,101 @@ void RunRecorder::submit_end(const json& end_command) {
 
 void RunRecorder::interrupt_active() {
   std::vector<json> changed;
+  std::vector<std::pair<Waiter, json>> waiting;
   {
     std::lock_guard lock(mutex_);
     RunRecord* run = active_locked();
-    if (run == nullptr) return;
-    finish_locked(*run, RunState::interrupted, nullptr);
-    changed.push_back(run_json(*run));
+    if (run != nullptr) {
+      finish_locked(*run, RunState::interrupted, nullptr);
+      changed.push_back(run_json(*run));
+    }
+    waiting = take_waiters_locked(Clock::now(), true);  // shutting down: nobody waits on
   }
+  answer(waiting);
   notify(changed);
 }
 
 void RunRecorder::notify(const std::vector<json>& changed) {
   StateListener listener;
+  std::vector<std::pair<Waiter, json>> ended;
   {
     std::lock_guard lock(mutex_);
     listener = listener_;
+    if (!changed.empty()) ended = take_waiters_locked(Clock::now(), false);
   }
+  answer(ended);
   if (!listener) return;
   for (const auto& run : changed) listener(run);
+}
+
+std::vector<std::pair<RunRecorder::Waiter, json>> RunRecorder::take_waiters_locked(Clock::time_point now, bool all) {
+  std::vector<std::pair<Waiter, json>> out;
+  for (auto it = waiters_.begin(); it != waiters_.end();) {
+    const RunRecord* run = nullptr;
+    for (const auto& r : runs_) {
+      if (r.id == it->id) run = &r;
+    }
+    if (all || run == nullptr || !run->active() || now >= it->deadline) {
+      out.emplace_back(std::move(*it), run != nullptr ? run_json(*run) : json(nullptr));
+      it = waiters_.erase(it);
+    } else {
+      ++it;
+    }
+  }
+  return out;
+}
+
+void RunRecorder::answer(std::vector<std::pair<Waiter, json>>& waiters) {
+  for (auto& [waiter, run] : waiters) waiter.done(std::move(run));
+}
+
+void RunRecorder::when_ended(int id, Clock::duration timeout, std::function<void(json)> done) {
+  json now;
+  {
+    std::lock_guard lock(mutex_);
+    const RunRecord* run = nullptr;
+    for (const auto& r : runs_) {
+      if (r.id == id) run = &r;
+    }
+    if (run == nullptr) throw NotFoundError("no run " + std::to_string(id));
+    if (run->active()) {
+      waiters_.push_back({id, Clock::now() + timeout, std::move(done)});
+      return;
+    }
+    now = run_json(*run);
+  }
+  done(std::move(now));
+}
+
+void RunRecorder::expire_waiters(Clock::time_point now) {
+  std::vector<std::pair<Waiter, json>> expired;
+  {
+    std::lock_guard lock(mutex_);
+    if (waiters_.empty()) return;
+    expired = take_waiters_locked(now, false);
+  }
+  answer(expired);
+}
+
+json RunRecorder::cancel(int id) {
+  json end_command, cancelled;
+  {
+    std::lock_guard lock(mutex_);
+    RunRecord* run = nullptr;
+    for (auto& r : runs_) {
+      if (r.id == id) run = &r;
+    }
+    if (run == nullptr) throw NotFoundError("no run " + std::to_string(id));
+    if (!run->active()) {
+      throw BusyError("run " + std::to_string(id) + " has ended (" + to_string(run->state) +
+                      "): only a pending or recording run can be cancelled");
+    }
+    end_command = finish_locked(*run, RunState::cancelled, nullptr);
+    cancelled = run_json(*run);
+  }
+  submit_end(end_command);
+  notify({cancelled});
+  return cancelled;
 }
 
 json RunRecorder::list() const {
@@ -676,6 +784,25 @@ json RunRecorder::list() const {
   json out = json::array();
   for (const auto& run : runs_) out.push_back(run_json(run));
   return out;
+}
+
+json RunRecorder::page(int limit, int before, bool summaries) const {
+  std::lock_guard lock(mutex_);
+  json out = json::array();
+  int last = 0;
+  bool more = false;
+  for (auto it = runs_.rbegin(); it != runs_.rend(); ++it) {
+    if (before > 0 && it->id >= before) continue;
+    if (static_cast<int>(out.size()) == limit) {
+      more = true;
+      break;
+    }
+    json run = run_json(*it);
+    if (!summaries) run.erase("summary");
+    out.push_back(std::move(run));
+    last = it->id;
+  }
+  return {{"runs", std::move(out)}, {"next_before", more ? json(last) : json(nullptr)}};
 }
 
 std::optional<json> RunRecorder::get(int id) const {

@@ -8,6 +8,7 @@
 
 #include <nlohmann/json.hpp>
 
+#include <chrono>
 #include <cstdint>
 #include <filesystem>
 #include <functional>
@@ -31,6 +32,7 @@ enum class RunState : std::uint8_t {
   done,
   failed,       ///< the log could not be written: `failure` says why
   interrupted,  ///< the server stopped (or died) during it, or a STOP or fault ended an experiment
+  cancelled,    ///< POST /api/runs/{id}/cancel; its log is kept
 };
 const char* to_string(RunState state);
 std::optional<RunState> run_state_from_string(const std::string& text);
@@ -54,6 +56,9 @@ struct RunRecord {
   std::int64_t first_sample = -1;
   std::string log_file;  ///< file name inside the log folder
   std::string created;   ///< ISO 8601 UTC
+  /// Wall time, ms since 1970 UTC: of its first sample, and of its last (or of the moment it
+  /// was cancelled or interrupted). Unset until then.
+  std::optional<std::int64_t> started_at_ms, ended_at_ms;
   nlohmann::json summary = nlohmann::json::object();
   nlohmann::json end_command;  ///< applied when the run ends (may be null)
   double setpoint_before = 0.0;  ///< the setpoint the run started from
@@ -90,7 +95,21 @@ class RunRecorder {
   /// At shutdown: the active run, if any, ends as interrupted with its log complete.
   void interrupt_active();
 
+  /// Every run, oldest first, with summaries (the list before paging, kept for one release).
   [[nodiscard]] nlohmann::json list() const;
+  /// Newest first: at most `limit` runs with an id below `before` (0: any), with or without
+  /// their summaries; {"runs": [...], "next_before": id to pass as `before` for more, or null}.
+  [[nodiscard]] nlohmann::json page(int limit, int before, bool summaries) const;
+  /// POST /api/runs/{id}/cancel: ends the active run as cancelled, its log kept, and applies its
+  /// end command (a PRBS run's PRBS off). Throws NotFoundError, or BusyError when it has ended.
+  nlohmann::json cancel(int id);
+  /// Calls `done` with the run once it has ended, or as it stands after `timeout` (checked at
+  /// every publish round, by expire_waiters) or at shutdown; at once if it has ended already.
+  /// Throws NotFoundError.
+  using Clock = std::chrono::steady_clock;
+  void when_ended(int id, Clock::duration timeout, std::function<void(nlohmann::json)> done);
+  /// From the publisher at every round: answers the waits that ran out.
+  void expire_waiters(Clock::time_point now = Clock::now());
   [[nodiscard]] std::optional<nlohmann::json> get(int id) const;
   [[nodiscard]] std::optional<std::filesystem::path> log_path(int id) const;
   /// The active run's JSON, or null.
@@ -117,6 +136,14 @@ class RunRecorder {
   /// An experiment's due events, after observe() released the lock.
   void submit_events(int run_id, const std::vector<std::size_t>& due, std::vector<nlohmann::json>& changed);
   void end_experiment_locked(RunRecord& run, const std::string& why);
+  struct Waiter {
+    int id;
+    Clock::time_point deadline;
+    std::function<void(nlohmann::json)> done;
+  };
+  /// The waits on runs that are no longer active, or that ran out, taken out with their answers.
+  std::vector<std::pair<Waiter, nlohmann::json>> take_waiters_locked(Clock::time_point now, bool all);
+  static void answer(std::vector<std::pair<Waiter, nlohmann::json>>& waiters);
 
   const std::filesystem::path log_dir_;
   const double period_s_;
@@ -133,6 +160,7 @@ class RunRecorder {
   bool in_fault_ = false;
   std::string storage_error_;
   StateListener listener_;
+  std::vector<Waiter> waiters_;
 };
 
 }  // namespace selftune

@@ -727,6 +727,109 @@ TEST_CASE("a live experiment is refused whole, naming the field as in the file, 
   CHECK(post(*c, "/api/runs", R"({"kind": "experiment", "experiment": {"duration": 1}})")->status == 409);
 }
 
+TEST_CASE("run lifecycle: a wait answers when the run ends, cancel keeps the log, wall-clock times, pages newest first") {
+  const std::string dir = make_temp_dir("selftune-lifecycle");
+  using std::chrono::steady_clock;
+  auto ms_since_epoch = [] {
+    return std::chrono::duration_cast<std::chrono::milliseconds>(std::chrono::system_clock::now().time_since_epoch()).count();
+  };
+  json first;
+  {
+    ServerProcess server({"--period", "0.01", "--no-realtime"}, dir);
+    auto c = server.client();
+    auto waiter = server.client();
+    // A wait that outlasts the run answers when it ends, not later.
+    auto res = post(*c, "/api/runs", R"({"kind": "record", "duration": 1})");
+    REQUIRE(res->status == 201);
+    const auto posted = steady_clock::now();
+    const std::int64_t posted_ms = ms_since_epoch();
+    res = waiter->Get("/api/runs/1?wait=30");
+    const double waited = std::chrono::duration<double>(steady_clock::now() - posted).count();
+    REQUIRE(res->status == 200);
+    first = json::parse(res->body);
+    CHECK(first["state"] == "done");
+    MESSAGE("a wait on a 1 s run answered after " << waited << " s");
+    CHECK(waited < 1.5);
+    const std::int64_t started = first["started_at"].get<std::int64_t>(), ended = first["ended_at"].get<std::int64_t>();
+    CHECK(std::abs(started - posted_ms) < 200);
+    // 100 samples: 990 ms from the first to the last, more if the loop skipped deadlines.
+    CHECK(ended - started >= 975);
+    CHECK(ended - started < 1300);
+    // On an ended run: at once.
+    auto t0 = steady_clock::now();
+    CHECK(json::parse(waiter->Get("/api/runs/1?wait=30")->body)["state"] == "done");
+    CHECK(steady_clock::now() - t0 < std::chrono::milliseconds(200));
+    // A wait that runs out answers with the run as it stands.
+    res = post(*c, "/api/runs", R"({"kind": "prbs", "duration": 60})");
+    REQUIRE(res->status == 201);
+    t0 = steady_clock::now();
+    res = waiter->Get("/api/runs/2?wait=0.3");
+    const double short_wait = std::chrono::duration<double>(steady_clock::now() - t0).count();
+    CHECK(json::parse(res->body)["state"] == "recording");
+    CHECK(short_wait >= 0.3);
+    CHECK(short_wait < 0.5);  // within a publish round (50 ms) and a little
+    CHECK(json::parse(res->body)["ended_at"].is_null());
+    // Cancel: a wait in flight sees it; the log stays; the PRBS run's end (PRBS off) applies.
+    std::thread waiting([&] {
+      auto w = server.client();
+      auto r = w->Get("/api/runs/2?wait=30");
+      CHECK(json::parse(r->body)["state"] == "cancelled");
+    });
+    std::this_thread::sleep_for(std::chrono::milliseconds(300));
+    res = post(*c, "/api/runs/2/cancel", "{}");
+    REQUIRE(res->status == 200);
+    waiting.join();
+    const json cancelled = json::parse(res->body);
+    CHECK(cancelled["state"] == "cancelled");
+    CHECK(cancelled["samples"].get<int>() > 30);
+    CHECK(cancelled["ended_at"].is_number_integer());
+    const Csv log = parse_csv(c->Get("/api/runs/2/log.csv")->body);
+    CHECK(static_cast<int>(log.rows.size()) == cancelled["samples"].get<int>());
+    std::this_thread::sleep_for(std::chrono::milliseconds(200));
+    CHECK(get_json(*c, "/api/config")["prbs"]["enabled"] == false);
+    // Refused: an ended run (409), an unknown one (404), a body with keys, bad waits.
+    CHECK(post(*c, "/api/runs/2/cancel", "{}")->status == 409);
+    CHECK(post(*c, "/api/runs/9/cancel", "{}")->status == 404);
+    CHECK(post(*c, "/api/runs/2/cancel", R"({"now": true})")->status == 400);
+    for (const char* bad : {"wait=-1", "wait=301", "wait=1e3", "wait=", "wait=1&wait=2", "timeout=1", "wait=.5"}) {
+      CAPTURE(bad);
+      res = c->Get(std::string("/api/runs/1?") + bad);
+      CHECK(res->status == 400);
+    }
+    for (int i = 0; i < 3; ++i) {
+      REQUIRE(post(*c, "/api/runs", R"({"kind": "record", "duration": 0.05})")->status == 201);
+      wait_for_run(*c, 3 + i, 5.0);
+    }
+    // Pages, newest first; without a query, the list as before (every run, oldest first).
+    json page = get_json(*c, "/api/runs?limit=2");
+    REQUIRE(page["runs"].size() == 2);
+    CHECK(page["runs"][0]["id"] == 5);
+    CHECK(page["runs"][1]["id"] == 4);
+    CHECK(page["next_before"] == 4);
+    page = get_json(*c, "/api/runs?limit=2&before=4&summary=0");
+    CHECK(page["runs"][0]["id"] == 3);
+    CHECK(page["runs"][1]["id"] == 2);
+    CHECK(!page["runs"][0].contains("summary"));
+    CHECK(page["next_before"] == 2);
+    page = get_json(*c, "/api/runs?limit=2&before=2");
+    CHECK(page["runs"].size() == 1);
+    CHECK(page["next_before"].is_null());
+    CHECK(get_json(*c, "/api/runs")[0]["id"] == 1);
+    for (const char* bad : {"limit=0", "limit=1001", "limit=abc", "limit=1.5", "before=0", "summary=2", "sort=id", "limit=1&limit=1"}) {
+      CAPTURE(bad);
+      res = c->Get(std::string("/api/runs?") + bad);
+      CHECK(res->status == 400);
+      CHECK(json::parse(res->body)["field"].get<std::string>() == std::string(bad).substr(0, std::string(bad).find('=')));
+    }
+  }
+  // The times are kept across a restart.
+  ServerProcess again({"--period", "0.01", "--no-realtime"}, dir);
+  auto c = again.client();
+  const json kept = get_json(*c, "/api/runs/1");
+  CHECK(kept["started_at"] == first["started_at"]);
+  CHECK(kept["ended_at"] == first["ended_at"]);
+}
+
 TEST_CASE("a step run's log downloads as CSV and shows the position reaching the setpoint") {
   ServerProcess server({"--period", "0.01", "--no-realtime"});
   auto c = server.client();
