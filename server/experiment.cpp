@@ -200,6 +200,7 @@ LiveExperiment plan_live_experiment(const json& document, double period_s, bool 
   auto first_later = live.events.begin();
   while (first_later != live.events.end() && first_later->offset == 0) {
     live.start.push_back(first_later->command);
+    live.first_sample_events.push_back(*first_later);
     live.start_fields.push_back(prefix + "events[" + std::to_string(first_later->index) + "].");
     ++first_later;
   }

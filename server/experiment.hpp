@@ -54,16 +54,18 @@ struct LiveExperiment {
     std::size_t index = 0;    ///< in the file's events, for error messages
     nlohmann::json command;   ///< the event without "t"
   };
-  static constexpr std::size_t kMaxEvents = 10000;
+  /// A request body holds at most 64 KiB: about 2700 of the shortest events.
+  static constexpr std::size_t kMaxEvents = 2000;
   std::string name;
   double duration = 0.0;
   nlohmann::json start = nlohmann::json::array();  ///< commands applied at the run's first sample
   std::vector<std::string> start_fields;           ///< the field prefix of each, as in the file
   std::vector<Event> events;                       ///< the later ones, in time order
+  std::vector<Event> first_sample_events;          ///< those sent with the settings (in `start`)
 };
 
 /// Checks the file's structure for a live run at the server's `period_s` (sample_time, if
-/// given, must be it; a duration of at most an hour; no external plant; a simulator plant or
+/// given, must be it; a duration of at most an hour; at most kMaxEvents; no external plant; a simulator plant or
 /// plant event only when `simulator`; no clear_fault: a fault ends a live experiment). The
 /// commands themselves are validated by the caller against the live settings. Field names
 /// start with `prefix`. Throws InputError.

@@ -23,6 +23,12 @@ void Publisher::main() {
   const auto interval = std::chrono::duration_cast<std::chrono::steady_clock::duration>(
       std::chrono::duration<double>(1.0 / parts_.publish_hz));
   auto next = std::chrono::steady_clock::now();
+  // An experiment's events are queued when the record of the sample before each arrives: a
+  // round just after that sample, besides the regular ones, has each in time for its own sample
+  // at any rate (the loop has a period minus the margin to take it).
+  const auto margin = std::chrono::nanoseconds(
+      std::min<std::int64_t>(200'000, static_cast<std::int64_t>(parts_.loop.options().period_s * 0.25e9)));
+  bool extra_round = false;
   for (;;) {
     const bool last_round = !running_.load();
     try {
@@ -37,10 +43,22 @@ void Publisher::main() {
     batch.clear();
     if (last_round) break;
 
-    next += interval;
     const auto now = std::chrono::steady_clock::now();
-    if (next < now) next = now;  // after a stall, no burst of catch-up rounds
-    std::this_thread::sleep_until(next);
+    if (!extra_round) {
+      next += interval;
+      if (next < now) next = now;  // after a stall, no burst of catch-up rounds
+    }
+    auto wake = next;
+    extra_round = false;
+    if (const auto due = parts_.runs.next_event_due_ns()) {
+      const std::chrono::steady_clock::time_point at{std::chrono::nanoseconds(*due) + margin};
+      // Only ahead: a sample already past (a late loop) is the regular round's.
+      if (at > now && at < next) {
+        wake = at;
+        extra_round = true;
+      }
+    }
+    std::this_thread::sleep_until(wake);
   }
 }
 

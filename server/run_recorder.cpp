@@ -77,13 +77,16 @@ InputError renamed(const InputError& e, bool has_extra) {
 /// The error of element [k] of an experiment's commands, named as in the file (`fields[k]`).
 InputError renamed_element(const InputError& e, const std::vector<std::string>& fields) {
   std::string field = e.field(), message = e.what();
-  const std::size_t close = field.find("].");
+  const std::size_t close = field.find(']');
   if (field.rfind('[', 0) != 0 || close == std::string::npos) return e;
   const std::size_t k = std::stoul(field.substr(1, close - 1));
   if (k >= fields.size()) return e;
-  const std::string from = field.substr(0, close + 2);
-  field = fields[k] + field.substr(from.size());
-  if (message.rfind(from, 0) == 0) message = fields[k] + message.substr(from.size());
+  const bool whole = close + 1 == field.size();  // "[k]": the element itself
+  const std::string from = field.substr(0, whole ? close + 1 : close + 2);
+  const std::string to = whole ? fields[k].substr(0, fields[k].size() - 1) : fields[k];  // without the '.'
+  field = to + field.substr(from.size());
+  if (const auto at = message.find(from); at != std::string::npos) message.replace(at, from.size(), to);
+  if (whole && message.rfind(to, 0) != 0) message = to + ": " + message;  // "empty command" says which
   return {field, message};
 }
 
@@ -153,6 +156,7 @@ struct RunRecorder::Plan {
   // An experiment: the field prefix of each element of `body`, and the later events.
   std::vector<std::string> fields;
   std::vector<LiveExperiment::Event> events;
+  std::vector<LiveExperiment::Event> first_sample_events;
 };
 
 RunRecorder::RunRecorder(fs::path log_dir, double period_s, std::string driver_description, SettingsStore& settings)
@@ -229,6 +233,7 @@ void RunRecorder::load_previous_locked() {
           run.failure = "the server stopped during the run, or could not record how it ended (its metadata said " +
                         meta.value("state", std::string("recording")) + ")";
         }
+        if (run.kind == "experiment") run.summary["ended_by"] = run.failure;
         const std::int64_t rows = run.log_file.empty() ? 0 : count_csv_rows((log_dir_ / run.log_file).string());
         run.samples_written = std::max<std::int64_t>(rows, 0);
         try {
@@ -314,6 +319,7 @@ RunRecorder::Plan RunRecorder::plan_run(const json& request) const {
     plan.body = std::move(live.start);
     plan.fields = std::move(live.start_fields);
     plan.events = std::move(live.events);
+    plan.first_sample_events = std::move(live.first_sample_events);
     return plan;
   }
   plan.duration = plan.kind == "prbs" ? 20.0 : 10.0;
@@ -392,6 +398,7 @@ json RunRecorder::start(const json& request) {
     if (experiment) ++run.samples_wanted;  // t = 0 .. duration, as `selftune run` has it
     run.setpoint_before = setpoint_before;
     for (const auto& event : plan.events) run.events.push_back({event, 0, -1});
+    run.first_sample_events = plan.first_sample_events;
     run.log_file = "run-" + std::to_string(run.id) + "-" + plan.kind + ".csv";
     run.end_command = plan.end;
     // All or nothing: the log and the metadata exist before the loop is told anything.
@@ -425,8 +432,11 @@ json RunRecorder::start(const json& request) {
   bool mode_off = false;
   try {
     // An experiment's events would meet a fault in its first sample: refused instead.
-    auto not_in_fault = [](const SettingsStore::Snapshot&, const std::optional<std::string>& fault) {
+    auto not_in_fault = [](const SettingsStore::Snapshot& now, const std::optional<std::string>& fault) {
       if (fault) throw BusyError("the loop is in fault (" + *fault + "): clear it before starting an experiment");
+      if (now.stopped) {
+        throw BusyError("the loop is stopped (STOP by " + now.stopped->by + "): resume it before starting an experiment");
+      }
     };
     const auto submitted =
         settings_.submit(plan.body, SettingsStore::Scope::run, "", experiment ? SettingsStore::Precondition(not_in_fault) : nullptr);
@@ -503,6 +513,13 @@ json RunRecorder::finish_locked(RunRecord& run, RunState state, const SettingsSt
     // When each event was due and when the loop ran with it: late by the publisher's round
     // at fast rates (docs: "Experiments on the rig").
     json events = json::array();
+    for (const auto& e : run.first_sample_events) {
+      const bool applied = run.first_sample >= 0;
+      events.push_back({{"index", e.index},
+                        {"t", e.t},
+                        {"applied_t", applied ? json(0.0) : json(nullptr)},
+                        {"late_samples", applied ? json(0) : json(nullptr)}});
+    }
     for (const auto& e : run.events) {
       const std::int64_t due = run.first_sample + e.event.offset;
       const bool applied = e.applied_n >= 0 && run.first_sample >= 0;
@@ -542,6 +559,7 @@ void RunRecorder::observe(const std::vector<LoopRecord>& records, const Settings
         run.state = RunState::recording;
         run.first_sample = r.sample.n;
         run.started_at_ms = wall_ms(r.monotonic_ns);
+        run.first_monotonic_ns = r.monotonic_ns;
         // The step starts from where the motor is, so the figures measure this step alone.
         steps_.emplace(run.kind == "step" ? r.sample.y : run.kind == "experiment" ? run.setpoint_before : r.sample.r,
                        period_s_);
@@ -570,7 +588,7 @@ void RunRecorder::observe(const std::vector<LoopRecord>& records, const Settings
           ScheduledEvent& e = run.events[i];
           if (e.seq != 0 && e.applied_n < 0 && r.applied_seq >= e.seq) e.applied_n = r.sample.n;
         }
-        if (faulted && run.next_event < run.events.size()) {
+        if (faulted) {
           end_experiment_locked(run, std::string("fault: ") + to_string(r.fault));
           changed.push_back(run_json(run));
           break;
@@ -582,7 +600,14 @@ void RunRecorder::observe(const std::vector<LoopRecord>& records, const Settings
           due.push_back(run.next_event++);
         }
       }
-      if (run.samples_written + 1 >= run.samples_wanted) {
+      // An experiment's last events may still be on their way at its last sample (late by a
+      // publish round at fast rates): it runs on until the loop has them, a final mode off
+      // included, for at most a second.
+      const bool events_pending =
+          run.kind == "experiment" &&
+          (run.next_event < run.events.size() || (!run.events.empty() && run.events.back().applied_n < 0)) &&
+          run.samples_written + 1 < run.samples_wanted + std::max<std::int64_t>(10, std::llround(1.0 / period_s_));
+      if (run.samples_written + 1 >= run.samples_wanted && !events_pending) {
         run.summary["final_sample"] = sample_json(r.sample);
         run.ended_at_ms = wall_ms(r.monotonic_ns);
         end_command = finish_locked(run, RunState::done, &settings);
@@ -601,10 +626,11 @@ void RunRecorder::observe(const std::vector<LoopRecord>& records, const Settings
       }
     }
     // A person's STOP or mode off ends an experiment: its next event must not start the motor.
-    if (run.active() && run.kind == "experiment" && run.next_event < run.events.size()) {
+    // Only a command after its own is a person's: the snapshot may predate the experiment's start.
+    if (run.active() && run.kind == "experiment" && settings.seq > run.own_seq) {
       std::string why;
       if (settings.stopped) why = "STOP by " + settings.stopped->by;
-      else if (settings.settings.mode == Mode::off && (!run.own_mode_off || settings.seq != run.own_seq)) why = "mode off";
+      else if (settings.settings.mode == Mode::off) why = "mode off";
       if (!why.empty()) {
         end_experiment_locked(run, why);
         changed.push_back(run_json(run));
@@ -687,6 +713,8 @@ void RunRecorder::interrupt_active() {
     std::lock_guard lock(mutex_);
     RunRecord* run = active_locked();
     if (run != nullptr) {
+      run->failure = "the server was stopped during the run";
+      if (run->kind == "experiment") run->ended_by = run->failure;
       finish_locked(*run, RunState::interrupted, nullptr);
       changed.push_back(run_json(*run));
     }
@@ -784,6 +812,16 @@ json RunRecorder::list() const {
   json out = json::array();
   for (const auto& run : runs_) out.push_back(run_json(run));
   return out;
+}
+
+std::optional<std::int64_t> RunRecorder::next_event_due_ns() const {
+  std::lock_guard lock(mutex_);
+  for (const auto& run : runs_) {
+    if (run.state != RunState::recording || run.next_event >= run.events.size()) continue;
+    const std::int64_t before = run.events[run.next_event].event.offset - 1;  // the sample before it
+    return run.first_monotonic_ns + static_cast<std::int64_t>(std::llround(static_cast<double>(before) * period_s_ * 1e9));
+  }
+  return std::nullopt;
 }
 
 json RunRecorder::page(int limit, int before, bool summaries) const {

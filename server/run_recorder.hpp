@@ -65,6 +65,8 @@ struct RunRecord {
   // An experiment's schedule: events[next_event..] are still to come.
   std::vector<ScheduledEvent> events;
   std::size_t next_event = 0;
+  std::vector<LiveExperiment::Event> first_sample_events;  ///< sent with its first command
+  std::int64_t first_monotonic_ns = 0;                     ///< CLOCK_MONOTONIC of its first sample
   /// Its own last command, and whether it left mode off: mode off by any later command is a
   /// person's, and ends it (the experiment's next event must not start the motor).
   std::uint64_t own_seq = 0;
@@ -108,6 +110,10 @@ class RunRecorder {
   /// Throws NotFoundError.
   using Clock = std::chrono::steady_clock;
   void when_ended(int id, Clock::duration timeout, std::function<void(nlohmann::json)> done);
+  /// When the loop takes the sample before an experiment's next event (CLOCK_MONOTONIC ns,
+  /// ignoring skipped deadlines): the publisher runs a round just after it, so that the event
+  /// is queued in time for its sample even at fast rates. nullopt: none is coming.
+  [[nodiscard]] std::optional<std::int64_t> next_event_due_ns() const;
   /// From the publisher at every round: answers the waits that ran out.
   void expire_waiters(Clock::time_point now = Clock::now());
   [[nodiscard]] std::optional<nlohmann::json> get(int id) const;

@@ -74,7 +74,10 @@ bool is_only_mode_off(const json& body) {
 
 SettingsStore::SettingsStore(const LoopSettings& settings, std::optional<SimPlantSettings> plant, RealtimeLoop& loop,
                              bool require_commissioning)
-    : loop_(loop), require_commissioning_(require_commissioning), current_{settings, std::move(plant), std::nullopt} {}
+    : loop_(loop),
+      require_commissioning_(require_commissioning),
+      rig_limits_(settings),
+      current_{settings, std::move(plant), std::nullopt} {}
 
 SettingsStore::Parsed SettingsStore::parse_locked(const json& body, Scope scope, const std::string& prefix) const {
   check_depth(body);
@@ -113,6 +116,29 @@ SettingsStore::Parsed SettingsStore::parse_locked(const json& body, Scope scope,
     }
   }
   out.rt.loop.settings = out.result.settings;
+  if (require_commissioning_) {
+    // The rig's limits from its config: what a person checked before the first run.
+    const LoopSettings& s = out.result.settings;
+    const SafetyConfig& rig = rig_limits_.safety;
+    auto loosened = [](const std::string& field, double value, const std::string& allowed) {
+      return InputError(field, field + " " + detail::format_value(value) + " is beyond this rig's limits: " + allowed +
+                                   " (its --config). A command may tighten them, not loosen them; change the config "
+                                   "and restart to do that");
+    };
+    const auto v = [](double x) { return detail::format_value(x); };
+    if (s.voltage_limit > rig_limits_.voltage_limit) {
+      throw loosened("voltage_limit", s.voltage_limit, "at most " + v(rig_limits_.voltage_limit) + " V");
+    }
+    if (s.safety.position_min < rig.position_min) {
+      throw loosened("safety.position_min", s.safety.position_min, "at least " + v(rig.position_min) + " rad");
+    }
+    if (s.safety.position_max > rig.position_max) {
+      throw loosened("safety.position_max", s.safety.position_max, "at most " + v(rig.position_max) + " rad");
+    }
+    if (!(s.safety.max_rate > 0) || s.safety.max_rate > rig.max_rate) {
+      throw loosened("safety.max_rate", s.safety.max_rate, "in (0, " + v(rig.max_rate) + "] rad/s");
+    }
+  }
   const Mode mode = out.result.settings.mode;
   if (out.resume && fault_ && !out.rt.clear_fault) {
     throw BusyError("resume refused: the loop is in fault (" + *fault_ +

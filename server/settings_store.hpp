@@ -59,7 +59,9 @@ class SettingsStore {
   };
 
   /// `require_commissioning`: modes other than off are refused until set_commissioned(true)
-  /// (hardware: a passed commissioning check for this configuration).
+  /// (hardware: a passed commissioning check for this configuration). On hardware the start-up
+  /// settings' voltage limit and safety limits (which the config must name) are also ceilings:
+  /// a command or an experiment may tighten them, never loosen them.
   SettingsStore(const LoopSettings& settings, std::optional<SimPlantSettings> plant, RealtimeLoop& loop,
                 bool require_commissioning = false);
 
@@ -113,6 +115,7 @@ class SettingsStore {
 
   RealtimeLoop& loop_;
   const bool require_commissioning_;
+  const LoopSettings rig_limits_;  ///< the start-up settings, as ceilings (with require_commissioning_)
   mutable std::mutex mutex_;
   bool commissioned_ = false;
   std::optional<std::string> fault_;

@@ -557,8 +557,8 @@ TEST_CASE("an experiment file runs on the live loop as a recorded run: each even
   CHECK(run["kind"] == "experiment");
   CHECK(run["samples"] == 61);  // t = 0 .. 6 s, as selftune run counts them
   const json& events = run["summary"]["events"];
-  REQUIRE(events.size() == 4);  // the t = 0 one went with the settings
-  const std::vector<double> applied = {2.0, 3.1, 4.0, 6.0};  // 3.02 s: the first sample after it
+  REQUIRE(events.size() == 5);
+  const std::vector<double> applied = {0.0, 2.0, 3.1, 4.0, 6.0};  // 3.02 s: the first sample after it
   for (std::size_t i = 0; i < events.size(); ++i) {
     CAPTURE(i);
     CHECK(events[i]["late_samples"] == 0);
@@ -593,31 +593,46 @@ TEST_CASE("an experiment file runs on the live loop as a recorded run: each even
   CHECK(config["setpoint"] == 0.0);
 }
 
-TEST_CASE("a live experiment at 100 Hz: events late by at most the publisher's round, and the summary says by how much") {
-  ServerProcess server({"--period", "0.01", "--no-realtime"});
-  auto c = server.client();
-  json experiment = {{"duration", 3}, {"mode", "pd"}, {"events", json::array()}};
-  for (int i = 1; i <= 25; ++i) experiment["events"].push_back({{"t", 0.1 * i + 0.003 * i}, {"setpoint", 0.01 * i}});
-  auto res = post(*c, "/api/runs", experiment_run(experiment).dump());
-  REQUIRE(res->status == 201);
-  const int id = json::parse(res->body)["id"].get<int>();
-  const json run = wait_for_run(*c, id, 20.0);
-  REQUIRE(run["state"] == "done");
-  const Csv log = parse_csv(c->Get("/api/runs/" + std::to_string(id) + "/log.csv")->body);
-  std::vector<std::int64_t> late;
-  for (const auto& e : run["summary"]["events"]) {
-    const std::int64_t k = e["late_samples"].get<std::int64_t>();
-    late.push_back(k);
-    CHECK(k >= 0);  // never early
-    CHECK(k <= 7);  // one publish round (5 samples) and a little
-    // The log agrees: the setpoint changes at the sample the summary names.
-    const auto row = static_cast<std::size_t>(std::llround(e["applied_t"].get<double>() / 0.01));
-    REQUIRE(row < log.rows.size());
-    CHECK(std::stod(log.rows[row][column(log, "r")]) == doctest::Approx(0.01 * (e["index"].get<double>() + 1)));
-    CHECK(std::stod(log.rows[row - 1][column(log, "r")]) != doctest::Approx(0.01 * (e["index"].get<double>() + 1)));
+TEST_CASE("a live experiment at 100 Hz and 1 kHz: events on their sample, never early, the last one (mode off) applied") {
+  for (const double period : {0.01, 0.001}) {
+    CAPTURE(period);
+    // An unpinned 1 kHz loop on a shared machine overruns now and then: not what is tested here.
+    ServerProcess server({"--period", std::to_string(period), "--no-realtime", "--max-overruns", "1000000"});
+    auto c = server.client();
+    // From 60 ms on: the publisher learns when the run began at its first round after (50 ms).
+    const double duration = 0.06 + 300 * period;
+    json experiment = {{"duration", duration}, {"mode", "pd"}, {"events", json::array()}};
+    for (int i = 1; i <= 25; ++i) experiment["events"].push_back({{"t", 0.06 + (10.0 * i + 0.3) * period}, {"setpoint", 0.01 * i}});
+    experiment["events"].push_back({{"t", duration}, {"mode", "off"}});  // at its very last sample
+    auto res = post(*c, "/api/runs", experiment_run(experiment).dump());
+    REQUIRE(res->status == 201);
+    const int id = json::parse(res->body)["id"].get<int>();
+    const json run = wait_for_run(*c, id, 20.0);
+    REQUIRE(run["state"] == "done");
+    const Csv log = parse_csv(c->Get("/api/runs/" + std::to_string(id) + "/log.csv")->body);
+    std::vector<std::int64_t> late;
+    for (const auto& e : run["summary"]["events"]) {
+      REQUIRE(e["late_samples"].is_number());
+      const std::int64_t k = e["late_samples"].get<std::int64_t>();
+      late.push_back(k);
+      CHECK(k >= 0);                                      // never early
+      CHECK(k <= static_cast<std::int64_t>(0.05 / period) + 2);  // at worst the regular round's
+      const auto row = static_cast<std::size_t>(std::llround(e["applied_t"].get<double>() / period));
+      REQUIRE(row < log.rows.size());
+      if (e["index"].get<int>() == 25) {
+        CHECK(log.rows[row][column(log, "mode")] == "off");  // the final mode off is in the run
+        CHECK(log.rows[row - 1][column(log, "mode")] == "pd");
+        continue;
+      }
+      // The log agrees: the setpoint changes at the sample the summary names.
+      const double r = 0.01 * (e["index"].get<double>() + 1);
+      CHECK(std::stod(log.rows[row][column(log, "r")]) == doctest::Approx(r));
+      CHECK(std::stod(log.rows[row - 1][column(log, "r")]) != doctest::Approx(r));
+    }
+    CHECK(get_json(*c, "/api/config")["mode"] == "off");
+    std::sort(late.begin(), late.end());
+    MESSAGE("samples late at " << 1 / period << " Hz, 26 events: median " << late[13] << ", worst " << late.back());
   }
-  std::sort(late.begin(), late.end());
-  MESSAGE("samples late at 100 Hz, 25 events: median " << late[12] << ", worst " << late.back());
 }
 
 TEST_CASE("a STOP, mode off or a fault ends a live experiment: no later event is applied, the log is kept") {
@@ -689,6 +704,20 @@ TEST_CASE("a STOP, mode off or a fault ends a live experiment: no later event is
   CHECK(run["state"] == "done");
   CHECK(run["summary"]["events"][0]["applied_t"].is_number());
   CHECK(get_json(*c, "/api/state")["settings"]["setpoint"] == 0.7);
+  // A STOP after the last event ends it too: the figures must not take the stopped motor for
+  // the experiment's. And under a latched STOP none starts.
+  res = post(*c, "/api/runs", experiment_run(tuned).dump());
+  REQUIRE(res->status == 201);
+  id = json::parse(res->body)["id"].get<int>();
+  std::this_thread::sleep_for(std::chrono::milliseconds(1000));
+  REQUIRE(c->Post("/api/stop")->status == 200);
+  run = wait_for_run(*c, id, 10.0);
+  CHECK(run["state"] == "interrupted");
+  CHECK(run["summary"]["events"][0]["applied_t"].is_number());
+  CHECK(run["summary"]["ended_by"].get<std::string>().rfind("STOP by ", 0) == 0);
+  res = post(*c, "/api/runs", experiment_run(json::parse(R"({"duration": 1})")).dump());
+  CHECK(res->status == 409);
+  CHECK(json::parse(res->body)["error"].get<std::string>().find("resume it before") != std::string::npos);
 }
 
 TEST_CASE("a live experiment is refused whole, naming the field as in the file, and nothing starts") {
@@ -698,6 +727,7 @@ TEST_CASE("a live experiment is refused whole, naming the field as in the file, 
       {R"({"kind": "experiment"})", "experiment"},
       {R"({"kind": "experiment", "experiment": {"duration": 5}, "duration": 3})", "duration"},
       {R"({"kind": "experiment", "experiment": {"duration": 5, "sample_time": 0.01}})", "experiment.sample_time"},
+      {R"({"kind": "experiment", "experiment": {"duration": 5, "events": [{"t": 1}]}})", "experiment.events[0]"},
       {R"({"kind": "experiment", "experiment": {"duration": 5, "pole_placement": {"zeta": -1}}})", "experiment.pole_placement.zeta"},
       // The last event is checked against what the ones before it leave, before the run starts.
       {R"({"kind": "experiment", "experiment": {"duration": 5, "events": [{"t": 1, "setpoint": 1},

@@ -203,6 +203,54 @@ TEST_CASE("the fake board: a rig starts in off, refuses PD until commissioned, t
   CHECK(c3->Post("/api/commands", R"({"mode": "pd"})", "application/json")->status == 400);
 }
 
+TEST_CASE("the fake board: the config's limits are ceilings, and an experiment runs on the rig as a recorded run") {
+  FakeRig rig;
+  auto c = rig.server->client();
+  // Tightened: yes. Loosened, by a command or an experiment: refused, naming the field, nothing changed.
+  const std::vector<std::pair<std::string, std::string>> loosen = {
+      {R"({"voltage_limit": 6.5})", "voltage_limit"},
+      {R"({"safety": {"position_min": -3}})", "safety.position_min"},
+      {R"({"safety": {"position_max": 2.6}})", "safety.position_max"},
+      {R"({"safety": {"max_rate": 0}})", "safety.max_rate"},
+      {R"({"safety": {"max_rate": 41}})", "safety.max_rate"},
+  };
+  for (const auto& [body, field] : loosen) {
+    CAPTURE(body);
+    auto res = c->Post("/api/commands", body, "application/json");
+    CHECK(res->status == 400);
+    CHECK(json::parse(res->body)["field"] == field);
+    res = c->Post("/api/runs", R"({"kind": "experiment", "experiment": {"duration": 1, "events": [{"t": 0.5, )" +
+                                   body.substr(1) + "]}}",
+                  "application/json");
+    CHECK(res->status == 400);
+    CHECK(json::parse(res->body)["field"] == field);
+  }
+  CHECK(get_json(*c, "/api/config")["voltage_limit"] == 6.0);
+  REQUIRE(c->Post("/api/commands", R"({"voltage_limit": 5, "safety": {"position_min": -2, "position_max": 2, "max_rate": 30}})",
+                  "application/json")->status == 200);
+  CHECK(c->Post("/api/commands", R"({"voltage_limit": 6})", "application/json")->status == 200);  // back up to the ceiling
+  // The simulator's plant settings do not apply to a rig; modes wait for the commissioning check.
+  auto res = c->Post("/api/runs", R"({"kind": "experiment", "experiment": {"duration": 1, "plant": {"preset": "lab-servo"}}})",
+                     "application/json");
+  CHECK(res->status == 400);
+  CHECK(json::parse(res->body)["field"] == "experiment.plant");
+  res = c->Post("/api/runs", R"({"kind": "experiment", "experiment": {"duration": 1, "events": [{"t": 0.2, "mode": "pd"}]}})",
+                "application/json");
+  CHECK(res->status == 400);
+  CHECK(json::parse(res->body)["error"].get<std::string>().find("commissioning check") != std::string::npos);
+  REQUIRE(commission(*rig.server) == "passed");
+  res = c->Post("/api/runs", R"({"kind": "experiment", "experiment": {"duration": 1.5, "mode": "pd", "pd": {"kp": 3, "kd": 1.5},
+                  "events": [{"t": 0.1, "setpoint": 0.5}, {"t": 1.5, "mode": "off"}]}})", "application/json");
+  REQUIRE(res->status == 201);
+  const int id = json::parse(res->body)["id"];
+  res = c->Get("/api/runs/" + std::to_string(id) + "?wait=10");
+  const json run = json::parse(res->body);
+  REQUIRE(run["state"] == "done");
+  CHECK(run["summary"]["events"][1]["applied_t"] == doctest::Approx(1.5));
+  CHECK(std::abs(run["summary"]["final_sample"]["y"].get<double>() - 0.5) < 0.2);  // PD against the fake's friction
+  CHECK(get_json(*c, "/api/config")["mode"] == "off");  // the file's last event
+}
+
 TEST_CASE("the fake board: the commissioning check fails a reversed sensor, a dead sensor and a disconnected amplifier") {
   for (const auto& [faults, expected] : std::vector<std::pair<std::string, std::string>>{
            {"reversed_sensor=1", "reversed"}, {"dead_sensor=1", "dead_sensor"}, {"amplifier_disconnected=1", "no_motion"}}) {
