@@ -16,6 +16,7 @@ class Error : public std::runtime_error {
     not_found,  ///< no such resource
     driver,     ///< the hardware or its driver failed
     storage,    ///< a log or metadata file could not be written
+    unavailable,  ///< a bounded resource is in use (too many waits); try again later
   };
   using std::runtime_error::runtime_error;
   [[nodiscard]] virtual Kind kind() const noexcept = 0;
@@ -57,6 +58,12 @@ class StorageError : public Error {
  public:
   using Error::Error;
   [[nodiscard]] Kind kind() const noexcept override { return Kind::storage; }
+};
+
+class UnavailableError : public Error {
+ public:
+  using Error::Error;
+  [[nodiscard]] Kind kind() const noexcept override { return Kind::unavailable; }
 };
 
 }  // namespace selftune

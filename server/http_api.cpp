@@ -21,6 +21,7 @@ int status_of(Error::Kind kind) {
     case Error::Kind::not_found: return 404;
     case Error::Kind::driver: return 503;
     case Error::Kind::storage: return 507;
+    case Error::Kind::unavailable: return 503;
   }
   return 500;
 }
@@ -178,7 +179,7 @@ void install_http_api(http::Server& http, ControlServer& server) {
       if (q.count("wait")) {
         // A long poll: the answer comes when the run ends, or after `wait` seconds as it stands.
         const double wait = q.at("wait");
-        if (!(wait <= 300)) throw InputError("wait", "wait must be in [0, 300] s");
+        if (!(wait <= 60)) throw InputError("wait", "wait must be in [0, 60] s: ask again for longer");
         server.runs().when_ended(run_id(req), std::chrono::duration_cast<RunRecorder::Clock::duration>(
                                                    std::chrono::duration<double>(wait)),
                                  [respond](json run) {

@@ -672,9 +672,21 @@ class Session : public std::enable_shared_from_this<Session> {
     }
     next_event_ = 0;
     if (ws_) return write_next_message();
-    // The events' own text, not a copy: a history is megabytes, shared by every client.
+    write_sse_slice();
+  }
+
+  /// The next events, up to kSliceBytes of them (at least one), each write with its own
+  /// timeout: a history of megabytes is a minute's download on a slow link, and a client that
+  /// takes it at 128 kB/s or more keeps up. The events' own text, not a copy: shared by every client.
+  void write_sse_slice() {
+    static constexpr std::size_t kSliceBytes = 256 * 1024;
     buffers_.clear();
-    for (const auto& e : events_) buffers_.emplace_back(e->sse.data(), e->sse.size());
+    std::size_t bytes = 0;
+    while (next_event_ < events_.size() && (buffers_.empty() || bytes < kSliceBytes)) {
+      const auto& e = events_[next_event_++];
+      buffers_.emplace_back(e->sse.data(), e->sse.size());
+      bytes += e->sse.size();
+    }
     write_buffers();
   }
 
@@ -722,7 +734,7 @@ class Session : public std::enable_shared_from_this<Session> {
     writing_ = false;
     write_timer_.cancel();
     if (ec) return end_stream(false);  // reset by the peer: it left (a timeout ended it already)
-    if (ws_ && next_event_ < events_.size()) return write_next_message();
+    if (next_event_ < events_.size()) return ws_ ? write_next_message() : write_sse_slice();
     pump();
   }
 

@@ -61,7 +61,24 @@ PresetStore::PresetStore(std::filesystem::path log_dir, SettingsStore& settings)
     if (!file.is_object() || !file.contains("presets") || !file["presets"].is_object()) {
       throw std::runtime_error("not a presets file");
     }
-    presets_ = file["presets"];
+    // Each entry as put() would have stored it, or left out: a file edited by hand (or damaged)
+    // must not break the list.
+    std::size_t dropped = 0;
+    for (const auto& [name, preset] : file["presets"].items()) {
+      try {
+        check_name(name);
+        if (!preset.is_object() || !preset.contains("settings")) throw std::runtime_error("no settings");
+        check_shape(preset["settings"]);
+        presets_[name] = {{"settings", preset["settings"]},
+                          {"saved_at", preset.contains("saved_at") && preset["saved_at"].is_string() ? preset["saved_at"] : json(nullptr)}};
+      } catch (const std::exception&) {
+        ++dropped;
+      }
+    }
+    if (dropped > 0) {
+      error_ = std::to_string(dropped) + " preset(s) in " + path_.string() +
+               " are not valid presets and are left out; the file is rewritten at the next save";
+    }
   } catch (const std::exception& e) {
     error_ = "cannot read " + path_.string() + " (" + e.what() + "): it is replaced at the next save";
   }

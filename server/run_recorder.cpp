@@ -90,6 +90,16 @@ InputError renamed_element(const InputError& e, const std::vector<std::string>& 
   return {field, message};
 }
 
+/// Why a person's commands since an experiment's own last one end it, or "": a STOP, a mode off
+/// (even one undone since: `offs` counts them), or any command while the experiment had the
+/// motor off. Only for snapshots made after its own last command.
+std::string ended_by_person(const SettingsStore::Snapshot& now, bool own_mode_off, std::uint64_t own_offs) {
+  if (now.stopped) return "STOP by " + now.stopped->by;
+  if (now.offs > own_offs) return "mode off";
+  if (own_mode_off) return "a person's command while the experiment had the motor off";
+  return "";
+}
+
 /// Wall time in ms since 1970 of a CLOCK_MONOTONIC time (the records' clock).
 std::int64_t wall_ms(std::int64_t monotonic_ns) {
   const auto wall = std::chrono::system_clock::now().time_since_epoch();
@@ -428,7 +438,7 @@ json RunRecorder::start(const json& request) {
     steps_.reset();
   }
 
-  std::uint64_t seq = 0;
+  std::uint64_t seq = 0, offs = 0;
   bool mode_off = false;
   try {
     // An experiment's events would meet a fault in its first sample: refused instead.
@@ -442,10 +452,12 @@ json RunRecorder::start(const json& request) {
         settings_.submit(plan.body, SettingsStore::Scope::run, "", experiment ? SettingsStore::Precondition(not_in_fault) : nullptr);
     seq = submitted.seq;
     mode_off = submitted.settings.settings.mode == Mode::off;
+    offs = submitted.settings.offs;
   } catch (const std::exception& e) {
     // The settings changed since the check, or the queue is full: undo, keeping the id used.
+    // Only its own log: a cancel may have ended it meanwhile and another run begun.
     std::lock_guard lock(mutex_);
-    log_.reset();
+    if (const RunRecord* active = active_locked(); active != nullptr && active->id == id) log_.reset();
     ::unlink((log_dir_ / ("run-" + std::to_string(id) + "-" + plan.kind + ".csv")).c_str());
     ::unlink((log_dir_ / ("run-" + std::to_string(id) + ".json")).c_str());
     std::erase_if(runs_, [id](const RunRecord& r) { return r.id == id; });
@@ -459,6 +471,7 @@ json RunRecorder::start(const json& request) {
         run.start_seq = seq;
         run.own_seq = seq;
         run.own_mode_off = mode_off;
+        run.own_offs = offs;
         started = run_json(run);
       }
     }
@@ -551,7 +564,7 @@ void RunRecorder::observe(const std::vector<LoopRecord>& records, const Settings
   {
     std::lock_guard lock(mutex_);
     RunRecord* active = active_locked();
-    if (active == nullptr || active->start_seq == 0) return;
+    if (active == nullptr || active->start_seq == 0 || !log_) return;
     RunRecord& run = *active;
     for (const auto& r : records) {
       if (run.state == RunState::pending) {
@@ -628,9 +641,7 @@ void RunRecorder::observe(const std::vector<LoopRecord>& records, const Settings
     // A person's STOP or mode off ends an experiment: its next event must not start the motor.
     // Only a command after its own is a person's: the snapshot may predate the experiment's start.
     if (run.active() && run.kind == "experiment" && settings.seq > run.own_seq) {
-      std::string why;
-      if (settings.stopped) why = "STOP by " + settings.stopped->by;
-      else if (settings.settings.mode == Mode::off) why = "mode off";
+      const std::string why = ended_by_person(settings, run.own_mode_off, run.own_offs);
       if (!why.empty()) {
         end_experiment_locked(run, why);
         changed.push_back(run_json(run));
@@ -648,7 +659,7 @@ void RunRecorder::submit_events(int run_id, const std::vector<std::size_t>& due,
   for (const std::size_t i : due) {
     json command;
     bool own_mode_off = false;
-    std::uint64_t own_seq = 0;
+    std::uint64_t own_seq = 0, own_offs = 0;
     {
       std::lock_guard lock(mutex_);
       RunRecord* run = active_locked();
@@ -656,20 +667,23 @@ void RunRecorder::submit_events(int run_id, const std::vector<std::size_t>& due,
       command = run->events[i].event.command;
       own_mode_off = run->own_mode_off;
       own_seq = run->own_seq;
+      own_offs = run->own_offs;
     }
     // The checks of observe() again, under the settings' lock: a STOP between the two must win.
-    auto still_allowed = [own_mode_off, own_seq](const SettingsStore::Snapshot& now, const std::optional<std::string>& fault) {
-      if (now.stopped) throw BusyError("STOP by " + now.stopped->by);
+    auto still_allowed = [own_mode_off, own_seq, own_offs](const SettingsStore::Snapshot& now,
+                                                           const std::optional<std::string>& fault) {
       if (fault) throw BusyError("fault: " + *fault);
-      if (now.settings.mode == Mode::off && (!own_mode_off || now.seq != own_seq)) throw BusyError("mode off");
+      if (now.seq == own_seq) return;  // nothing since its own last command
+      if (const std::string why = ended_by_person(now, own_mode_off, own_offs); !why.empty()) throw BusyError(why);
     };
-    std::uint64_t seq = 0;
+    std::uint64_t seq = 0, offs = 0;
     std::string refused;
     bool mode_off = false;
     try {
       const auto submitted = settings_.submit(command, SettingsStore::Scope::run, "", still_allowed);
       seq = submitted.seq;
       mode_off = submitted.settings.settings.mode == Mode::off;
+      offs = submitted.settings.offs;
     } catch (const std::exception& e) {
       refused = e.what();
     }
@@ -686,6 +700,7 @@ void RunRecorder::submit_events(int run_id, const std::vector<std::size_t>& due,
     run->events[i].seq = seq;
     run->own_seq = seq;
     run->own_mode_off = mode_off;
+    run->own_offs = offs;
   }
 }
 
@@ -762,6 +777,11 @@ void RunRecorder::when_ended(int id, Clock::duration timeout, std::function<void
   json now;
   {
     std::lock_guard lock(mutex_);
+    // Each wait holds a connection the HTTP layer cannot evict: bounded, so that waits cannot
+    // crowd out a STOP.
+    if (waiters_.size() >= kMaxWaiters) {
+      throw UnavailableError("too many waits on runs (" + std::to_string(kMaxWaiters) + "); poll, or wait less long");
+    }
     const RunRecord* run = nullptr;
     for (const auto& r : runs_) {
       if (r.id == id) run = &r;

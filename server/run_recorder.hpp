@@ -71,6 +71,7 @@ struct RunRecord {
   /// person's, and ends it (the experiment's next event must not start the motor).
   std::uint64_t own_seq = 0;
   bool own_mode_off = false;
+  std::uint64_t own_offs = 0;  ///< Snapshot::offs after its own last command
   std::string ended_by;       ///< what ended it early
 
   [[nodiscard]] bool active() const { return state == RunState::pending || state == RunState::recording; }
@@ -107,8 +108,9 @@ class RunRecorder {
   nlohmann::json cancel(int id);
   /// Calls `done` with the run once it has ended, or as it stands after `timeout` (checked at
   /// every publish round, by expire_waiters) or at shutdown; at once if it has ended already.
-  /// Throws NotFoundError.
+  /// Throws NotFoundError, or UnavailableError with kMaxWaiters waits pending.
   using Clock = std::chrono::steady_clock;
+  static constexpr std::size_t kMaxWaiters = 32;
   void when_ended(int id, Clock::duration timeout, std::function<void(nlohmann::json)> done);
   /// When the loop takes the sample before an experiment's next event (CLOCK_MONOTONIC ns,
   /// ignoring skipped deadlines): the publisher runs a round just after it, so that the event

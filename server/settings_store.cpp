@@ -84,6 +84,9 @@ SettingsStore::Parsed SettingsStore::parse_locked(const json& body, Scope scope,
   Parsed out;
   out.result = current_;
   out.only_mode_off = is_only_mode_off(body);
+  // A run's own mode off (an experiment's event) keeps its sample: woken early, the loop
+  // would apply it up to a period before its time.
+  out.wake = out.only_mode_off && scope != Scope::run;
   const bool simulator = current_.plant.has_value();
   if (scope == Scope::config) {
     require_object(body, prefix);
@@ -108,6 +111,11 @@ SettingsStore::Parsed SettingsStore::parse_locked(const json& body, Scope scope,
                                                out.result.plant ? &*out.result.plant : nullptr, SettingsScope::live,
                                                element_prefix);
     out.result.settings = parsed.loop.settings;
+    // Each element, not only the result: a run's commands (an experiment's events) are sent
+    // one at a time, and one that loosens a limit and a later one that tightens it again must
+    // not pass here and be refused minutes into a run.
+    if (require_commissioning_) check_rig_limits(out.result.settings, element_prefix);
+    if (scope == Scope::run && out.result.settings.mode != Mode::off) check_mode_allowed(out.result.settings.mode, element_prefix);
     out.rt.loop.reset_estimator = out.rt.loop.reset_estimator || parsed.loop.reset_estimator;
     if (parsed.plant) {
       out.result.plant = parsed.plant;
@@ -116,29 +124,6 @@ SettingsStore::Parsed SettingsStore::parse_locked(const json& body, Scope scope,
     }
   }
   out.rt.loop.settings = out.result.settings;
-  if (require_commissioning_) {
-    // The rig's limits from its config: what a person checked before the first run.
-    const LoopSettings& s = out.result.settings;
-    const SafetyConfig& rig = rig_limits_.safety;
-    auto loosened = [](const std::string& field, double value, const std::string& allowed) {
-      return InputError(field, field + " " + detail::format_value(value) + " is beyond this rig's limits: " + allowed +
-                                   " (its --config). A command may tighten them, not loosen them; change the config "
-                                   "and restart to do that");
-    };
-    const auto v = [](double x) { return detail::format_value(x); };
-    if (s.voltage_limit > rig_limits_.voltage_limit) {
-      throw loosened("voltage_limit", s.voltage_limit, "at most " + v(rig_limits_.voltage_limit) + " V");
-    }
-    if (s.safety.position_min < rig.position_min) {
-      throw loosened("safety.position_min", s.safety.position_min, "at least " + v(rig.position_min) + " rad");
-    }
-    if (s.safety.position_max > rig.position_max) {
-      throw loosened("safety.position_max", s.safety.position_max, "at most " + v(rig.position_max) + " rad");
-    }
-    if (!(s.safety.max_rate > 0) || s.safety.max_rate > rig.max_rate) {
-      throw loosened("safety.max_rate", s.safety.max_rate, "in (0, " + v(rig.max_rate) + "] rad/s");
-    }
-  }
   const Mode mode = out.result.settings.mode;
   if (out.resume && fault_ && !out.rt.clear_fault) {
     throw BusyError("resume refused: the loop is in fault (" + *fault_ +
@@ -163,6 +148,53 @@ SettingsStore::Parsed SettingsStore::parse_locked(const json& body, Scope scope,
   return out;
 }
 
+void SettingsStore::check_rig_limits(const LoopSettings& s, const std::string& prefix) const {
+  // The rig's limits from its config: what a person checked before the first run.
+  const SafetyConfig& rig = rig_limits_.safety;
+  auto loosened = [&prefix](const std::string& key, double value, const std::string& allowed) {
+    const std::string field = prefix + key;
+    return InputError(field, field + " " + detail::format_value(value) + " is beyond this rig's limits: " + allowed +
+                                 " (its --config). A command may tighten them, not loosen them; change the config "
+                                 "and restart to do that");
+  };
+  const auto v = [](double x) { return detail::format_value(x); };
+  if (s.voltage_limit > rig_limits_.voltage_limit) {
+    throw loosened("voltage_limit", s.voltage_limit, "at most " + v(rig_limits_.voltage_limit) + " V");
+  }
+  if (s.safety.position_min < rig.position_min) {
+    throw loosened("safety.position_min", s.safety.position_min, "at least " + v(rig.position_min) + " rad");
+  }
+  if (s.safety.position_max > rig.position_max) {
+    throw loosened("safety.position_max", s.safety.position_max, "at most " + v(rig.position_max) + " rad");
+  }
+  if (!(s.safety.max_rate > 0) || s.safety.max_rate > rig.max_rate) {
+    throw loosened("safety.max_rate", s.safety.max_rate, "in (0, " + v(rig.max_rate) + "] rad/s");
+  }
+  // The runaway and stuck-sensor checks: 0 turns them off, which loosens them most.
+  if (rig.runaway_after > 0 && !(s.safety.runaway_after > 0 && s.safety.runaway_after <= rig.runaway_after)) {
+    throw loosened("safety.runaway_after", s.safety.runaway_after, "in (0, " + v(rig.runaway_after) + "] s");
+  }
+  if (rig.stuck_after > 0 && !(s.safety.stuck_after > 0 && s.safety.stuck_after <= rig.stuck_after)) {
+    throw loosened("safety.stuck_after", s.safety.stuck_after, "in (0, " + v(rig.stuck_after) + "] s");
+  }
+  // The commissioning check verified this sign; another one is positive feedback.
+  if (s.supervisor.gain_sign != rig_limits_.supervisor.gain_sign) {
+    throw loosened("supervisor.gain_sign", s.supervisor.gain_sign, "the commissioned " + v(rig_limits_.supervisor.gain_sign));
+  }
+}
+
+void SettingsStore::check_mode_allowed(Mode mode, const std::string& prefix) const {
+  if (current_.stopped) {
+    throw BusyError("mode " + std::string(to_string(mode)) + " refused: the loop is stopped (STOP by " +
+                    current_.stopped->by + " at " + current_.stopped->at + "); send {\"resume\": true} first");
+  }
+  if (require_commissioning_ && !commissioned_) {
+    throw InputError(prefix + "mode", prefix + "mode " + to_string(mode) +
+                                          " is refused until the commissioning check has passed for this rig's "
+                                          "configuration: POST {\"commission\": {}} in mode off (docs/comedi.md)");
+  }
+}
+
 SettingsStore::Parsed SettingsStore::validate(const json& body, Scope scope, const std::string& prefix) const {
   std::lock_guard lock(mutex_);
   return parse_locked(body, scope, prefix);
@@ -175,11 +207,13 @@ std::uint64_t SettingsStore::queue_locked(Parsed& parsed) {
     loop_.force_off(parsed.rt.seq);  // STOP is never refused
   }
   ++next_seq_;
-  if (parsed.only_mode_off) loop_.wake_for_stop();
+  if (parsed.wake) loop_.wake_for_stop();
   const std::optional<Stopped> stopped = current_.stopped;
+  const std::uint64_t offs = current_.offs + (parsed.result.settings.mode == Mode::off ? 1 : 0);
   current_ = parsed.result;
   current_.stopped = stopped;
   current_.seq = parsed.rt.seq;
+  current_.offs = offs;
   if (parsed.resume) current_.stopped.reset();
   if (parsed.stop && !current_.stopped) current_.stopped = Stopped{"api", iso_now()};
   return parsed.rt.seq;
@@ -205,6 +239,7 @@ SettingsStore::Submitted SettingsStore::stop(const std::string& by) {
   parsed.result.settings.mode = Mode::off;
   parsed.rt.loop.settings = parsed.result.settings;
   parsed.only_mode_off = true;
+  parsed.wake = true;
   parsed.stop = true;
   const bool was_stopped = current_.stopped.has_value();
   const std::uint64_t seq = queue_locked(parsed);

@@ -40,6 +40,9 @@ class SettingsStore {
     std::optional<SimPlantSettings> plant;  ///< set with the simulator only
     std::optional<Stopped> stopped;         ///< set while a STOP is latched
     std::uint64_t seq = 0;                  ///< the command that made these settings (0: none yet)
+    /// Commands so far that left mode off (every STOP among them): a STOP, a resume and a new
+    /// mode between two looks at the snapshot still show here.
+    std::uint64_t offs = 0;
   };
 
   /// Which keys a body may hold besides settings.
@@ -54,6 +57,7 @@ class SettingsStore {
     RtCommand rt;
     Snapshot result;
     bool only_mode_off = false;  ///< nothing but {"mode": "off"} or a STOP: may bypass a full queue
+    bool wake = false;           ///< and is a person's: the loop takes it between samples, at once
     bool stop = false;           ///< {"stop": true}: latch
     bool resume = false;         ///< {"resume": true}: release the latch
   };
@@ -111,6 +115,11 @@ class SettingsStore {
     AppliedCallback done;
   };
   Parsed parse_locked(const nlohmann::json& body, Scope scope, const std::string& prefix) const;
+  /// Throws InputError naming prefix + the field when `settings` loosen the rig's limits.
+  void check_rig_limits(const LoopSettings& settings, const std::string& prefix) const;
+  /// A mode other than off, for a run's element: refused while a STOP is latched (BusyError) or
+  /// before the commissioning check (InputError).
+  void check_mode_allowed(Mode mode, const std::string& prefix) const;
   std::uint64_t queue_locked(Parsed& parsed);
 
   RealtimeLoop& loop_;

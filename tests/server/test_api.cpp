@@ -4,6 +4,7 @@
 #include <sched.h>
 #include <sys/resource.h>
 
+#include <atomic>
 #include <fstream>
 #include <map>
 #include <set>
@@ -486,6 +487,18 @@ TEST_CASE("presets: saved on the server, validated, listed by name, kept across 
   CHECK(c->Delete("/api/presets/Fast")->status == 200);
   CHECK(c->Delete("/api/presets/Fast")->status == 404);
   CHECK(get_json(*c, "/api/presets")["presets"].size() == 1);
+  // A damaged or hand-edited file: the valid presets listed, the others left out and said so.
+  const std::string damaged = make_temp_dir("selftune-presets-damaged");
+  std::ofstream(damaged + "/presets.json")
+      << R"({"presets": {"ok": {"settings": {"pd": {"kp": 1}}}, "bad": 3, "a/b": {"settings": {"pd": {"kp": 1}}},
+                         "empty": {"settings": {}}, "none": {}}})";
+  ServerProcess third({"--period", "0.01", "--no-realtime"}, damaged);
+  auto c3 = third.client();
+  const json listed = get_json(*c3, "/api/presets");
+  REQUIRE(listed["presets"].size() == 1);
+  CHECK(listed["presets"][0]["name"] == "ok");
+  CHECK(listed["presets"][0]["saved_at"].is_null());
+  CHECK(listed["error"].get<std::string>().find("4 preset(s)") != std::string::npos);
 }
 
 TEST_CASE("an uploaded experiment runs in virtual time beside the live loop, with selftune run's summary and log") {
@@ -683,6 +696,20 @@ TEST_CASE("a STOP, mode off or a fault ends a live experiment: no later event is
   }
   // The experiment's own mode off is not a person's, a person's mode off while it is off is;
   // a person's tuning while it runs is neither.
+  // A STOP, a resume and a mode at once, between two publish rounds: still a STOP.
+  {
+    auto res = post(*c, "/api/runs", experiment_run(experiment).dump());
+    REQUIRE(res->status == 201);
+    const int id = json::parse(res->body)["id"].get<int>();
+    std::this_thread::sleep_for(std::chrono::milliseconds(400));
+    REQUIRE(c->Post("/api/stop")->status == 200);
+    REQUIRE(post(*c, "/api/commands", R"([{"resume": true}, {"mode": "pd"}])")->status == 200);
+    const json run = wait_for_run(*c, id, 10.0);
+    CHECK(run["state"] == "interrupted");
+    CHECK(run["summary"]["events"][1]["applied_t"].is_null());
+    std::this_thread::sleep_for(std::chrono::milliseconds(1200));
+    CHECK(get_json(*c, "/api/config")["setpoint"] == 0.5);  // the events at 0.8 and 1.2 s did not come
+  }
   const json own_off = json::parse(R"({"duration": 1.2, "mode": "off", "events": [{"t": 0.8, "mode": "pd", "setpoint": 1}]})");
   auto res = post(*c, "/api/runs", experiment_run(own_off).dump());
   REQUIRE(res->status == 201);
@@ -799,16 +826,24 @@ TEST_CASE("run lifecycle: a wait answers when the run ends, cancel keeps the log
     CHECK(short_wait >= 0.3);
     CHECK(short_wait < 0.5);  // within a publish round (50 ms) and a little
     CHECK(json::parse(res->body)["ended_at"].is_null());
-    // Cancel: a wait in flight sees it; the log stays; the PRBS run's end (PRBS off) applies.
-    std::thread waiting([&] {
-      auto w = server.client();
-      auto r = w->Get("/api/runs/2?wait=30");
-      CHECK(json::parse(r->body)["state"] == "cancelled");
-    });
-    std::this_thread::sleep_for(std::chrono::milliseconds(300));
+    // Cancel: the waits in flight see it; the log stays; the PRBS run's end (PRBS off) applies.
+    // At most 32 waits at a time: each holds a connection.
+    std::vector<std::thread> waiting;
+    std::atomic<int> saw_cancelled{0};
+    for (int i = 0; i < 32; ++i) {
+      waiting.emplace_back([&] {
+        auto w = server.client();
+        auto r = w->Get("/api/runs/2?wait=30");
+        if (r && json::parse(r->body)["state"] == "cancelled") ++saw_cancelled;
+      });
+    }
+    std::this_thread::sleep_for(std::chrono::milliseconds(500));
+    res = waiter->Get("/api/runs/2?wait=30");
+    CHECK(res->status == 503);
     res = post(*c, "/api/runs/2/cancel", "{}");
     REQUIRE(res->status == 200);
-    waiting.join();
+    for (auto& t : waiting) t.join();
+    CHECK(saw_cancelled == 32);
     const json cancelled = json::parse(res->body);
     CHECK(cancelled["state"] == "cancelled");
     CHECK(cancelled["samples"].get<int>() > 30);
@@ -821,7 +856,7 @@ TEST_CASE("run lifecycle: a wait answers when the run ends, cancel keeps the log
     CHECK(post(*c, "/api/runs/2/cancel", "{}")->status == 409);
     CHECK(post(*c, "/api/runs/9/cancel", "{}")->status == 404);
     CHECK(post(*c, "/api/runs/2/cancel", R"({"now": true})")->status == 400);
-    for (const char* bad : {"wait=-1", "wait=301", "wait=1e3", "wait=", "wait=1&wait=2", "timeout=1", "wait=.5"}) {
+    for (const char* bad : {"wait=-1", "wait=61", "wait=1e3", "wait=", "wait=1&wait=2", "timeout=1", "wait=.5"}) {
       CAPTURE(bad);
       res = c->Get(std::string("/api/runs/1?") + bad);
       CHECK(res->status == 400);

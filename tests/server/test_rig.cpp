@@ -213,17 +213,21 @@ TEST_CASE("the fake board: the config's limits are ceilings, and an experiment r
       {R"({"safety": {"position_max": 2.6}})", "safety.position_max"},
       {R"({"safety": {"max_rate": 0}})", "safety.max_rate"},
       {R"({"safety": {"max_rate": 41}})", "safety.max_rate"},
+      {R"({"safety": {"runaway_after": 0}})", "safety.runaway_after"},  // 0 turns the check off
+      {R"({"supervisor": {"gain_sign": -1}, "pd": {"kp": -3, "kd": -1.5}})", "supervisor.gain_sign"},  // not the commissioned sign
   };
   for (const auto& [body, field] : loosen) {
     CAPTURE(body);
     auto res = c->Post("/api/commands", body, "application/json");
     CHECK(res->status == 400);
     CHECK(json::parse(res->body)["field"] == field);
+    // In an experiment, even loosened only for a while: each event is checked, named as in the file.
     res = c->Post("/api/runs", R"({"kind": "experiment", "experiment": {"duration": 1, "events": [{"t": 0.5, )" +
-                                   body.substr(1) + "]}}",
+                                   body.substr(1) + R"(, {"t": 0.8, "voltage_limit": 5, "safety": {"position_min": -2,
+                                   "position_max": 2, "max_rate": 30, "runaway_after": 0.2}, "supervisor": {"gain_sign": 1}}]}})",
                   "application/json");
     CHECK(res->status == 400);
-    CHECK(json::parse(res->body)["field"] == field);
+    CHECK(json::parse(res->body)["field"] == "experiment.events[0]." + field);
   }
   CHECK(get_json(*c, "/api/config")["voltage_limit"] == 6.0);
   REQUIRE(c->Post("/api/commands", R"({"voltage_limit": 5, "safety": {"position_min": -2, "position_max": 2, "max_rate": 30}})",

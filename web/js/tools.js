@@ -89,7 +89,7 @@ function download(name, content, type) {
 }
 
 export class Tools {
-  /** plots: the Plots; live: the live History; onView(mode): the viewer opened or closed. */
+  /** plots: the Plots; live: the live History; elements: the banner, buttons and file inputs it drives. */
   constructor(plots, live, elements) {
     this.plots = plots;
     this.live = live;
