@@ -415,7 +415,7 @@ TEST_CASE("SIGKILL during a run: the log is valid CSV to the last flush, a new s
   CHECK(c->Post("/api/runs", R"({"kind": "step", "to": 0.5, "duration": 0.2})", "application/json")->status == 201);
 }
 
-TEST_CASE("memory stays flat under serve with stream clients (90 s here, 10 minutes in bench/)") {
+TEST_CASE("memory stays flat under serve with stream clients (60 s here, 10 minutes in bench/)") {
   // The stream's sample history grows for its first 10 minutes, then holds: fast-forwarded
   // through them first, identifying as during the measurement (estimates print longer than
   // the zeros before identification), so what is measured is the steady state.
@@ -443,15 +443,15 @@ TEST_CASE("memory stays flat under serve with stream clients (90 s here, 10 minu
       std::this_thread::sleep_for(std::chrono::milliseconds(5));
     }
   });
-  std::this_thread::sleep_for(std::chrono::seconds(20));  // warm-up: pools, histograms, buffers
+  std::this_thread::sleep_for(std::chrono::seconds(10));  // warm-up: pools, histograms, buffers
   const long first = rss_kb(server.pid());
-  std::this_thread::sleep_for(std::chrono::seconds(70));
+  std::this_thread::sleep_for(std::chrono::seconds(50));
   const long last = rss_kb(server.pid());
   stop = true;
   for (auto& t : threads) t.join();
-  MESSAGE("RSS after warm-up " << first << " kB, 70 s later " << last << " kB");
+  MESSAGE("RSS after warm-up " << first << " kB, 50 s later " << last << " kB");
   CHECK(first > 0);
-  CHECK(last - first < 1024);
+  CHECK(last - first < 730);  // a leak of 15 kB/s fails it
   // The history at 1 kHz holds about 25 MB (samples and their text), beside the clients'
   // partial blocks; measured 43 MB (61-65 MB, growing, before the fixed mmap threshold).
   CHECK(last < 64 * 1024);
